@@ -1,0 +1,275 @@
+"""Generate scripted-expert demonstrations as a trivla-min dataset.
+
+    python -m data_tools.make_demos --suite mt10 --episodes-per-task 5 --out data/mt10
+    python -m data_tools.make_demos --tasks reach,drawer-open --episodes-per-task 2 --out data/x
+
+Each (task, slot) is one episode. Slot j of a task runs the MetaWorld expert on training
+variations only; attempt k of slot j uses variation ``perm[(j + k * N) % 40]`` of a per-task
+permutation drawn from ``--seed`` and episode seed ``derive_seed(seed, task, j + k * N)``. Failed
+attempts (no success within ``--max-steps``) are dropped and recorded in the episode that
+follows, so the dataset states how many episodes were tried. Everything is a function of the
+command line: kill the run at any moment, rerun the same command, and it skips the episodes
+that are complete, discards half-written ones and produces exactly the same dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trivla_min import dataset as ds
+from trivla_min.utils import atomic_write_json, derive_seed, progress, read_json
+
+DEFAULTS = {"max_steps": 300, "post_success_steps": 5, "max_attempts": 8}
+
+
+def plan_attempt(spec: dict, task: str, slot: int, attempt: int) -> tuple[int, int]:
+    """(variation, episode seed) of attempt ``attempt`` of ``slot``; pure function of the spec."""
+    from trivla_min.env import TRAIN_VARIATIONS
+
+    perm = np.random.default_rng(derive_seed(spec["seed"], task, "variations")).permutation(TRAIN_VARIATIONS)
+    i = slot + attempt * spec["episodes_per_task"]
+    return int(perm[i % len(perm)]), derive_seed(spec["seed"], task, i)
+
+
+def run_expert_episode(env, spec: dict, variation: int, seed: int, instruction: str) -> tuple[bool, dict]:
+    """One expert episode; returns (success, arrays). With ``action_noise`` > 0 the executed
+    action is the expert's plus Gaussian noise, while the recorded label stays the clean
+    expert action (DART-style)."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(variation=variation, seed=seed, instruction=instruction)
+    rec = {k: [] for k in ds.ARRAYS}
+    success_at = None
+    for t in range(spec["max_steps"]):
+        rec["static"].append(obs["static"])
+        rec["wrist"].append(obs["wrist"])
+        rec["state"].append(obs["state"])
+        rec["privileged"].append(env.privileged()["raw_obs"].astype(np.float32))
+        rec["sim_state"].append(env.sim_state())
+        action = env.expert_action()
+        executed = action
+        if spec["action_noise"] > 0:
+            executed = np.clip(action + rng.normal(0, spec["action_noise"], 4), -1, 1).astype(np.float32)
+        obs, _, success, truncated, _ = env.step(executed)
+        rec["action"].append(action)
+        rec["success"].append(success)
+        if success and success_at is None:
+            success_at = t
+        if success_at is not None and t - success_at >= spec["post_success_steps"]:
+            break
+        if truncated:
+            break
+    arrays = {k: np.stack(v) for k, v in rec.items()}
+    return success_at is not None, arrays
+
+
+# One env per task per worker process, kept between jobs of the same task.
+_ENVS: dict = {}
+
+
+def _env_for(task: str, spec: dict):
+    from trivla_min.env import EnvConfig, make_env
+
+    if task not in _ENVS:
+        for other in list(_ENVS):
+            _ENVS.pop(other).close()
+        cfg = EnvConfig(
+            image_size=spec["image_size"],
+            static_camera=spec["static_camera"],
+            wrist_camera=spec["wrist_camera"],
+            max_steps=spec["max_steps"],
+        )
+        _ENVS[task] = make_env(task, config=cfg)
+    return _ENVS[task]
+
+
+def make_episode(job: tuple[str, dict, str, int]) -> dict:
+    """Worker: produce and commit one episode slot. Returns a summary row."""
+    root, spec, task, slot = job
+    from trivla_min.language import train_instructions
+
+    env = _env_for(task, spec)
+    failed = []
+    t0 = time.perf_counter()
+    for attempt in range(spec["max_attempts"]):
+        variation, seed = plan_attempt(spec, task, slot, attempt)
+        phrasings = train_instructions(task)
+        instruction = phrasings[int(np.random.default_rng(seed).integers(len(phrasings)))]
+        ok, arrays = run_expert_episode(env, spec, variation, seed, instruction)
+        if ok:
+            meta = {
+                "instruction": instruction,
+                "variation": variation,
+                "seed": seed,
+                "attempt": attempt,
+                "failed_attempts": failed,
+                "expert_success": True,
+                "embodiment": "sawyer",
+                "family": "metaworld",
+            }
+            ds.write_episode(root, task, slot, arrays, meta)
+            return {"task": task, "slot": slot, "steps": len(arrays["action"]), "failed": len(failed),
+                    "seconds": time.perf_counter() - t0}  # fmt: skip
+        failed.append({"variation": variation, "seed": seed, "steps": len(arrays["action"])})
+    raise RuntimeError(
+        f"the {task} expert failed {spec['max_attempts']} attempts in a row for slot {slot} "
+        f"(variations {[f['variation'] for f in failed]}); raise --max-steps or --max-attempts"
+    )
+
+
+def _worker_init():
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # One thread per worker: the workers are the parallelism.
+    os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def make_spec(args: argparse.Namespace, tasks: list[str]) -> dict:
+    from trivla_min.env import EnvConfig
+
+    cfg = EnvConfig(image_size=args.image_size, max_steps=args.max_steps)  # validates
+    return {
+        "format": ds.FORMAT,
+        "version": ds.VERSION,
+        "family": "metaworld",
+        "embodiment": "sawyer",
+        "tasks": tasks,
+        "episodes_per_task": args.episodes_per_task,
+        "image_size": cfg.image_size,
+        "static_camera": cfg.static_camera,
+        "wrist_camera": cfg.wrist_camera,
+        "seed": args.seed,
+        "action_noise": args.action_noise,
+        "max_steps": args.max_steps,
+        "post_success_steps": args.post_success_steps,
+        "max_attempts": args.max_attempts,
+        "variation_split": "train (0-39); 40-49 are held out for evaluation",
+    }
+
+
+# Settings that may differ between a run and its resume without changing the data.
+_RESUME_NEUTRAL = {"workers"}
+
+
+def prepare_root(root: Path, spec: dict) -> None:
+    """Create ``root`` with its dataset.json, or check that an existing one asks the same."""
+    if (root / "dataset.json").exists():
+        old = read_json(root / "dataset.json", what="dataset.json")
+        if old.get("format") != ds.FORMAT:
+            raise SystemExit(f"error: {root} holds something that is not a {ds.FORMAT} dataset; choose another --out")
+        diff = {k: (old.get(k), v) for k, v in spec.items() if old.get(k) != v and k not in _RESUME_NEUTRAL}
+        if diff:
+            lines = ", ".join(f"{k}: on disk {a!r}, asked {b!r}" for k, (a, b) in diff.items())
+            raise SystemExit(f"error: {root} was generated with other settings ({lines}); use a new --out")
+        return
+    if root.exists() and any(root.iterdir()):
+        raise SystemExit(f"error: {root} exists, is not empty and is not a trivla-min dataset; choose another --out")
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(root / "dataset.json", spec)
+
+
+def generate(root: Path, spec: dict, workers: int = 2, log=print) -> dict:
+    """Complete the dataset at ``root`` (resuming), then write and return its index."""
+    prepare_root(root, spec)
+    removed = ds.clean_staging(root)
+    if removed:
+        log(f"discarded {removed} half-written episode(s) from an interrupted run")
+    todo = [
+        (str(root), spec, task, slot)
+        for task in spec["tasks"]
+        for slot in range(spec["episodes_per_task"])
+        if not (root / ds.episode_dirname(task, slot) / "episode.json").exists()
+    ]
+    total = len(spec["tasks"]) * spec["episodes_per_task"]
+    log(f"{total - len(todo)}/{total} episodes already complete; generating {len(todo)} with {workers} worker(s)")
+    t0 = time.perf_counter()
+    steps = 0
+    if todo:
+        bar = progress(total=len(todo), desc="episodes", disable=False)
+        if workers <= 1:
+            _worker_init()
+            results = map(make_episode, todo)
+            pool = None
+        else:
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)
+            results = pool.imap_unordered(make_episode, todo, chunksize=1)
+        try:
+            for row in results:
+                steps += row["steps"]
+                bar.update(1)
+                bar.set_postfix(task=row["task"], fps=f"{steps / (time.perf_counter() - t0):.0f}")
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+            for env in list(_ENVS.values()):
+                env.close()
+            _ENVS.clear()
+    elapsed = time.perf_counter() - t0
+    index = ds.build_index(root)
+    index["generation"] = {"new_steps": steps, "seconds": elapsed, "workers": workers}
+    if steps:
+        log(f"generated {steps} steps in {elapsed:.1f} s ({steps / elapsed:.0f} frames/s, {workers} worker(s))")
+    return index
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m data_tools.make_demos", description=__doc__.split("\n\n")[0])
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--suite", help="mt10, mt50, easy, middle or hard")
+    g.add_argument("--tasks", help="comma-separated task names, e.g. reach,drawer-open")
+    p.add_argument("--episodes-per-task", type=int, required=True)
+    p.add_argument("--out", type=Path, required=True, help="dataset directory (created or resumed)")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--action-noise", type=float, default=0.0, help="std of noise on executed actions")
+    p.add_argument("--max-steps", type=int, default=DEFAULTS["max_steps"])
+    p.add_argument("--post-success-steps", type=int, default=DEFAULTS["post_success_steps"])
+    p.add_argument("--max-attempts", type=int, default=DEFAULTS["max_attempts"])
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from trivla_min.tasks import resolve_tasks
+
+    try:
+        tasks = resolve_tasks(args.suite, args.tasks)
+    except (KeyError, ValueError) as e:
+        print(f"error: {e.args[0]}", file=sys.stderr)
+        return 2
+    if args.episodes_per_task < 1:
+        print("error: --episodes-per-task must be at least 1", file=sys.stderr)
+        return 2
+    if args.workers < 1:
+        print("error: --workers must be at least 1", file=sys.stderr)
+        return 2
+    if not 0 <= args.action_noise <= 1:
+        print("error: --action-noise must be in [0, 1]", file=sys.stderr)
+        return 2
+    try:
+        spec = make_spec(args, tasks)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.episodes_per_task > 40 and args.action_noise == 0:
+        print("warning: more episodes per task than the 40 training variations with --action-noise 0: "
+              "some episodes will repeat exactly", file=sys.stderr)  # fmt: skip
+    index = generate(args.out, spec, workers=args.workers)
+    print(
+        f"dataset {args.out}: {index['num_episodes']} episodes, {index['num_steps']} steps, "
+        f"expert success {index['expert_success']:.1%} over the episodes tried"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
