@@ -174,7 +174,7 @@ def prepare_root(root: Path, spec: dict) -> None:
     atomic_write_json(root / "dataset.json", spec)
 
 
-def generate(root: Path, spec: dict, workers: int = 2, log=print) -> dict:
+def generate(root: Path, spec: dict, workers: int = 2, log=print, quiet: bool = False) -> dict:
     """Complete the dataset at ``root`` (resuming), then write and return its index."""
     prepare_root(root, spec)
     removed = ds.clean_staging(root)
@@ -189,9 +189,10 @@ def generate(root: Path, spec: dict, workers: int = 2, log=print) -> dict:
     total = len(spec["tasks"]) * spec["episodes_per_task"]
     log(f"{total - len(todo)}/{total} episodes already complete; generating {len(todo)} with {workers} worker(s)")
     t0 = time.perf_counter()
-    steps = 0
+    steps = done = 0
     if todo:
-        bar = progress(total=len(todo), desc="episodes", disable=False)
+        bar = progress(total=len(todo), desc="episodes", disable=quiet if quiet else None)
+        report_every = max(1, len(todo) // 10)  # plain progress lines when there is no terminal
         if workers <= 1:
             _worker_init()
             results = map(make_episode, todo)
@@ -202,8 +203,12 @@ def generate(root: Path, spec: dict, workers: int = 2, log=print) -> dict:
         try:
             for row in results:
                 steps += row["steps"]
+                done += 1
                 bar.update(1)
-                bar.set_postfix(task=row["task"], fps=f"{steps / (time.perf_counter() - t0):.0f}")
+                fps = steps / (time.perf_counter() - t0)
+                bar.set_postfix(task=row["task"], fps=f"{fps:.0f}")
+                if bar.disable and not quiet and (done % report_every == 0 or done == len(todo)):
+                    log(f"  {done}/{len(todo)} episodes ({row['task']}), {fps:.0f} frames/s")
         finally:
             bar.close()
             if pool is not None:

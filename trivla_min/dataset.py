@@ -223,9 +223,7 @@ def _check_episode_files(d: Path, meta: dict, spec: dict, checksums: bool) -> No
         if a.shape[0] != length:
             raise DatasetError(f"episode {d}: {name}.npy has {a.shape[0]} steps, episode.json says {length}")
         if name in expected_tail and list(a.shape[1:]) != expected_tail[name]:
-            raise DatasetError(
-                f"episode {d}: {name}.npy has shape {a.shape}, expected (L, {expected_tail[name]})"
-            )
+            raise DatasetError(f"episode {d}: {name}.npy has shape {a.shape}, expected (L, {expected_tail[name]})")
         if checksums and _sha256(p) != meta["sha256"][name]:
             raise DatasetError(f"episode {d}: {name}.npy does not match its sha256: the file is corrupt")
 

@@ -93,9 +93,7 @@ class EnvConfig:
 
     def __post_init__(self):
         if self.image_size not in SUPPORTED_IMAGE_SIZES:
-            raise ValueError(
-                f"unsupported image size {self.image_size}; supported: {SUPPORTED_IMAGE_SIZES}"
-            )
+            raise ValueError(f"unsupported image size {self.image_size}; supported: {SUPPORTED_IMAGE_SIZES}")
         for cam in (self.static_camera, self.wrist_camera):
             if cam not in CAMERAS:
                 raise ValueError(f"unknown camera {cam!r}; MetaWorld cameras: {CAMERAS}")

@@ -161,7 +161,7 @@ def load_checkpoint(directory: str | os.PathLike, kind: str, name: str = "model"
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch (CPU) generators."""
     random.seed(seed)
-    np.random.seed(seed % 2**32)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds legacy global users (e.g. libraries)
     try:
         import torch
 
