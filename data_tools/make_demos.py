@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import sys
 import time
 from pathlib import Path
@@ -112,7 +113,7 @@ def make_episode(job: tuple[str, dict, str, int]) -> dict:
                 "embodiment": "sawyer",
                 "family": "metaworld",
             }
-            ds.write_episode(root, task, slot, arrays, meta)
+            ds.write_episode(root, task, slot, arrays, meta, before_commit=_check_parent)
             return {"task": task, "slot": slot, "steps": len(arrays["action"]), "failed": len(failed),
                     "seconds": time.perf_counter() - t0}  # fmt: skip
         failed.append({"variation": variation, "seed": seed, "steps": len(arrays["action"])})
@@ -122,9 +123,18 @@ def make_episode(job: tuple[str, dict, str, int]) -> dict:
     )
 
 
-def _worker_init():
-    import os
+_PARENT_PID: int | None = None
 
+
+def _check_parent():
+    """A worker whose parent was killed stops instead of committing more episodes."""
+    if _PARENT_PID is not None and os.getppid() != _PARENT_PID:
+        raise SystemExit("make_demos worker: the parent process is gone; stopping")
+
+
+def _worker_init(parent_pid: int | None = None):
+    global _PARENT_PID
+    _PARENT_PID = parent_pid
     os.environ.setdefault("MUJOCO_GL", "egl")
     # One thread per worker: the workers are the parallelism.
     os.environ["OMP_NUM_THREADS"] = "1"
@@ -198,7 +208,7 @@ def generate(root: Path, spec: dict, workers: int = 2, log=print, quiet: bool = 
             results = map(make_episode, todo)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
             results = pool.imap_unordered(make_episode, todo, chunksize=1)
         try:
             for row in results:

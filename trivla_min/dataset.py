@@ -73,11 +73,12 @@ def episode_dirname(task: str, slot: int) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def write_episode(root: str | os.PathLike, task: str, slot: int, arrays: dict, meta: dict) -> Path:
+def write_episode(root: str | os.PathLike, task: str, slot: int, arrays: dict, meta: dict, before_commit=None) -> Path:
     """Write one episode to ``.staging`` and rename it into ``episodes/<task>/<slot>``.
 
     The rename is the commit point: a kill before it leaves only staging debris (removed on
-    resume), a kill after it leaves a complete episode. Returns the final directory.
+    resume), a kill after it leaves a complete episode. ``before_commit()`` runs just before
+    the rename and may raise to abandon the episode. Returns the final directory.
     """
     root = Path(root)
     missing = set(ARRAYS) - set(arrays)
@@ -104,7 +105,17 @@ def write_episode(root: str | os.PathLike, task: str, slot: int, arrays: dict, m
     atomic_write_json(staging / "episode.json", full_meta)
     final = root / episode_dirname(task, slot)
     final.parent.mkdir(parents=True, exist_ok=True)
-    os.rename(staging, final)  # atomic; fails if final exists (never overwrite an episode)
+    if before_commit is not None:
+        before_commit()
+    try:
+        os.rename(staging, final)  # atomic; refuses to replace a complete (non-empty) episode
+    except OSError:
+        if not (final / "episode.json").is_file():
+            raise
+        # Another process (an orphaned worker of a killed run) committed this slot first; the
+        # episode is a pure function of the spec, so keep the one on disk.
+        shutil.rmtree(staging, ignore_errors=True)
+        return final
     fsync_dir(final.parent)
     return final
 
