@@ -1,0 +1,359 @@
+"""Train System 1 (the policy) by flow matching on demonstration windows.
+
+    trivla-min train-policy --data data/mt10_30n --preset cpu --out runs/policy_only
+    trivla-min train-policy --data data/mt10_30n --preset cpu --out runs/p10 --fraction 0.1
+
+Recipe: AdamW, linear warm-up then cosine decay of the learning rate, gradient clipping, an
+exponential moving average (EMA) of the weights that is what gets saved for evaluation.
+
+Run directory (everything data, nothing pickled)::
+
+    RUN/config.json            resolved policy + training config (written at the start)
+    RUN/metrics.jsonl          one row per log interval: step, loss, lr, seconds, steps/s
+    RUN/train_state.{json,safetensors}   partial checkpoint (raw + EMA weights, AdamW moments),
+                               written atomically every ``save_every`` steps: rerun the same
+                               command to resume
+    RUN/model.{json,safetensors}         the finished EMA policy with its config and the
+                               dataset's normalisation statistics (Normalizer.to_dict)
+
+Train-or-load: if RUN holds a finished model with the same configs, nothing is trained. Batch
+indices and flow noise of step i are functions of (seed, i), so a resumed run draws the same
+batches as an uninterrupted one.
+
+Frozen System 2/3 outputs can be cached per training frame (``condition_cache``): a directory
+of arrays F_p_static, F_p_wrist, Q_vl indexed like the DemoWindows, built once with
+:func:`build_condition_cache` from the attached sources; the policy then reads them from the
+batch and never runs System 2/3 while training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from trivla_min.dataset import DemoDataset, DemoWindows, WindowConfig
+from trivla_min.policy import CHECKPOINT_KIND, VARIANTS, TriVLAPolicy, policy_config, policy_from_checkpoint
+from trivla_min.utils import (
+    JsonlLogger,
+    atomic_write_json,
+    config_to_dict,
+    derive_seed,
+    load_checkpoint,
+    progress,
+    read_json,
+    save_checkpoint,
+)
+
+STATE_KIND = "trivla-policy-train-state"
+
+
+@dataclass
+class TrainConfig:
+    """How the policy is trained (saved with the run)."""
+
+    preset: str = "cpu"  # policy and schedule preset: tiny | cpu | paper
+    variant: str = "policy_only"  # policy_only | s3 | s2s3
+    steps: int = 3000  # optimiser steps
+    batch_size: int = 64
+    lr: float = 3e-4  # peak AdamW learning rate (diffusion_policy / GR00T use 1e-4 .. 3e-4)
+    weight_decay: float = 1e-4
+    warmup: int = 200  # linear warm-up steps, then cosine to 0
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999  # EMA of weights, with warm-up min(decay, (1 + i) / (10 + i))
+    save_every: int = 500  # partial checkpoint interval (steps)
+    log_every: int = 50
+    seed: int = 0
+    fraction: float | None = None  # keep the first ceil(f N) episodes per task (data efficiency)
+    episodes_per_task: int | None = None
+    condition_cache: str | None = None  # directory from build_condition_cache (System 2/3 variants)
+
+    def __post_init__(self):
+        if self.preset not in TRAIN_PRESETS:
+            raise ValueError(f"TrainConfig.preset must be one of {sorted(TRAIN_PRESETS)}, got {self.preset!r}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
+        for name in ("steps", "batch_size", "save_every", "log_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
+        if not 0 < self.lr < 1:
+            raise ValueError(f"TrainConfig.lr must be in (0, 1), got {self.lr}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.fraction is not None and not 0 < self.fraction <= 1:
+            raise ValueError(f"TrainConfig.fraction must be in (0, 1], got {self.fraction}")
+
+
+TRAIN_PRESETS = {
+    "tiny": dict(steps=20, batch_size=8, warmup=5, save_every=10, log_every=5),
+    "cpu": dict(),
+    "paper": dict(steps=100_000, batch_size=256, lr=1e-4, warmup=1000, save_every=5000),
+}
+
+
+def train_config(preset: str = "cpu", **overrides) -> TrainConfig:
+    if preset not in TRAIN_PRESETS:
+        raise KeyError(f"unknown training preset {preset!r}; presets: {sorted(TRAIN_PRESETS)}")
+    return TrainConfig(preset=preset, **{**TRAIN_PRESETS[preset], **overrides})
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to cfg.lr, then cosine decay to 0 at cfg.steps."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, p)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Condition cache: frozen System 2/3 outputs per training window
+# ---------------------------------------------------------------------------------------------
+
+
+def build_condition_cache(windows: DemoWindows, policy: TriVLAPolicy, out: str | Path, batch_size: int = 32) -> Path:
+    """Run the attached System 2/3 sources once over every window; write float16 arrays
+    ``out/{F_p_static,F_p_wrist,Q_vl}.npy`` (N, ...) and ``out/cache.json`` (written last)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n, arrays = len(windows), {}
+    for start in progress(range(0, n, batch_size), desc="condition cache"):
+        items = [windows[i] for i in range(start, min(n, start + batch_size))]
+        static = torch.stack([it["static"] for it in items])
+        wrist = torch.stack([it["wrist"] for it in items])
+        texts = [it["instruction"] for it in items]
+        outs = {}
+        with torch.no_grad():
+            if "video" in policy.sources:
+                outs["F_p_static"] = policy.sources["video"].features(static, texts)
+                outs["F_p_wrist"] = policy.sources["video"].features(wrist, texts)
+            if "vlm" in policy.sources:
+                outs["Q_vl"] = policy.sources["vlm"](static, wrist, texts)
+        for k, v in outs.items():
+            if k not in arrays:
+                arrays[k] = np.lib.format.open_memmap(out / f"{k}.npy", "w+", np.float16, (n, *v.shape[1:]))
+            arrays[k][start : start + len(items)] = v.numpy().astype(np.float16)
+    for a in arrays.values():
+        a.flush()
+    atomic_write_json(out / "cache.json", {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root)})
+    return out
+
+
+class CachedWindows:
+    """DemoWindows plus the cached System 2/3 outputs of each window (keys F_p_*, Q_vl)."""
+
+    def __init__(self, windows: DemoWindows, cache_dir: str | Path):
+        meta = read_json(Path(cache_dir) / "cache.json", what="condition cache")
+        if meta["windows"] != len(windows):
+            raise ValueError(f"condition cache {cache_dir} has {meta['windows']} windows, the data has {len(windows)}")
+        self.windows = windows
+        self.arrays = {k: np.load(Path(cache_dir) / f"{k}.npy", mmap_mode="r") for k in meta["keys"]}
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict:
+        item = self.windows[i]
+        for k, a in self.arrays.items():
+            item[k] = torch.from_numpy(np.asarray(a[i], dtype=np.float32))
+        return item
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+
+
+def _collate(items: list[dict]) -> dict:
+    out = {}
+    for k in items[0]:
+        v = [it[k] for it in items]
+        out[k] = torch.stack(v) if isinstance(v[0], torch.Tensor) else v
+    return out
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict:
+    out = {}
+    for i, st in opt.state_dict()["state"].items():
+        for k, v in st.items():
+            out[f"opt.{i}.{k}"] = v if isinstance(v, torch.Tensor) else torch.tensor(v)
+    return out
+
+
+def _load_optimizer_tensors(opt: torch.optim.Optimizer, tensors: dict) -> None:
+    sd = opt.state_dict()
+    state: dict = {}
+    for name, v in tensors.items():
+        _, i, k = name.split(".", 2)
+        state.setdefault(int(i), {})[k] = v
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+def _same(saved: dict, current: dict) -> bool:
+    return saved == current
+
+
+def train(
+    data: str | Path,
+    out: str | Path,
+    cfg: TrainConfig,
+    policy_overrides: dict | None = None,
+    sources: dict | None = None,
+    quiet: bool = False,
+) -> TriVLAPolicy:
+    """Train (or load, or resume) a policy in ``out``; returns the EMA policy in eval mode."""
+    out = Path(out)
+    pcfg = policy_config(cfg.preset, variant=cfg.variant, **(policy_overrides or {}))
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    configs = {"policy": config_to_dict(pcfg), "train": config_to_dict(cfg), "data": str(Path(data).resolve())}
+    configs = read_json_roundtrip(configs)
+
+    if (out / "model.json").is_file():
+        _, saved_cfg, extra = load_checkpoint(out, CHECKPOINT_KIND)
+        if _same(
+            {"policy": saved_cfg, "train": extra.get("train_config")}, {k: configs[k] for k in ("policy", "train")}
+        ):
+            say(f"{out} holds a finished policy with this config: loading it, no training")
+            return _attach(policy_from_checkpoint(out), sources)
+        raise ValueError(f"{out} holds a finished policy trained with a different config; choose a new --out")
+
+    dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
+    windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
+    if dataset.image_size != pcfg.image_size:
+        raise ValueError(f"dataset {data} has {dataset.image_size} px images, the policy expects {pcfg.image_size}")
+    source = CachedWindows(windows, cfg.condition_cache) if cfg.condition_cache else windows
+
+    torch.manual_seed(cfg.seed)
+    policy = TriVLAPolicy(pcfg)
+    _attach(policy, sources)
+    policy.set_normalizers(windows.state_norm, windows.action_norm)
+    ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start, elapsed = 0, 0.0
+    if (out / "train_state.json").is_file():
+        tensors, saved_cfg, extra = load_checkpoint(out, STATE_KIND, name="train_state")
+        if not _same(
+            {"policy": saved_cfg, "train": extra["train_config"]}, {k: configs[k] for k in ("policy", "train")}
+        ):
+            raise ValueError(f"{out} holds a partial run with a different config; choose a new --out")
+        policy.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("raw.")})
+        ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        _load_optimizer_tensors(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")})
+        start, elapsed = int(extra["step"]), float(extra["seconds"])
+        say(f"resuming {out} at step {start}")
+    atomic_write_json(out / "config.json", configs)
+    norm = {"state": windows.state_norm.to_dict(), "action": windows.action_norm.to_dict()}
+    n_params = sum(p.numel() for p in params)
+    say(f"training {cfg.variant} ({n_params / 1e6:.2f}M parameters) on {len(windows)} windows of "
+        f"{len(dataset)} episodes for {cfg.steps} steps, batch {cfg.batch_size}")  # fmt: skip
+
+    def save_state(step: int) -> None:
+        tensors = {f"raw.{k}": v for k, v in policy.state_dict().items()}
+        tensors.update({f"ema.{k}": v for k, v in ema.items()})
+        tensors.update(_optimizer_tensors(opt))
+        save_checkpoint(out, tensors, pcfg, STATE_KIND, name="train_state",
+                        extra={"train_config": configs["train"], "step": step, "seconds": elapsed})  # fmt: skip
+
+    policy.instructions(sorted({e["instruction"] for e in dataset.episodes}))  # load MiniLM once, up front
+    policy.train()
+    log = JsonlLogger(out / "metrics.jsonl")
+    losses, t_log = [], time.perf_counter()
+    bar = progress(range(start, cfg.steps), total=cfg.steps - start, desc="train-policy")
+    for step in bar:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(derive_seed(cfg.seed, "batch", step))
+        batch = _collate([source[int(i)] for i in rng.integers(0, len(source), cfg.batch_size)])
+        policy.generator.manual_seed(derive_seed(cfg.seed, "noise", step))
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        loss = policy(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+        with torch.no_grad():
+            for k, v in policy.state_dict().items():
+                if v.dtype.is_floating_point:
+                    ema[k].mul_(decay).add_(v, alpha=1 - decay)
+                else:
+                    ema[k].copy_(v)
+        elapsed += time.perf_counter() - t0
+        losses.append(loss.item())
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+            rate = len(losses) / max(1e-9, time.perf_counter() - t_log)
+            row = dict(
+                step=step + 1, loss=float(np.mean(losses)), lr=lr_at(step, cfg), seconds=elapsed, steps_per_s=rate
+            )
+            log.log(**row)
+            bar.set_postfix(loss=f"{row['loss']:.4f}")
+            if not quiet and getattr(bar, "disable", True):  # no live bar: print a line
+                say(f"step {step + 1}/{cfg.steps}  loss {row['loss']:.4f}  lr {row['lr']:.2e}  "
+                    f"{rate:.2f} steps/s  {elapsed:.0f} s")  # fmt: skip
+            losses, t_log = [], time.perf_counter()
+        if (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
+            save_state(step + 1)
+    log.close()
+
+    final = TriVLAPolicy(pcfg)
+    final.load_state_dict(ema)
+    final.set_normalizers(windows.state_norm, windows.action_norm)
+    extra = {"normalization": norm, "train_config": configs["train"], "data": configs["data"], "steps": cfg.steps,
+             "train_seconds": elapsed, "weights": "ema", "windows": len(windows), "episodes": len(dataset),
+             "params": n_params}  # fmt: skip
+    save_checkpoint(out, final.state_dict(), pcfg, CHECKPOINT_KIND, extra=extra)
+    say(f"saved {out / 'model.json'} after {elapsed:.0f} s of training")
+    return _attach(final.eval(), sources)
+
+
+def read_json_roundtrip(obj):
+    """Configs as they read back from JSON (tuples become lists), so saved and new compare equal."""
+    import json
+
+    return json.loads(json.dumps(obj))
+
+
+def _attach(policy: TriVLAPolicy, sources: dict | None) -> TriVLAPolicy:
+    if sources:
+        policy.attach_sources(**sources)
+    return policy
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="trivla-min train-policy", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, type=Path, help="dataset directory (data_tools.make_demos)")
+    p.add_argument("--out", required=True, type=Path, help="run directory (created, resumed or loaded)")
+    p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_PRESETS))
+    p.add_argument("--variant", default="policy_only", choices=sorted(VARIANTS))
+    p.add_argument("--fraction", type=float, help="fraction of the episodes of each task to train on")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a busy 2-core)")
+    p.add_argument("--condition-cache", help="cached System 2/3 outputs (build_condition_cache)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    overrides = {k: v for k, v in given.items() if v is not None}
+    cfg = train_config(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed,
+                       condition_cache=args.condition_cache, **overrides)  # fmt: skip
+    if cfg.variant != "policy_only" and cfg.condition_cache is None:
+        print(f"error: variant {cfg.variant!r} needs System 2/3 outputs. Their loaders are not wired into this "
+              "command yet: build a --condition-cache with build_condition_cache() from the real modules, "
+              "or use the Python API train(..., sources=...)", file=sys.stderr)  # fmt: skip
+        return 2
+    train(args.data, args.out, cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
