@@ -24,6 +24,8 @@ writes one HTML file that plays back in a browser with no Python process.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import socket
 import threading
 import time
@@ -393,7 +395,8 @@ def export_html(log, path: str | Path, fps: float = 10.0, dark_mode: bool = Fals
     path = Path(path)
     scene = EpisodeScene(log)
     # A private server on a free local port: the serializer records the messages it would send.
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser prints its URL banner even when quiet
+        server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         serializer = server.get_scene_serializer()
         handles = SceneHandles(server, scene)
