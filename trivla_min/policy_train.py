@@ -119,7 +119,8 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 def build_condition_cache(windows: DemoWindows, policy: TriVLAPolicy, out: str | Path, batch_size: int = 32) -> Path:
     """Run the attached System 2/3 sources once over every window; write float16 arrays
-    ``out/{F_p_static,F_p_wrist,Q_vl}.npy`` (N, ...) and ``out/cache.json`` (written last)."""
+    ``out/{F_p_static,F_p_wrist,Q_vl}.npy`` (N, ...), the bool ``Q_vl_mask.npy`` and
+    ``out/cache.json`` (written last, so its presence means complete)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n, arrays = len(windows), {}
@@ -134,11 +135,15 @@ def build_condition_cache(windows: DemoWindows, policy: TriVLAPolicy, out: str |
                 outs["F_p_static"] = policy.sources["video"].features(static, texts)
                 outs["F_p_wrist"] = policy.sources["video"].features(wrist, texts)
             if "vlm" in policy.sources:
-                outs["Q_vl"] = policy.sources["vlm"](static, wrist, texts)
+                q_vl = policy.sources["vlm"](static, wrist, texts)
+                outs["Q_vl"], outs["Q_vl_mask"] = q_vl if isinstance(q_vl, tuple) else (q_vl, None)
         for k, v in outs.items():
+            if v is None:
+                continue
+            dtype = np.bool_ if v.dtype == torch.bool else np.float16
             if k not in arrays:
-                arrays[k] = np.lib.format.open_memmap(out / f"{k}.npy", "w+", np.float16, (n, *v.shape[1:]))
-            arrays[k][start : start + len(items)] = v.numpy().astype(np.float16)
+                arrays[k] = np.lib.format.open_memmap(out / f"{k}.npy", "w+", dtype, (n, *v.shape[1:]))
+            arrays[k][start : start + len(items)] = v.numpy().astype(dtype)
     for a in arrays.values():
         a.flush()
     atomic_write_json(out / "cache.json", {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root)})
@@ -161,7 +166,7 @@ class CachedWindows:
     def __getitem__(self, i: int) -> dict:
         item = self.windows[i]
         for k, a in self.arrays.items():
-            item[k] = torch.from_numpy(np.asarray(a[i], dtype=np.float32))
+            item[k] = torch.from_numpy(np.array(a[i], dtype=bool if a.dtype == np.bool_ else np.float32))
         return item
 
 
@@ -207,8 +212,11 @@ def train(
     policy_overrides: dict | None = None,
     sources: dict | None = None,
     quiet: bool = False,
-) -> TriVLAPolicy:
-    """Train (or load, or resume) a policy in ``out``; returns the EMA policy in eval mode."""
+    stop_at: int | None = None,
+) -> TriVLAPolicy | None:
+    """Train (or load, or resume) a policy in ``out``; returns the EMA policy in eval mode.
+
+    ``stop_at``: stop after that step without finishing (as a kill would; returns None)."""
     out = Path(out)
     pcfg = policy_config(cfg.preset, variant=cfg.variant, **(policy_overrides or {}))
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
@@ -301,6 +309,9 @@ def train(
             losses, t_log = [], time.perf_counter()
         if (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
             save_state(step + 1)
+        if stop_at is not None and step + 1 >= stop_at:
+            log.close()
+            return None
     log.close()
 
     final = TriVLAPolicy(pcfg)

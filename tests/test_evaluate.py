@@ -1,0 +1,107 @@
+"""Closed-loop evaluation: the protocol, the statistics, and a tiny untrained policy end to end."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+
+from trivla_min import evaluate as ev
+from trivla_min.env import EVAL_VARIATIONS
+
+
+def test_wilson_interval_known_values():
+    lo, hi = ev.wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = ev.wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = ev.wilson_interval(10, 10)
+    assert lo == pytest.approx(0.7225, abs=1e-4) and hi == 1.0
+
+
+def test_plan_cycles_held_out_variations_and_phrasings():
+    plan = ev.plan_episodes("reach", 12, seed=3, phrasings=["a", "b", "c"])
+    assert [p["variation"] for p in plan] == list(EVAL_VARIATIONS) + list(EVAL_VARIATIONS[:2])
+    assert all(p["variation"] >= 40 for p in plan)  # never a training variation
+    assert len({p["seed"] for p in plan}) == 12  # repeats of a variation get new seeds
+    assert [p["instruction"] for p in plan[:4]] == ["a", "b", "c", "a"]
+    assert plan == ev.plan_episodes("reach", 12, seed=3, phrasings=["a", "b", "c"])  # a pure function
+    assert ev.plan_episodes("reach", 1, seed=0)[0]["instruction"]  # canonical by default
+
+
+def test_summary_groups_and_means():
+    eps = [{"task": "reach", "success": s, "steps": 50 if s else 500} for s in (True, True, False, True)]
+    eps += [{"task": "push", "success": s, "steps": 80 if s else 500} for s in (False, False, True, False)]
+    s = ev.summarize(eps, {"head": [0.004, 0.006], "chunk": [0.01, 0.02]})
+    assert s["per_task"]["reach"]["success_rate"] == 0.75
+    assert s["per_task"]["reach"]["mean_steps_success"] == 50
+    assert s["per_difficulty"]["easy"]["successes"] == 3 and s["per_difficulty"]["hard"]["successes"] == 1
+    assert s["overall"]["mean_over_tasks"] == 0.5
+    assert s["latency_ms"]["head"]["p50_ms"] == pytest.approx(5.0)
+    md = ev.markdown(s, {"ckpt": "x", "command": "c", "episodes_per_task": 4, "seed": 0, "n_action_steps": 8,
+                         "max_steps": 500, "note": "n"})  # fmt: skip
+    assert "| reach | easy | 3/4 = 0.75 |" in md and "mean over tasks" in md
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tiny_dataset, tmp_path_factory):
+    from trivla_min.policy_train import train, train_config
+    from trivla_min.utils import torch_threads
+
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    with torch_threads(1):
+        train(tiny_dataset, out, train_config("tiny", steps=4), quiet=True)
+    return out
+
+
+def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
+    phr = tmp_path / "phr.json"
+    phr.write_text(json.dumps({"reach": ["move the gripper to the goal", "reach the target"]}))
+    out = tmp_path / "eval"
+    rc = ev.main(["--ckpt", str(tiny_ckpt), "--tasks", "reach,button-press-topdown", "--episodes-per-task", "2",
+                  "--seed", "0", "--max-steps", "12", "--instructions", str(phr), "--out", str(out),
+                  "--n-action-steps", "5"])  # fmt: skip
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["per_task"]) == {"reach", "button-press-topdown"}
+    assert res["overall"]["episodes"] == 4
+    eps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    reach = [e for e in eps if e["task"] == "reach"]
+    assert [e["instruction"] for e in reach] == ["move the gripper to the goal", "reach the target"]
+    assert all(e["steps"] <= 12 for e in eps)
+    assert all(e["chunks"] == -(-e["steps"] // 5) for e in eps)  # re-plans every 5 steps
+    for part in ("image_encoder", "instruction", "head", "chunk"):
+        assert res["latency_ms"][part]["p50_ms"] > 0
+    assert "success" in (out / "results.md").read_text()
+    assert "mean over tasks" in capsys.readouterr().out
+
+
+def test_eval_is_deterministic_in_process(tiny_ckpt):
+    a, eps_a, _ = ev.evaluate(tiny_ckpt, ["reach"], 1, seed=4, max_steps=8, workers=1)
+    b, eps_b, _ = ev.evaluate(tiny_ckpt, ["reach"], 1, seed=4, max_steps=8, workers=1)
+    strip = [{k: v for k, v in e.items() if k != "seconds"} for e in eps_a]
+    assert strip == [{k: v for k, v in e.items() if k != "seconds"} for e in eps_b]
+
+
+def test_bad_inputs_give_clear_errors(tiny_ckpt, tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"push": ["x"]}))
+    assert ev.main(["--ckpt", str(tiny_ckpt), "--tasks", "reach", "--instructions", str(bad)]) == 2
+    assert "not being evaluated" in capsys.readouterr().err
+    assert ev.main(["--ckpt", str(tiny_ckpt), "--tasks", "reachh"]) == 2
+    assert "did you mean reach" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no finished policy"):
+        ev.evaluate(tmp_path, ["reach"], 1)
+
+
+def test_record_flags(tiny_ckpt, tmp_path, capsys):
+    have = importlib.util.find_spec("trivla_min.viz_rerun") and importlib.util.find_spec("trivla_min.viz_viser")
+    rrd = tmp_path / "ep.rrd"
+    args = ["--ckpt", str(tiny_ckpt), "--tasks", "reach", "--episodes-per-task", "1", "--max-steps", "6",
+            "--record-rrd", str(rrd), "--out", str(tmp_path / "e"), "--workers", "1"]  # fmt: skip
+    rc = ev.main(args)
+    if have:
+        assert rc == 0 and rrd.is_file() and rrd.stat().st_size > 0
+    else:
+        assert rc == 2 and "viewers not installed" in capsys.readouterr().err

@@ -1,0 +1,236 @@
+"""TriVLAPolicy: configs of the three variants, the public API, observation checks, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from trivla_min.dataset import Normalizer
+from trivla_min.policy import (
+    PolicyConfig,
+    RandomVideoFeatures,
+    RandomVLM,
+    TriVLAPolicy,
+    policy_config,
+    policy_from_checkpoint,
+    random_shift,
+)
+from trivla_min.policy_train import build_condition_cache, read_json_roundtrip, train, train_config
+from trivla_min.utils import read_jsonl, torch_threads
+
+INSTR = "reach the red goal"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    with torch_threads(1):  # two threads on a shared 2-core machine spin-wait
+        yield
+
+
+def _norm() -> Normalizer:
+    return Normalizer(np.full(4, -1.0, np.float32), np.ones(4, np.float32))
+
+
+def _sources(cfg: PolicyConfig) -> dict:
+    vf = cfg.video_former
+    return {
+        "video": RandomVideoFeatures(vf["frames"], vf["feature_channels"], vf["feature_size"]),
+        "vlm": RandomVLM(tokens=5, width=cfg.vl_dim),
+    }
+
+
+def _policy(variant: str = "policy_only", **kw) -> TriVLAPolicy:
+    torch.manual_seed(0)
+    cfg = policy_config("tiny", variant=variant, **kw)
+    p = TriVLAPolicy(cfg)
+    p.set_normalizers(_norm(), _norm())
+    if variant != "policy_only":
+        p.attach_sources(**_sources(cfg))
+    return p.eval()
+
+
+def _obs(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "static": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        "state": rng.uniform(-1, 1, 4).astype(np.float32),
+    }
+
+
+def _batch(b: int = 4) -> dict:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "static": torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8, generator=g),
+        "wrist": torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8, generator=g),
+        "state": torch.rand(b, 4, generator=g) * 2 - 1,
+        "actions": torch.rand(b, 10, 4, generator=g) * 2 - 1,
+        "action_mask": torch.ones(b, 10, dtype=torch.bool),
+        "instruction": [INSTR] * b,
+    }
+
+
+def test_config_validation_names_the_value():
+    with pytest.raises(ValueError, match="variant must be one of"):
+        PolicyConfig(variant="s4")
+    with pytest.raises(ValueError, match="n_action_steps 11 exceeds the chunk"):
+        policy_config("tiny", n_action_steps=11)
+    with pytest.raises(ValueError, match="unknown names"):
+        policy_config("tiny", encoders=("images", "lidar"))
+    with pytest.raises(KeyError, match="unknown policy preset"):
+        policy_config("huge")
+    # the published sizes resolve (not built here: about 0.9B parameters)
+    paper = policy_config("paper", variant="s2s3")
+    assert paper.head["width"] == 1536 and paper.head["blocks"] == 16 and paper.video_former["layers"] == 6
+
+
+def test_variants_are_configs_of_one_class():
+    enc = {v: _policy(v).config.encoders for v in ("policy_only", "s3", "s2s3")}
+    assert enc["policy_only"] == ("images", "instruction")
+    assert enc["s3"] == ("images", "instruction", "video")
+    assert enc["s2s3"] == ("images", "instruction", "video", "vlm")
+    assert not hasattr(_policy("policy_only"), "video_former")
+    # frozen System 2/3 are not part of the policy's weights
+    assert not any(k.startswith(("sources", "video.", "vlm.")) for k in _policy("s2s3").state_dict())
+
+
+@pytest.mark.parametrize("variant", ["policy_only", "s3", "s2s3"])
+def test_forward_loss_and_chunk_shapes(variant):
+    p = _policy(variant)
+    p.train()
+    loss = p(_batch())
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    loss.backward()
+    assert p.head.io["sawyer"].decode.weight.grad is not None
+    a = p.predict_action_chunk(_obs(), INSTR)
+    assert a.shape == (10, 4) and a.dtype == np.float32
+    assert a.min() >= -1 and a.max() <= 1
+    assert p.training  # predict_action_chunk restores the mode
+
+
+def test_missing_source_is_a_clear_error():
+    p = TriVLAPolicy(policy_config("tiny", variant="s3"))
+    p.set_normalizers(_norm(), _norm())
+    with pytest.raises(RuntimeError, match=r"needs System 3 .*attach_sources"):
+        p.predict_action_chunk(_obs(), INSTR)
+
+
+def test_precomputed_conditions_equal_the_sources():
+    p = _policy("s2s3")
+    b = _batch()
+    cached = dict(b)
+    cached["F_p_static"] = p.sources["video"].features(b["static"], b["instruction"])
+    cached["F_p_wrist"] = p.sources["video"].features(b["wrist"], b["instruction"])
+    cached["Q_vl"], cached["Q_vl_mask"] = p.sources["vlm"](b["static"], b["wrist"], b["instruction"])
+    p.generator.manual_seed(3)
+    l1 = p(b)
+    p.generator.manual_seed(3)
+    l2 = p(cached)
+    torch.testing.assert_close(l1, l2)
+
+
+def test_seeded_chunks_are_reproducible_and_noise_matters():
+    p = _policy()
+    for prm in p.head.parameters():  # adaLN-Zero starts at the identity; make the head non-trivial
+        torch.nn.init.normal_(prm, std=0.1)
+    p.reset(seed=5)
+    a1 = p.predict_action_chunk(_obs(), INSTR)
+    p.reset(seed=5)
+    a2 = p.predict_action_chunk(_obs(), INSTR)
+    p.reset(seed=6)
+    a3 = p.predict_action_chunk(_obs(), INSTR)
+    np.testing.assert_array_equal(a1, a2)
+    assert np.abs(a1 - a3).max() > 1e-4
+
+
+def test_select_action_replans_every_n_action_steps():
+    p = _policy(n_action_steps=3)
+    calls = []
+    orig = p.predict_action_chunk
+    p.predict_action_chunk = lambda obs, instruction=None: calls.append(1) or orig(obs, instruction)
+    p.reset(seed=0)
+    first = [p.select_action(_obs(), INSTR) for _ in range(7)]
+    assert len(calls) == 3  # steps 0, 3, 6
+    assert all(a.shape == (4,) for a in first)
+    p.reset()
+    p.select_action(_obs(), INSTR)
+    assert len(calls) == 4  # reset empties the queue
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("static", np.zeros((64, 64, 3), np.float32), r"'static': expected uint8 \(64, 64, 3\), got float32"),
+        ("wrist", np.zeros((32, 32, 3), np.uint8), r"'wrist': expected uint8 \(64, 64, 3\), got uint8 \(32, 32, 3\)"),
+        ("state", np.zeros(5, np.float32), r"'state': expected float32 \(4,\), got float32 \(5,\)"),
+        ("state", np.zeros(4, np.float64), r"'state': expected float32 \(4,\), got float64"),
+    ],
+)
+def test_observation_errors_name_key_expected_and_actual(key, value, message):
+    p = _policy()
+    obs = _obs()
+    obs[key] = value
+    with pytest.raises(ValueError, match=message):
+        p.predict_action_chunk(obs, INSTR)
+
+
+def test_missing_key_and_instruction_errors():
+    p = _policy()
+    obs = _obs()
+    del obs["wrist"]
+    with pytest.raises(KeyError, match="missing 'wrist'"):
+        p.predict_action_chunk(obs, INSTR)
+    with pytest.raises(ValueError, match="instruction must be a non-empty string"):
+        p.predict_action_chunk(_obs(), "")
+
+
+def test_random_shift_keeps_shape_and_moves_content():
+    x = torch.arange(2 * 1 * 8 * 8, dtype=torch.float32).view(2, 1, 8, 8)
+    y = random_shift(x, 2, torch.Generator().manual_seed(0))
+    assert y.shape == x.shape
+    assert not torch.equal(x, y)
+    assert torch.equal(random_shift(x, 0), x)
+
+
+def test_train_resume_and_load(tiny_dataset, tmp_path):
+    cfg = train_config("tiny", steps=8, save_every=4, log_every=2)
+    full = train(tiny_dataset, tmp_path / "a", cfg, quiet=True)
+    # an interrupted run (killed after step 6, partial checkpoint at 4) resumes to the same weights
+    assert train(tiny_dataset, tmp_path / "b", cfg, quiet=True, stop_at=6) is None
+    assert (tmp_path / "b" / "train_state.json").is_file() and not (tmp_path / "b" / "model.json").exists()
+    resumed = train(tiny_dataset, tmp_path / "b", cfg, quiet=True)
+    for k, v in full.state_dict().items():
+        torch.testing.assert_close(v, resumed.state_dict()[k], msg=f"weight {k} differs after resume")
+    # train-or-load: a finished run with the same config is loaded, not trained again
+    rows = len(read_jsonl(tmp_path / "a" / "metrics.jsonl"))
+    again = train(tiny_dataset, tmp_path / "a", cfg, quiet=True)
+    assert len(read_jsonl(tmp_path / "a" / "metrics.jsonl")) == rows
+    obs = _obs()
+    obs["state"] = np.array([0.0, 0.6, 0.2, 1.0], np.float32)
+    full.reset(seed=1)
+    again.reset(seed=1)
+    np.testing.assert_array_equal(full.predict_action_chunk(obs, INSTR), again.predict_action_chunk(obs, INSTR))
+    loaded = policy_from_checkpoint(tmp_path / "a")
+    assert loaded.action_norm.to_dict() == full.action_norm.to_dict()
+    with pytest.raises(ValueError, match="different config"):
+        train(tiny_dataset, tmp_path / "a", train_config("tiny", steps=9), quiet=True)
+
+
+def test_condition_cache_round_trip(tiny_dataset, tmp_path):
+    from trivla_min.dataset import DemoWindows, WindowConfig
+    from trivla_min.policy_train import CachedWindows
+
+    p = _policy("s2s3")
+    windows = DemoWindows(tiny_dataset, WindowConfig(with_video=False), episodes_per_task=1)
+    build_condition_cache(windows, p, tmp_path / "cache", batch_size=64)
+    cached = CachedWindows(windows, tmp_path / "cache")
+    item = cached[3]
+    want = p.sources["video"].features(item["static"][None], [item["instruction"]])[0]
+    torch.testing.assert_close(item["F_p_static"], want, atol=2e-2, rtol=2e-2)  # stored as float16
+    assert item["Q_vl"].shape == (5, p.config.vl_dim) and item["Q_vl_mask"].dtype == torch.bool
+    batch = {k: (torch.stack([v, v]) if isinstance(v, torch.Tensor) else [v, v]) for k, v in item.items()
+             if k in ("static", "wrist", "state", "actions", "action_mask", "instruction", "F_p_static", "F_p_wrist",
+                      "Q_vl", "Q_vl_mask")}  # fmt: skip
+    assert torch.isfinite(p(batch))  # the policy reads the cached outputs from the batch
+    assert read_json_roundtrip({"a": (1, 2)}) == {"a": [1, 2]}

@@ -1,0 +1,344 @@
+"""Closed-loop MetaWorld evaluation of a trained policy on held-out variations.
+
+    trivla-min eval --ckpt runs/policy_only --suite mt10 --episodes-per-task 10 --seed 0
+    trivla-min eval --ckpt RUN --tasks reach,drawer-open --episodes-per-task 4 --seed 1 \\
+        --instructions paraphrases.json --out runs/eval_para
+
+Protocol (a pure function of the command line):
+- episode i of a task runs variation ``EVAL_VARIATIONS[i % 10]`` (40..49, never in training
+  demos) with episode seed ``derive_seed(seed, task, i)``, which also seeds the policy's flow
+  noise. With more than 10 episodes per task the 10 held-out variations repeat with new seeds:
+  MetaWorld is deterministic given the variation, so a repeat differs only through the
+  policy's noise (flow sampling); repeats measure the policy's stochasticity, not new scenes.
+- instruction: the canonical one, or with ``--instructions FILE.json`` ({task: [phrasing, ...]})
+  the phrasings round-robin over episodes (phrasing ``i % len``).
+- success: the first step at which ``info["success"]`` is True ends the episode as a success;
+  otherwise the episode runs ``--max-steps`` (MetaWorld's 500) and fails.
+- the policy executes ``n_action_steps`` actions of each chunk of H = 10, then re-plans.
+
+Reported (printed, and written to OUT/results.json, OUT/results.md, OUT/episodes.jsonl):
+success per task and per difficulty group (trivla_min.tasks.DIFFICULTY) with 95% Wilson
+intervals, the mean over tasks, episode lengths, and latency p50/p90 of each encoder, the
+head and the whole chunk, measured inside the workers (one torch thread each). Tasks run in 2
+worker processes (spawn) by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trivla_min.tasks import DIFFICULTY, resolve_tasks
+from trivla_min.utils import atomic_write_bytes, atomic_write_json, derive_seed, percentiles_ms, read_json
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a proportion (well-behaved at 0 and n, unlike p +- z se)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def plan_episodes(task: str, episodes: int, seed: int, phrasings: list[str] | None = None) -> list[dict]:
+    """(variation, seed, instruction) of each episode of a task; see the module docstring."""
+    from trivla_min.env import EVAL_VARIATIONS
+    from trivla_min.language import canonical_instruction
+
+    phrasings = phrasings or [canonical_instruction(task)]
+    return [
+        {
+            "task": task,
+            "episode": i,
+            "variation": int(EVAL_VARIATIONS[i % len(EVAL_VARIATIONS)]),
+            "seed": derive_seed(seed, task, i),
+            "instruction": phrasings[i % len(phrasings)],
+        }
+        for i in range(episodes)
+    ]
+
+
+# ---------------------------------------------------------------------------------------------
+# Workers
+# ---------------------------------------------------------------------------------------------
+
+_POLICY = {}
+
+
+def _load_policy(ckpt: str, n_action_steps: int | None):
+    import torch
+
+    from trivla_min.policy import policy_from_checkpoint
+
+    key = (ckpt, n_action_steps)
+    if key not in _POLICY:
+        _POLICY.clear()
+        policy = policy_from_checkpoint(ckpt)
+        if n_action_steps is not None:
+            if not 1 <= n_action_steps <= policy.config.head["chunk"]:
+                raise ValueError(f"--n-action-steps must be in 1..{policy.config.head['chunk']}, got {n_action_steps}")
+            policy.config.n_action_steps = n_action_steps
+        policy.eval()
+        torch.set_grad_enabled(False)
+        _POLICY[key] = policy
+    return _POLICY[key]
+
+
+def run_episode(env, policy, plan: dict, max_steps: int, log=None) -> dict:
+    """One closed-loop episode; returns its record. ``log``: an EpisodeLog to append to."""
+    obs, _ = env.reset(variation=plan["variation"], seed=plan["seed"], instruction=plan["instruction"])
+    policy.reset(seed=plan["seed"])
+    success, steps, chunks = False, 0, 0
+    t0 = time.perf_counter()
+    for t in range(max_steps):
+        new_chunk = not policy._queue
+        action = policy.select_action(obs, plan["instruction"])
+        chunks += new_chunk
+        sim = env.sim_state() if log is not None else None
+        next_obs, _, _, truncated, info = env.step(action)
+        if log is not None:
+            chunk = None
+            if new_chunk:  # the chunk just predicted: executed part + the rest, for the viewers
+                chunk = np.concatenate([[action], np.asarray(policy._queue)], 0) if policy._queue else action[None]
+            log.append(obs, action, success=info["success"], sim_state=sim, chunk=chunk)
+        obs, steps = next_obs, t + 1
+        if info["success"]:
+            success = True
+            break
+        if truncated:
+            break
+    return dict(plan, success=success, steps=steps, chunks=chunks, seconds=time.perf_counter() - t0)
+
+
+def _worker(job: dict) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from trivla_min.env import MetaWorldEnv
+
+    policy = _load_policy(job["ckpt"], job["n_action_steps"])
+    policy.timer.clear()
+    policy.timer.enabled = True
+    records, log = [], None
+    env = MetaWorldEnv(job["task"], image_size=policy.config.image_size, max_steps=job["max_steps"])
+    try:
+        for plan in job["plans"]:
+            if job["record"] and plan["episode"] == 0:
+                from trivla_min.episode_log import EpisodeLog
+
+                log = EpisodeLog(task=plan["task"], instruction=plan["instruction"], variation=plan["variation"],
+                                 source="eval", meta={"ckpt": job["ckpt"], "seed": plan["seed"]})  # fmt: skip
+                records.append(run_episode(env, policy, plan, job["max_steps"], log))
+            else:
+                records.append(run_episode(env, policy, plan, job["max_steps"]))
+    finally:
+        env.close()
+    timings = {k: list(v) for k, v in policy.timer.samples.items()}
+    policy.timer.enabled = False
+    return {"task": job["task"], "episodes": records, "timings": timings, "log": log}
+
+
+# ---------------------------------------------------------------------------------------------
+# Summary
+# ---------------------------------------------------------------------------------------------
+
+
+def summarize(episodes: list[dict], timings: dict[str, list[float]]) -> dict:
+    """Success per task and difficulty group (Wilson 95% CIs), lengths, latency percentiles."""
+
+    def group(eps: list[dict]) -> dict:
+        k, n = sum(e["success"] for e in eps), len(eps)
+        lo, hi = wilson_interval(k, n)
+        ok = [e["steps"] for e in eps if e["success"]]
+        return {
+            "successes": k,
+            "episodes": n,
+            "success_rate": k / n if n else 0.0,
+            "ci95": [lo, hi],
+            "mean_steps": float(np.mean([e["steps"] for e in eps])) if eps else 0.0,
+            "mean_steps_success": float(np.mean(ok)) if ok else None,
+        }
+
+    tasks = sorted({e["task"] for e in episodes}, key=lambda t: [e["task"] for e in episodes].index(t))
+    per_task = {t: group([e for e in episodes if e["task"] == t]) for t in tasks}
+    per_group = {}
+    for g in ("easy", "middle", "hard"):
+        eps = [e for e in episodes if DIFFICULTY[e["task"]] == g]
+        if eps:
+            per_group[g] = dict(group(eps), tasks=len({e["task"] for e in eps}))
+    overall = group(episodes)
+    overall["mean_over_tasks"] = float(np.mean([v["success_rate"] for v in per_task.values()]))
+    latency = {k: percentiles_ms(v) for k, v in sorted(timings.items()) if v}
+    return {"overall": overall, "per_task": per_task, "per_difficulty": per_group, "latency_ms": latency}
+
+
+def markdown(summary: dict, meta: dict) -> str:
+    o = summary["overall"]
+    lines = [
+        f"# Closed-loop evaluation: {meta['ckpt']}",
+        "",
+        f"Command: `{meta['command']}`  ",
+        f"{meta['episodes_per_task']} episodes per task on held-out variations 40-49 (seed {meta['seed']}, "
+        f"n_action_steps {meta['n_action_steps']}, max {meta['max_steps']} steps); {meta['note']}",
+        "",
+        "| task | group | success | 95% CI | mean steps (successes) |",
+        "|---|---|---|---|---|",
+    ]
+    for t, v in summary["per_task"].items():
+        ms = "-" if v["mean_steps_success"] is None else f"{v['mean_steps_success']:.0f}"
+        lines.append(f"| {t} | {DIFFICULTY[t]} | {v['successes']}/{v['episodes']} = {v['success_rate']:.2f} | "
+                     f"{v['ci95'][0]:.2f}-{v['ci95'][1]:.2f} | {ms} |")  # fmt: skip
+    for g, v in summary["per_difficulty"].items():
+        lines.append(f"| **{g}** ({v['tasks']} tasks) | | {v['successes']}/{v['episodes']} = {v['success_rate']:.2f} | "
+                     f"{v['ci95'][0]:.2f}-{v['ci95'][1]:.2f} | |")  # fmt: skip
+    lines.append(f"| **mean over tasks** | | {o['mean_over_tasks']:.3f} ({o['successes']}/{o['episodes']}) | "
+                 f"{o['ci95'][0]:.2f}-{o['ci95'][1]:.2f} | |")  # fmt: skip
+    lines += ["", "Latency per call, one torch thread per worker (2 workers share the 2 cores):", "",
+              "| part | p50 ms | p90 ms | calls |", "|---|---|---|---|"]  # fmt: skip
+    for k, v in summary["latency_ms"].items():
+        lines.append(f"| {k} | {v['p50_ms']:.2f} | {v['p90_ms']:.2f} | {v['n']} |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Driver
+# ---------------------------------------------------------------------------------------------
+
+
+def evaluate(
+    ckpt: str | Path,
+    tasks: list[str],
+    episodes_per_task: int,
+    seed: int = 0,
+    instructions: dict | None = None,
+    max_steps: int = 500,
+    workers: int = 2,
+    n_action_steps: int | None = None,
+    record_first: bool = False,
+) -> tuple[dict, list[dict], object]:
+    """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None)."""
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes per task must be >= 1, got {episodes_per_task}")
+    if not 1 <= max_steps <= 500:
+        raise ValueError(f"max steps must be in 1..500 (MetaWorld's limit), got {max_steps}")
+    ckpt = str(Path(ckpt).resolve())
+    if not (Path(ckpt) / "model.json").is_file():
+        raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing): train it with train-policy")
+    jobs = []
+    for j, task in enumerate(tasks):
+        phr = (instructions or {}).get(task)
+        plans = plan_episodes(task, episodes_per_task, seed, phr)
+        jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
+                     "plans": plans, "record": record_first and j == 0})  # fmt: skip
+    if workers <= 1 or len(jobs) == 1:
+        results = [_worker(job) for job in jobs]
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(jobs))) as pool:
+            results = list(pool.imap(_worker, jobs))
+    episodes = [e for r in results for e in r["episodes"]]
+    timings: dict[str, list[float]] = {}
+    for r in results:
+        for k, v in r["timings"].items():
+            timings.setdefault(k, []).extend(v)
+    log = next((r["log"] for r in results if r["log"] is not None), None)
+    return summarize(episodes, timings), episodes, log
+
+
+def _load_instructions(path: Path, tasks: list[str]) -> dict:
+    table = read_json(path, what="instructions file")
+    if not isinstance(table, dict):
+        raise ValueError(f"{path}: expected a JSON object {{task: [phrasing, ...]}}")
+    out = {}
+    for task, phr in table.items():
+        if isinstance(phr, str):
+            phr = [phr]
+        if not isinstance(phr, list) or not phr or not all(isinstance(p, str) and p.strip() for p in phr):
+            raise ValueError(f"{path}: entry {task!r} must be a non-empty list of non-empty strings")
+        out[task] = phr
+    unknown = sorted(set(out) - set(tasks))
+    if unknown:
+        raise ValueError(f"{path}: tasks {unknown} are not being evaluated (tasks: {tasks})")
+    return out
+
+
+def _viewers():
+    """The recording functions, or a clear error if the viewer modules are missing."""
+    try:
+        from trivla_min.viz_rerun import record_rrd
+        from trivla_min.viz_viser import export_html
+    except ImportError as e:
+        raise RuntimeError(f"viewers not installed ({e}); --record-rrd / --record-html need them") from e
+    return record_rrd, export_html
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="trivla-min eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", required=True, type=Path, help="run directory of train-policy (model.json)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--suite", help="mt10, mt50, easy, middle or hard")
+    g.add_argument("--tasks", help="comma-separated task names")
+    p.add_argument("--episodes-per-task", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--instructions", type=Path, help="JSON {task: [phrasing, ...]} used instead of the canonical")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--workers", type=int, default=2, help="worker processes (spawn), one torch thread each")
+    p.add_argument("--n-action-steps", type=int, help="override the policy's re-planning interval")
+    p.add_argument("--record-rrd", type=Path, help="record the first episode as a rerun .rrd")
+    p.add_argument("--record-html", type=Path, help="record the first episode as a viser HTML page")
+    p.add_argument("--out", type=Path, help="results directory (default: CKPT/eval_<tasks>_s<seed>)")
+    args = p.parse_args(argv)
+    try:
+        tasks = resolve_tasks(args.suite, args.tasks)
+        instructions = _load_instructions(args.instructions, tasks) if args.instructions else None
+        recorders = _viewers() if (args.record_rrd or args.record_html) else None
+    except (KeyError, ValueError, RuntimeError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    name = args.suite or ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
+    out = args.out or args.ckpt / f"eval_{name}_s{args.seed}"
+    t0 = time.perf_counter()
+    summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions, args.max_steps,
+                                      args.workers, args.n_action_steps, recorders is not None)  # fmt: skip
+    wall = time.perf_counter() - t0
+    from trivla_min.policy import policy_from_checkpoint
+
+    n_steps = args.n_action_steps or policy_from_checkpoint(args.ckpt).config.n_action_steps
+    repeats = args.episodes_per_task > 10
+    note = ("the 10 held-out variations repeat with new seeds, so repeats differ only by the policy's flow noise"
+            if repeats else "each episode a distinct held-out variation")  # fmt: skip
+    command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
+    meta = {"ckpt": str(args.ckpt), "command": command,
+            "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
+            "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
+            "instructions": str(args.instructions) if args.instructions else "canonical"}  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "results.json", {"meta": meta, **summary})
+    atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in episodes).encode())
+    md = markdown(summary, meta)
+    atomic_write_bytes(out / "results.md", md.encode())
+    print(md)
+    if recorders is not None and log is not None:
+        record_rrd, export_html = recorders
+        if args.record_rrd:
+            print(f"recorded {record_rrd(log, args.record_rrd)}")
+        if args.record_html:
+            print(f"recorded {export_html(log, args.record_html)}")
+    print(f"wrote {out}/results.json, results.md, episodes.jsonl ({wall:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.exit(main())
