@@ -1,0 +1,39 @@
+"""Every chapter runs top to bottom in quick mode, as a plain script, and reads as a notebook."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CHAPTERS = sorted((ROOT / "chapters").glob("[0-9][0-9]_*.py"))
+
+
+def test_there_are_chapters():
+    assert CHAPTERS, "no chapters found"
+
+
+@pytest.mark.parametrize("chapter", CHAPTERS, ids=lambda p: p.stem)
+def test_chapter_has_the_house_format(chapter):
+    import jupytext
+
+    nb = jupytext.read(chapter)
+    kinds = [c.cell_type for c in nb.cells]
+    assert kinds[0] == "markdown" and nb.cells[0].source.startswith("# Chapter"), "header cell missing"
+    header = nb.cells[0].source
+    for part in ("What this reproduces", "Goals", "Prerequisites", "Runtime", "What you should see"):
+        assert part in header, f"header lacks '{part}'"
+    text = "\n".join(c.source for c in nb.cells if c.cell_type == "markdown")
+    assert "## Summary" in text and "## Exercises" in text
+    assert kinds.count("code") >= 5 and kinds.count("markdown") >= kinds.count("code") // 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("chapter", CHAPTERS, ids=lambda p: p.stem)
+def test_chapter_runs_in_quick_mode(chapter, tmp_path):
+    env = dict(os.environ, TRIVLA_QUICK="1", TRIVLA_OUT=str(tmp_path / "runs"), MPLBACKEND="Agg")
+    r = subprocess.run([sys.executable, str(chapter)], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=600)  # fmt: skip
+    assert r.returncode == 0, f"{chapter.name} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
