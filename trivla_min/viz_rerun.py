@@ -4,8 +4,8 @@ Entity paths, on the timeline ``step`` (t = 0 .. L-1) of an
 :class:`~trivla_min.episode_log.EpisodeLog`::
 
     /instruction             TextDocument (static): task, instruction, variation, source, result
-    /camera/static           Image s_t^static; with sim_state also Pinhole + Transform3D, so the
-    /camera/wrist            cameras and their images appear in the 3-D view (OpenCV axes, RDF)
+    /camera/static           Image s_t^static (upright, as the policy sees it)
+    /camera/wrist            Image s_t^wrist
     /state/<name>            Scalars q_t: hand_x, hand_y, hand_z, gripper_open
     /action/<name>           Scalars a_t: dx, dy, dz, grip
     /success                 Scalars 0/1 (env success after a_t)
@@ -13,6 +13,8 @@ Entity paths, on the timeline ``step`` (t = 0 .. L-1) of an
     /ee/hand                 Points3D q_t[:3]
     /ee/predicted            LineStrips3D of each predicted chunk's path (orange), logged at the
                              step it was predicted: the plan stays on screen until the next one
+    /ee/chunks/t<step>       the same paths, one entity each (light orange): every chunk so far
+                             stays visible beside the executed path
     /features/system3        Image: System 3's one-step features F_p as RGB (PCA), when logged
     /prediction/<view>       Image: the full-denoising predicted frames side by side, when logged
     /scene/<geom>            Mesh3D of every visible MuJoCo geom (static) with its Transform3D
@@ -34,6 +36,7 @@ from trivla_min.env import ACTION_NAMES, STATE_NAMES
 
 EXECUTED_RGB = (40, 110, 230)
 PREDICTED_RGB = (250, 140, 20)
+PAST_RGB = (250, 190, 120)  # earlier chunks, kept on screen next to the executed path
 APP_ID = "trivla-min"
 
 
@@ -41,7 +44,7 @@ def _names(prefix: str, n: int, names: tuple[str, ...]) -> list[str]:
     return [f"{prefix}/{names[i] if i < len(names) else f'dim{i}'}" for i in range(n)]
 
 
-def entity_paths(log, scene: bool = True) -> list[str]:
+def entity_paths(log) -> list[str]:
     """The entity paths :func:`record_rrd` writes for ``log`` (scene meshes not listed)."""
     paths = ["/instruction", "/camera/static", "/camera/wrist", "/success", "/ee/executed", "/ee/hand"]
     paths += _names("/state", len(log.state[0]), STATE_NAMES) + _names("/action", len(log.action[0]), ACTION_NAMES)
@@ -54,7 +57,7 @@ def entity_paths(log, scene: bool = True) -> list[str]:
     return paths
 
 
-def blueprint(log, scene: bool = True):
+def blueprint(log):
     """The default layout: views | 3-D scene | plots and text."""
     import rerun.blueprint as rrb
 
@@ -66,8 +69,12 @@ def blueprint(log, scene: bool = True):
         left.append(rrb.Spatial2DView(origin="/features", name="System 3 one-step features (PCA)"))
     for v in sorted({v for frames in log.predicted_frames.values() for v in frames}):
         left.append(rrb.Spatial2DView(origin=f"/prediction/{v}", name=f"full denoising: {v}"))
-    contents = ["/ee/**", "/scene/**"] + (["/camera/**"] if scene and log.sim_state else [])
-    middle = rrb.Spatial3DView(origin="/", contents=contents, name="hand: executed (blue) vs predicted (orange)")
+    middle = rrb.Spatial3DView(
+        origin="/",
+        contents=["/ee/**", "/scene/**"],
+        name="hand: executed (blue) vs predicted (orange)",
+        eye_controls=rrb.EyeControls3D(position=(1.0, 0.0, 0.7), look_target=(0.0, 0.65, 0.1), eye_up=(0, 0, 1)),
+    )
     right = rrb.Vertical(
         rrb.TimeSeriesView(origin="/state", name="state q_t"),
         rrb.TimeSeriesView(origin="/action", name="action a_t"),
@@ -97,7 +104,7 @@ def _summary(log) -> str:
 def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | None = None) -> Path:
     """Write ``log`` to ``path`` (.rrd) with the default blueprint; no viewer is spawned.
 
-    ``scene``: also log the MuJoCo geoms and the camera poses (needs ``log.sim_state``; about
+    ``scene``: also log the MuJoCo geoms, posed at every step (needs ``log.sim_state``; about
     1-2 MB more for a MetaWorld scene). Returns the path."""
     import rerun as rr
 
@@ -105,7 +112,7 @@ def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | No
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()), send_properties=False)
-    rec.save(path, default_blueprint=blueprint(log, scene))
+    rec.save(path, default_blueprint=blueprint(log))
     n = len(log)
     steps = np.arange(n)
     step_col = rr.TimeColumn("step", sequence=steps)
@@ -135,10 +142,6 @@ def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | No
                     static=True)  # fmt: skip
             if not moving[i]:
                 rec.log(entity, rr.Transform3D(translation=sc.pos[0, i], quaternion=_xyzw(sc.wxyz[0, i])), static=True)
-        for view in ("static", "wrist"):
-            h, w = getattr(log, view)[0].shape[:2]
-            rec.log(f"/camera/{view}", rr.Pinhole(fov_y=sc.fovy[view], aspect_ratio=w / h, resolution=[w, h],
-                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.08), static=True)  # fmt: skip
         moving_idx = np.flatnonzero(moving)
     path_xyz = log.ee_path()  # (L, 3)
 
@@ -146,10 +149,12 @@ def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | No
         rec.set_time("step", sequence=t)
         rec.log("/camera/static", rr.Image(log.static[t]))
         rec.log("/camera/wrist", rr.Image(log.wrist[t]))
-        rec.log("/ee/executed", rr.LineStrips3D([path_xyz[: t + 1]], colors=[EXECUTED_RGB], radii=0.003))
+        rec.log("/ee/executed", rr.LineStrips3D([path_xyz[: t + 1]], colors=[EXECUTED_RGB], radii=0.004))
         rec.log("/ee/hand", rr.Points3D(path_xyz[t : t + 1], colors=[EXECUTED_RGB], radii=0.008))
         if t in log.predicted_paths:
-            rec.log("/ee/predicted", rr.LineStrips3D([log.predicted_paths[t]], colors=[PREDICTED_RGB], radii=0.003))
+            plan = log.predicted_paths[t]
+            rec.log("/ee/predicted", rr.LineStrips3D([plan], colors=[PREDICTED_RGB], radii=0.005))
+            rec.log(f"/ee/chunks/t{t:04d}", rr.LineStrips3D([plan], colors=[PAST_RGB], radii=0.003))
         if t in log.feature_images:
             rec.log("/features/system3", rr.Image(log.feature_images[t]))
         for view, frames in log.predicted_frames.get(t, {}).items():
@@ -159,11 +164,6 @@ def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | No
             for i in moving_idx:
                 rec.log(f"/scene/{sc.geoms[i].name}",
                         rr.Transform3D(translation=sc.pos[t, i], quaternion=_xyzw(sc.wxyz[t, i])))  # fmt: skip
-            for view in ("static", "wrist"):
-                if view == "wrist" or t == 0:
-                    pos, wxyz = sc.cam_pose[view][t]
-                    rec.log(f"/camera/{view}", rr.Transform3D(translation=pos, quaternion=_xyzw(wxyz)),
-                            static=view == "static")  # fmt: skip
     rec.flush()
     rec.disconnect()
     return path

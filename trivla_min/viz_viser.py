@@ -254,10 +254,10 @@ class SceneHandles:
             )
         self._moving = np.flatnonzero(scene.moving())
         self.executed = sc.add_line_segments(
-            "/ee/executed", _segments(scene.path[:1]), colors=EXECUTED_COLOR, thickness=0.004
+            "/ee/executed", _segments(scene.path[:1]), colors=EXECUTED_COLOR, thickness=0.008
         )
         self.predicted = sc.add_line_segments(
-            "/ee/predicted", _segments(scene.path[:1]), colors=PREDICTED_COLOR, thickness=0.004, visible=False
+            "/ee/predicted", _segments(scene.path[:1]), colors=PREDICTED_COLOR, thickness=0.008, visible=False
         )
         self.frustums = {}
         for view in ("static", "wrist"):
@@ -454,9 +454,26 @@ def screenshot_html(
 ) -> Path:
     """Open ``html`` in headless Chromium, let it run ``wait_s`` seconds (the page plays its
     timeline meanwhile), and save a PNG of the window. Chromium's ``--screenshot`` flag fires at
-    the load event, before a WebGL scene has drawn, so this drives the DevTools protocol:
-    Page.navigate, wait, Page.captureScreenshot. ``hide_notifications`` removes viser's
-    "software WebGL" toast before the shot."""
+    the load event, before a WebGL scene has drawn (and software WebGL fades the scene in over
+    several seconds), so this drives the DevTools protocol: Page.navigate, wait,
+    Page.captureScreenshot. ``hide_notifications`` removes viser's "software WebGL" toast and ends the canvas fade-in
+    (opacity 1) before the shot."""
+    html = Path(html).resolve()
+    if not html.is_file():
+        raise FileNotFoundError(f"no HTML file at {html}")
+    return screenshot_url(html.as_uri(), png, size, wait_s, hide_notifications, chromium, timeout_s)
+
+
+def screenshot_url(
+    url: str,
+    png: str | Path,
+    size: tuple[int, int] = (800, 600),
+    wait_s: float = 8.0,
+    hide_notifications: bool = True,
+    chromium: str | None = None,
+    timeout_s: float = 60.0,
+) -> Path:
+    """:func:`screenshot_html` for any URL (file://, http://127.0.0.1:...)."""
     import base64
     import json
     import re
@@ -470,9 +487,7 @@ def screenshot_html(
     exe = chromium or find_chromium()
     if exe is None:
         raise FileNotFoundError("no chromium on PATH: install Debian's 'chromium' package (apt-get install chromium)")
-    html, png = Path(html).resolve(), Path(png)
-    if not html.is_file():
-        raise FileNotFoundError(f"no HTML file at {html}")
+    png = Path(png)
     profile = tempfile.mkdtemp(prefix="trivla-chromium-")
     w, h = size
     proc = subprocess.Popen(
@@ -481,7 +496,7 @@ def screenshot_html(
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + timeout_s + wait_s
         port = None
         while port is None:  # "DevTools listening on ws://127.0.0.1:PORT/devtools/browser/..."
             line = proc.stderr.readline()
@@ -509,13 +524,18 @@ def screenshot_html(
                         return msg.get("result", {})
 
             call("Emulation.setDeviceMetricsOverride", width=w, height=h, deviceScaleFactor=1, mobile=False)
-            call("Page.navigate", url=html.as_uri())
+            call("Page.navigate", url=url)
             time.sleep(wait_s)
             if hide_notifications:
+                # viser's "software WebGL" toast, and its canvas fade-in: the canvas opacity
+                # creeps from 0 to 1 frame by frame, which takes 15+ s with software WebGL.
                 call("Runtime.evaluate", expression=(
                     "document.querySelectorAll('.mantine-Notifications-root, .mantine-Notification-root')"
-                    ".forEach(e => e.remove())"))  # fmt: skip
-                time.sleep(0.3)
+                    ".forEach(e => e.remove());"
+                    "const st = document.createElement('style');"
+                    "st.textContent = 'canvas { opacity: 1 !important; }';"
+                    "document.head.appendChild(st);"))  # fmt: skip
+                time.sleep(0.5)
             shot = call("Page.captureScreenshot", format="png")
         png.parent.mkdir(parents=True, exist_ok=True)
         png.write_bytes(base64.b64decode(shot["data"]))

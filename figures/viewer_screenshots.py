@@ -1,0 +1,91 @@
+"""Regenerate docs/img/rerun.png and docs/img/viser.png: real screenshots of both viewers.
+
+    python figures/viewer_screenshots.py [--data data/mt10_dev] [--task drawer-open] [--episode 0]
+
+One demonstration episode is recorded with trivla_min.viz_rerun and exported with
+trivla_min.viz_viser. There is no trained policy in these pictures: the orange "predicted" paths
+are the expert's own next 10 actions, taken every 10 steps (what a perfect chunk predictor would
+show). Needs Debian's chromium; the rerun web viewer (``rerun --web-viewer``) and the viser page
+are both rendered with software WebGL in headless Chromium and captured with the DevTools
+protocol (trivla_min.viz_viser.screenshot_url). Takes about 1.5 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from trivla_min.dataset import DemoDataset
+from trivla_min.episode_log import EpisodeLog, chunk_to_ee_path
+from trivla_min.viz_rerun import record_rrd
+from trivla_min.viz_viser import export_html, free_port, screenshot_html, screenshot_url
+
+MAX_BYTES = 200_000
+
+
+def save_small(src: Path, dst: Path, width: int) -> None:
+    """Resize to ``width`` and quantise to 256 colours until the PNG is under MAX_BYTES."""
+    img = Image.open(src).convert("RGB")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        h = round(img.height * width / img.width)
+        small = img.resize((width, h), Image.LANCZOS).quantize(colors=256, method=Image.MEDIANCUT)
+        small.save(dst, optimize=True)
+        if dst.stat().st_size < MAX_BYTES or width < 400:
+            break
+        width = int(width * 0.85)
+    print(f"{dst}: {small.size[0]}x{small.size[1]}, {dst.stat().st_size / 1000:.0f} KB")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", type=Path, default=Path("data/mt10_dev"))
+    p.add_argument("--task", default="drawer-open")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("docs/img"))
+    args = p.parse_args(argv)
+
+    log = EpisodeLog.from_dataset(DemoDataset(args.data, tasks=[args.task]), args.episode)
+    actions = np.stack(log.action)
+    for t in range(0, len(log), 10):  # stand-in "predictions": the expert's next 10 actions
+        log.chunks[t] = actions[t : t + 10]
+        log.predicted_paths[t] = chunk_to_ee_path(log.state[t][:3], actions[t : t + 10])
+    log.meta["note"] = "predicted = the expert's next 10 actions (no policy in this picture)"
+    print(log)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # rerun: the real web viewer, fed by `rerun --web-viewer FILE.rrd` on local ports.
+        rrd = record_rrd(log, tmp / "episode.rrd")
+        web, grpc = free_port(), free_port()
+        rerun = Path(sys.executable).with_name("rerun")
+        proc = subprocess.Popen(
+            [str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc),
+             "--hide-welcome-screen", str(rrd)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            time.sleep(3)
+            url = f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+            screenshot_url(url, tmp / "rerun.png", size=(1280, 720), wait_s=40, hide_notifications=False)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+        save_small(tmp / "rerun.png", args.out / "rerun.png", 1100)
+
+        # Slow playback (4 steps/s) so that the shot falls mid-episode.
+        html = export_html(log, tmp / "episode.html", fps=4)
+        screenshot_html(html, tmp / "viser.png", size=(1000, 700), wait_s=12)
+        save_small(tmp / "viser.png", args.out / "viser.png", 900)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
