@@ -1,0 +1,306 @@
+# %% [markdown]
+# # Chapter 03: the flow-matching action head
+#
+# **What this reproduces from the paper.** TriVLA's System 1 turns its conditioning tokens
+# ([Q_vl ; Q_p] and the state token Q_s) into a chunk of H = 10 actions with *action flow
+# matching* (its Sec. 3, eq. 5), using GR00T N1's diffusion transformer: cross-attention to the
+# conditioning, self-attention over the chunk, adaptive LayerNorm on the flow time, K = 4 Euler
+# steps. This chapter builds flow matching from nothing on a 2-D toy, checks the package's code
+# against that, and shows the reason to use it: demonstrations that disagree.
+#
+# **Goals.**
+# 1. Write flow matching in plain PyTorch: the path x_tau = (1 - tau) eps + tau a, the target
+#    velocity a - eps, the loss, and the Euler sampler from tau = 0 (noise) to tau = 1 (data).
+# 2. Check `trivla_min.flow` and the DiT head `trivla_min.action_head` against it
+#    (`torch.testing.assert_close`, same seed and weights).
+# 3. See a flow head keep two modes of a bimodal demonstration apart where a regression (MSE)
+#    head averages them into an action that no demonstrator took.
+# 4. Train the policy's head on real action chunks and look at what it samples.
+#
+# **Prerequisites.** Chapter 00 (the data). `pip install -e .`; no GPU.
+#
+# **Runtime on a 2-core CPU.** About 1-2 minutes in quick mode (`TRIVLA_QUICK=1`), about
+# 5 minutes otherwise (longer toy training and a few hundred policy steps on real chunks).
+#
+# **What you should see.** Parity checks that pass, a figure in which the flow samples sit on
+# both modes and the MSE prediction sits between them, and sampled action chunks that follow
+# the demonstrated one.
+
+# %%
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from torch import nn
+
+from trivla_min import flow
+from trivla_min.action_head import DiTActionHead, dit_config
+from trivla_min.utils import seed_everything
+
+QUICK = os.environ.get("TRIVLA_QUICK", "0") == "1"
+OUT = Path(os.environ.get("TRIVLA_OUT", "runs"))
+FIG = Path("figures/out")
+FIG.mkdir(parents=True, exist_ok=True)
+torch.set_num_threads(1)  # small matrices: one thread is fastest on a shared 2-core machine
+seed_everything(0)
+TOY_STEPS = 600 if QUICK else 2000
+print(f"quick mode: {QUICK}; toy training steps {TOY_STEPS}; figures in {FIG}/")
+
+# %% [markdown]
+# ## 1. A bimodal toy problem
+#
+# Think of a robot that must pass an obstacle: half the demonstrators go left, half go right.
+# The "action" is a 2-D point; the demonstrations are two tight clusters at (-1, 1) and (1, 1).
+# Their mean, (0, 1), is straight into the obstacle.
+
+
+# %%
+def demos(n: int, generator: torch.Generator) -> torch.Tensor:
+    side = torch.randint(0, 2, (n, 1), generator=generator).float() * 2 - 1  # -1 or +1
+    return torch.cat([side, torch.ones(n, 1)], 1) + 0.08 * torch.randn(n, 2, generator=generator)
+
+
+g = torch.Generator().manual_seed(0)
+data = demos(2000, g)
+print("demonstrations", tuple(data.shape), "mean", data.mean(0).numpy().round(2))
+
+# %% [markdown]
+# ## 2. Flow matching from scratch
+#
+# A velocity field v(x, tau) moves noise to data. We choose the straight path between a noise
+# sample eps and a data sample a, x_tau = (1 - tau) eps + tau a, whose velocity is the constant
+# a - eps, and regress a network onto it: L = E || v(x_tau, tau) - (a - eps) ||^2. At inference
+# we start from fresh noise at tau = 0 and take K Euler steps to tau = 1. This is GR00T N1's time
+# direction (tau = 1 is data); openpi and LeRobot's pi0 run it the other way.
+
+
+# %%
+class ScratchVelocity(nn.Module):
+    def __init__(self, width: int = 128):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(3, width), nn.SiLU(), nn.Linear(width, width), nn.SiLU(),
+                                 nn.Linear(width, 2))  # fmt: skip
+
+    def forward(self, x, tau):  # x (B, 2), tau (B,)
+        return self.net(torch.cat([x, tau[:, None]], 1))
+
+
+def scratch_path(a, eps, tau):
+    return (1 - tau[:, None]) * eps + tau[:, None] * a
+
+
+def scratch_loss(v_pred, a, eps):
+    return ((v_pred - (a - eps)) ** 2).mean()
+
+
+def scratch_euler(velocity, x, steps):
+    dt = 1.0 / steps
+    for k in range(steps):
+        x = x + dt * velocity(x, torch.full((x.shape[0],), k * dt))
+    return x
+
+
+torch.manual_seed(0)
+vnet = ScratchVelocity()
+opt = torch.optim.Adam(vnet.parameters(), lr=2e-3)
+t0 = time.time()
+for _ in range(TOY_STEPS):
+    a = demos(256, g)
+    eps, tau = torch.randn(256, 2, generator=g), torch.rand(256, generator=g)
+    loss = scratch_loss(vnet(scratch_path(a, eps, tau), tau), a, eps)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+with torch.no_grad():
+    scratch_samples = scratch_euler(vnet, torch.randn(500, 2, generator=g), steps=4)
+left = (scratch_samples[:, 0] < 0).float().mean().item()
+print(f"trained in {time.time() - t0:.1f} s, last loss {loss.item():.3f}; samples left of 0: {left:.2f}")
+
+# %% [markdown]
+# ## 3. The package says the same thing
+#
+# `trivla_min.flow` holds the one time convention of the package. With the same inputs and the
+# same network, its path, loss and Euler integrator must give exactly what we wrote above.
+
+# %%
+a, eps, tau = demos(64, g), torch.randn(64, 2, generator=g), torch.rand(64, generator=g)
+torch.testing.assert_close(flow.interpolate(a, eps, tau), scratch_path(a, eps, tau))
+v = vnet(scratch_path(a, eps, tau), tau)
+torch.testing.assert_close(flow.flow_matching_loss(v, a, eps), scratch_loss(v, a, eps))
+x0 = torch.randn(64, 2, generator=g)
+with torch.no_grad():
+    torch.testing.assert_close(flow.euler_integrate(vnet, x0, 4), scratch_euler(vnet, x0, 4))
+print("flow.interpolate, flow.flow_matching_loss, flow.euler_integrate == scratch versions")
+
+# %% [markdown]
+# Now the head itself: `DiTActionHead` for a toy embodiment with 2-D actions and chunks of one
+# step (H = 1). Its conditioning is a single constant token (the toy has no observation). The
+# head computes the cross-attention keys and values of the conditioning once per chunk and the
+# AdaLN modulations of all K flow times in one matmul; a naive Euler loop that recomputes
+# everything at every step must land on the same chunk.
+
+# %%
+torch.manual_seed(0)
+head = DiTActionHead(dit_config("tiny", embodiments=("toy2d",), chunk=1))
+for p in head.parameters():  # adaLN-Zero starts as the identity: perturb so the check is not trivial
+    nn.init.normal_(p, std=0.05)
+cond = torch.zeros(8, 1, head.cfg.cond_dim)
+noise = torch.randn(8, 1, 2, generator=g)
+with torch.no_grad():
+    naive = scratch_euler(lambda x, t: head.velocity(x[:, None], t, None, head.condition(cond), "toy2d")[:, 0],
+                          noise[:, 0], steps=4)  # fmt: skip
+    cached = head.sample(None, cond, embodiment="toy2d", noise=noise)[:, 0]
+torch.testing.assert_close(cached, naive)
+print("DiT head with cached keys/values == naive Euler loop:", tuple(cached.shape))
+
+# %% [markdown]
+# ## 4. Flow head against regression head
+#
+# Train the same DiT twice on the bimodal demonstrations: once with the package's flow-matching
+# loss (`head.loss`), once as a plain regression onto the action (MSE, the input fixed at zero).
+# **Question:** where will the regression head put its prediction? **Answer:** MSE is minimised
+# by the conditional mean, so at (0, 1): between the modes, into the obstacle.
+
+
+# %%
+def fresh_head():
+    torch.manual_seed(0)
+    return DiTActionHead(dit_config("tiny", embodiments=("toy2d",), chunk=1))
+
+
+flow_head, mse_head = fresh_head(), fresh_head()
+opt_f = torch.optim.Adam(flow_head.parameters(), lr=1e-3)
+opt_m = torch.optim.Adam(mse_head.parameters(), lr=1e-3)
+t0 = time.time()
+for _ in range(TOY_STEPS):
+    a = demos(256, g)[:, None]  # (B, H=1, 2)
+    c = torch.zeros(256, 1, flow_head.cfg.cond_dim)
+    lf = flow_head.loss(a, None, c, embodiment="toy2d", generator=g)
+    zero = torch.zeros_like(a)
+    pred = mse_head.velocity(zero, torch.zeros(256), None, mse_head.condition(c), "toy2d")
+    lm = ((pred - a) ** 2).mean()
+    for o, loss in ((opt_f, lf), (opt_m, lm)):
+        o.zero_grad()
+        loss.backward()
+        o.step()
+c = torch.zeros(500, 1, flow_head.cfg.cond_dim)
+with torch.no_grad():
+    flow_samples = flow_head.sample(None, c, embodiment="toy2d", generator=g)[:, 0]
+    mse_pred = mse_head.velocity(torch.zeros(1, 1, 2), torch.zeros(1), None, mse_head.condition(c[:1]), "toy2d")[0, 0]
+near = lambda x: torch.minimum((x - torch.tensor([-1.0, 1])).norm(dim=1), (x - torch.tensor([1.0, 1])).norm(dim=1))  # noqa: E731
+print(f"trained both in {time.time() - t0:.1f} s")
+print(f"flow samples: {(flow_samples[:, 0] < 0).float().mean():.2f} on the left, median distance to a mode "
+      f"{near(flow_samples).median():.3f}")  # fmt: skip
+print(f"MSE prediction: {mse_pred.numpy().round(3)}, distance to the nearest mode {near(mse_pred[None]).item():.3f}")
+
+# %%
+fig, axes = plt.subplots(1, 3, figsize=(11, 3.6), sharex=True, sharey=True)
+axes[0].scatter(*data[:500].T, s=4, c="0.3")
+axes[0].set_title("demonstrations (two modes)")
+axes[1].scatter(*scratch_samples.T, s=4, c="tab:green", label="from scratch")
+axes[1].scatter(*flow_samples.T, s=4, c="tab:blue", alpha=0.5, label="package DiT head")
+axes[1].set_title("flow matching, K = 4 Euler steps")
+axes[1].legend(loc="lower right", fontsize=8)
+axes[2].scatter(*data[:500].T, s=4, c="0.8")
+axes[2].scatter([mse_pred[0]], [mse_pred[1]], s=120, marker="x", c="tab:red", label="MSE head")
+axes[2].set_title("regression (MSE): the mean")
+axes[2].legend(loc="lower right", fontsize=8)
+for ax in axes:
+    ax.set_xlim(-2, 2)
+    ax.set_ylim(-0.5, 2.0)
+    ax.set_xlabel("action x")
+axes[0].set_ylabel("action y")
+fig.tight_layout()
+fig.savefig(FIG / "03_flow_vs_mse.png", dpi=120)
+print("saved", FIG / "03_flow_vs_mse.png")
+
+# %% [markdown]
+# ## 5. Real action chunks
+#
+# The policy's head does the same on chunks of H = 10 MetaWorld actions (4 numbers each,
+# min-max normalised to [-1, 1]), conditioned on the views, the instruction and the state. We
+# train the "policy only" variant of `trivla_min.policy` for a few hundred steps with
+# `trivla_min.policy_train` (train-or-load: a second run loads the checkpoint) and sample
+# several chunks for one demonstration window with different flow noise. In quick mode the
+# policy is the tiny preset after 60 steps: its chunks are still mostly noise (that is what an
+# untrained flow head samples); the default run trains the cpu preset for 400 steps.
+
+# %%
+from trivla_min.dataset import DemoWindows, WindowConfig  # noqa: E402
+from trivla_min.policy_train import train, train_config  # noqa: E402
+
+DATA = Path(os.environ.get("TRIVLA_DATA", "data/mt10_dev"))
+if QUICK or not (DATA / "index.json").is_file():
+    from data_tools.make_demos import main as make_demos
+
+    DATA = OUT / "ch03_demos"
+    if not (DATA / "index.json").is_file():
+        assert make_demos(["--tasks", "reach,drawer-open", "--episodes-per-task", "2", "--out", str(DATA),
+                           "--workers", "1"]) == 0, "demo generation failed"  # fmt: skip
+preset, steps = ("tiny", 60) if QUICK else ("cpu", 400)
+t0 = time.time()
+policy = train(DATA, OUT / f"ch03_policy_{preset}", train_config(preset, steps=steps, log_every=20), quiet=True)
+print(f"policy ({preset}, {steps} steps) ready in {time.time() - t0:.0f} s, data {DATA}")
+
+# %%
+windows = DemoWindows(DATA, WindowConfig(with_video=False, normalize=False))
+item = windows[len(windows) // 3]
+obs = {v: item[v].numpy().transpose(1, 2, 0).copy() for v in ("static", "wrist")}  # uint8 (H, W, 3)
+obs["state"] = item["state"].numpy().astype(np.float32)
+chunks = []
+for s in range(12):
+    policy.reset(seed=s)
+    chunks.append(policy.predict_action_chunk(obs, item["instruction"]))
+chunks = np.stack(chunks)  # (12, H, 4)
+demo = item["actions"].numpy()
+print(f"task {item['task']!r}, t = {item['t']}: {chunks.shape[0]} sampled chunks {chunks.shape[1:]}")
+print("mean |sample - demo| per action dimension:", np.abs(chunks - demo).mean((0, 1)).round(3))
+
+# %%
+fig, axes = plt.subplots(1, 4, figsize=(12, 3), sharey=True)
+for d, name in enumerate(("dx", "dy", "dz", "grip")):
+    for c in chunks:
+        axes[d].plot(c[:, d], c="tab:blue", alpha=0.35)
+    axes[d].plot(demo[:, d], c="k", lw=2, label="demonstration")
+    axes[d].set_title(name)
+    axes[d].set_xlabel("chunk step")
+axes[0].legend(fontsize=8)
+axes[0].set_ylabel("action")
+fig.suptitle(f"{item['task']}: 12 sampled chunks (blue) vs the demonstrated chunk (black)")
+fig.tight_layout()
+fig.savefig(FIG / "03_chunks.png", dpi=120)
+print("saved", FIG / "03_chunks.png")
+
+# %% [markdown]
+# ## Summary
+#
+# - Flow matching regresses a velocity field onto the straight path from noise to data; with
+#   tau = 1 as data (GR00T's convention, fixed once in `trivla_min.flow`) the target is a - eps
+#   and K Euler steps from tau = 0 sample an action chunk.
+# - The package's flow functions and DiT head reproduce the from-scratch code exactly; the head
+#   caches the conditioning's keys/values and the time modulations across its K steps.
+# - A regression head answers a bimodal demonstration set with the mean, an action nobody
+#   demonstrated; a flow head samples one of the modes.
+# - On real MetaWorld chunks the same head, conditioned on images, instruction and state,
+#   samples chunks around the demonstrated one; how well that does in closed loop is
+#   `trivla-min eval` (docs/POLICY.md).
+#
+# ## Exercises
+#
+# 1. Set K = 1 in `head.sample(..., steps=1)` on the toy. Where do the samples land, and why is
+#    one Euler step on a *learned* field not the same as on the straight path of one pair?
+# 2. Flip the convention (tau = 1 as noise): which three lines of section 2 change? Check your
+#    version against `flow` with the substitution tau -> 1 - tau, v -> -v.
+# 3. Make the toy's modes unequal (80% left). Does the flow head keep the ratio? The MSE head?
+#
+# ```python
+# # YOUR CODE HERE: sample 1000 points from flow_head and print the fraction on the left
+# ```

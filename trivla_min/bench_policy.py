@@ -1,0 +1,136 @@
+"""Benchmark: latency per action chunk of each policy variant, with chunk and action rates.
+
+    python -m trivla_min.bench policy                  # cpu preset, 1 and 2 threads
+    python -m trivla_min.bench policy --threads 1 --n 50
+
+For each variant of the paper's Table 4 (policy_only, s3 = + System 3, s2s3 = + System 2 too)
+one ``predict_action_chunk`` call (preprocessing, every encoder, K Euler steps of the head) is
+timed ``n`` times after warm-up; the policy's own timer splits it into parts (image_encoder,
+instruction, system3, video_former, system2, state_encoder, head). System 2/3 are the real
+modules (trivla_min.vlm.VLM, trivla_min.video.VideoModel, "cpu" presets, random weights: the
+cost does not depend on the weights) when importable, else the variant prints "not available
+yet". Chunk rate = 1000 / p50 chunk ms; action rate = chunk rate x n_action_steps (actions
+executed per chunk), the figure the paper's "Hz" mixes up with it. Weights are untrained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import torch
+
+from trivla_min.dataset import Normalizer
+from trivla_min.policy import TriVLAPolicy, policy_config
+from trivla_min.utils import percentiles_ms, print_json_line, torch_threads
+
+TARGET_MS = 28.0  # full system per chunk, one thread (the project's latency goal)
+
+
+def _sources(variant: str) -> tuple[dict, dict, str | None]:
+    """(sources, video former overrides, reason when unavailable) for a variant."""
+    if variant == "policy_only":
+        return {}, {}, None
+    out, vf = {}, {}
+    try:
+        from trivla_min import video
+
+        vm = video.VideoModel(video.preset("cpu")).eval()
+        f = vm.features(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), ["warm up"])  # (1, T, C, H_p, W_p)
+        vf = {"frames": f.shape[1], "feature_channels": f.shape[2], "feature_size": f.shape[3]}
+        out["video"] = vm
+    except (ImportError, AttributeError, TypeError) as e:
+        return {}, {}, f"System 3 (trivla_min.video) not available yet: {e}"
+    if variant == "s2s3":
+        try:
+            from trivla_min.vlm import VLM, VLMConfig
+
+            out["vlm"] = VLM(VLMConfig.preset("cpu")).eval()
+        except (ImportError, AttributeError, TypeError) as e:
+            return {}, {}, f"System 2 (trivla_min.vlm) not available yet: {e}"
+    return out, vf, None
+
+
+def bench_variant(variant: str, threads: int, n: int, preset: str = "cpu") -> dict:
+    sources, vf, missing = _sources(variant)
+    if missing:
+        return {"variant": variant, "available": False, "reason": missing}
+    vl_dim = {"vl_dim": sources["vlm"].cfg.lm_width} if "vlm" in sources else {}
+    torch.manual_seed(0)
+    policy = TriVLAPolicy(policy_config(preset, variant=variant, video_former=vf, **vl_dim))
+    policy.attach_sources(**sources).eval()
+    ident = Normalizer(np.full(4, -1, np.float32), np.ones(4, np.float32))
+    policy.set_normalizers(ident, ident)
+    rng = np.random.default_rng(0)
+    obs = {
+        "static": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        "state": rng.uniform(-1, 1, 4).astype(np.float32),
+    }
+    instr = "open the drawer"
+    params = sum(p.numel() for p in policy.parameters())
+    params_src = sum(p.numel() for s in sources.values() for p in s.parameters())
+    with torch_threads(threads), torch.no_grad():
+        for _ in range(5):
+            policy.predict_action_chunk(obs, instr)
+        policy.timer.clear()
+        policy.timer.enabled = True
+        for _ in range(n):
+            policy.predict_action_chunk(obs, instr)
+        policy.timer.enabled = False
+    parts = {k: percentiles_ms(v) for k, v in policy.timer.samples.items()}
+    chunk = parts.pop("chunk")
+    rate = 1000.0 / chunk["p50_ms"]
+    steps = policy.config.n_action_steps
+    return {
+        "variant": variant,
+        "available": True,
+        "threads": threads,
+        "chunk_p50_ms": chunk["p50_ms"],
+        "chunk_p90_ms": chunk["p90_ms"],
+        "chunk_rate_hz": rate,
+        "action_rate_hz": rate * steps,
+        "n_action_steps": steps,
+        "parts_p50_ms": {k: v["p50_ms"] for k, v in parts.items()},
+        "parts_p90_ms": {k: v["p90_ms"] for k, v in parts.items()},
+        "policy_params": params,
+        "frozen_params": params_src,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trivla_min.bench policy", description=__doc__.split("\n\n")[0])
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--n", type=int, default=30, help="timed calls per variant")
+    p.add_argument("--variants", default="policy_only,s3,s2s3")
+    p.add_argument("--preset", default="cpu", choices=["tiny", "cpu"])
+    args = p.parse_args(argv)
+    from trivla_min.bench import machine_info
+
+    results = []
+    for variant in args.variants.split(","):
+        for threads in args.threads:
+            r = bench_variant(variant, threads, args.n, args.preset)
+            results.append(r)
+            if not r["available"]:
+                print(f"{variant:<12} {r['reason']}")
+                break
+            parts = "  ".join(f"{k} {v:.2f}" for k, v in r["parts_p50_ms"].items())
+            print(f"{variant:<12} threads {threads}: chunk p50 {r['chunk_p50_ms']:.2f} ms  "
+                  f"p90 {r['chunk_p90_ms']:.2f} ms  -> {r['chunk_rate_hz']:.1f} chunks/s, "
+                  f"{r['action_rate_hz']:.0f} actions/s (n_action_steps {r['n_action_steps']})")  # fmt: skip
+            print(f"{'':<12} parts p50 ms: {parts}")
+    full = [r for r in results if r.get("variant") == "s2s3" and r.get("available") and r["threads"] == 1]
+    if full:
+        ok = full[0]["chunk_p50_ms"] <= TARGET_MS
+        print(f"full system, one thread: {full[0]['chunk_p50_ms']:.1f} ms p50 vs target {TARGET_MS:.0f} ms: "
+              f"{'met' if ok else 'MISSED'}")  # fmt: skip
+    print_json_line(
+        {"bench": "policy", "preset": args.preset, "n": args.n, "machine": machine_info(), "results": results}
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
