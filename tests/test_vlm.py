@@ -254,3 +254,34 @@ def test_pretraining_tiny_and_train_or_load(vlm_data, tmp_path):
     torch.testing.assert_close(vlm.vit.pos, trained.vit.pos)
     s, w = _views(1)
     assert vlm(s, w, ["reach the goal"])[0].shape[-1] == 32
+
+
+# -- probes and the paraphrase test ---------------------------------------------------------------
+
+
+def test_ridge_probes_recover_linear_structure():
+    from trivla_min.probes_vlm import probe
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 16))
+    y = x @ rng.normal(size=(16, 3))
+    groups = np.repeat(np.arange(20), 20)
+    r = probe(x[:300], y[:300], x[300:], y[300:], groups[:300], classify=False)
+    assert r["metric"] == "r2" and r["score"] > 0.99
+    labels = (x @ rng.normal(size=(16, 4))).argmax(1)  # 4 classes with linear boundaries; chance 0.25
+    r = probe(x[:300], labels[:300], x[300:], labels[300:], groups[:300], classify=True)
+    assert r["score"] > 0.75
+    noise = rng.normal(size=(400, 16))
+    assert probe(noise[:300], y[:300, 0], noise[300:], y[300:, 0], groups[:300], classify=False)["score"] < 0.2
+
+
+def test_paraphrase_test_structure(tiny_vlm):
+    from trivla_min.probes_vlm import paraphrase_test
+
+    s, w = _views(1)
+    res = paraphrase_test(tiny_vlm, ["reach", "drawer-open", "door-open"], s, w)
+    assert [r["layer"] for r in res["layers"]] == [0, 1, 2]
+    for r in res["layers"]:
+        assert 0 <= r["pass_fraction"] <= 1 and len(r["failed"]) == round(3 * (1 - r["pass_fraction"]))
+    with pytest.raises(ValueError, match="positions"):
+        paraphrase_test(tiny_vlm, ["reach"], s, w, positions="images")

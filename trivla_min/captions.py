@@ -92,13 +92,23 @@ def facts(task: str, privileged: np.ndarray, progress: float) -> dict:
     }
 
 
+CLAUSE_FACTS = ("task", *FACTS)  # a caption is one clause per fact, in this order
+
+
+def clause(fact: str, value: str, noun: str) -> str:
+    """One fact as a sentence: the unit the pretraining loss contrasts (vlm_train)."""
+    return {
+        "task": f"{value}.",
+        "where": f"the {noun} is at the {value}.",
+        "gripper": f"the gripper is {value}.",
+        "hand": f"the hand is {value} the {noun}.",
+        "phase": f"the task is {value}.",
+    }[fact]
+
+
 def render(f: dict) -> str:
-    """Facts -> caption string."""
-    n = f["noun"]
-    return (
-        f"{f['task']}. the {n} is at the {f['where']}. the gripper is {f['gripper']}. "
-        f"the hand is {f['hand']} the {n}. the task is {f['phase']}."
-    )
+    """Facts -> caption string: the clauses of CLAUSE_FACTS joined by spaces."""
+    return " ".join(clause(k, f[k], f["noun"]) for k in CLAUSE_FACTS)
 
 
 def caption(task: str, privileged: np.ndarray, progress: float) -> str:

@@ -1,15 +1,19 @@
 """Vision-language pretraining of System 2 on simulator captions (SigLIP's sigmoid loss).
 
-For a batch of B frames with captions c_j (:mod:`trivla_min.captions`)::
+A caption (:mod:`trivla_min.captions`) is five clauses, one per fact f (task, where, gripper, hand,
+phase); fact f has values v (the task: the canonical instructions of the dataset's tasks). For a
+frame i with views only (no instruction, so the task cannot be read off the text)::
 
-    z_i = normalize(W pool(VLM_k([CLS, <img:static>, I^static, <img:wrist>, I^wrist, SEP])))   image i
-    u_j = normalize(pool(LM_k([CLS, c_j, SEP])))                          caption j, same frozen LM
-    L   = -(1/B) sum_ij log sigmoid(y_ij (t z_i . u_j + b)),   y_ij = +1 if c_i == c_j else -1
+    z_{i,f}  = normalize(W_f pool(VLM_k([CLS, <img:static>, I^static, <img:wrist>, I^wrist, SEP])))
+    u_{f,v}  = centred, normalised pool(LM_k([CLS, clause(f, v), SEP]))      same frozen LM, same layer k
+    L        = sum_f -(1/B) sum_i sum_v log sigmoid(y_{i,f,v} (t_f z_{i,f} . u_{f,v} + b_f))
 
-Both sides are read at the LM's ``select_layer`` k, the layer the policy will read: the vision
-tower, connector and view markers learn to put what the captions say into the frozen LM's layer-k
-space. Frames of one episode share captions, so y_ij marks every equal caption as a positive
-(SigLIP's labels, made multi-positive). t = exp(t'), t' and b are learned (SigLIP: log 10, -10).
+with y = +1 for the frame's true value and -1 for every other value: SigLIP's sigmoid loss, with
+the clauses the frame does *not* satisfy as its negatives (rather than the other captions of the
+batch, which share most clauses). Both sides are read at layer k = ``select_layer``, the layer the
+policy reads: the vision tower, connector and view markers learn to put what the captions say
+into the frozen LM's layer-k space. t_f = exp(t'_f) and b_f are learned (init 10 and -2).
+A first version contrasted whole captions in-batch and learned far less (docs/SYSTEM2.md).
 
 Held-out episodes: the last ``heldout_fraction`` of each task's episodes (by slot) are never
 trained on; image-to-text retrieval is measured on them against every caption the tasks can have.
@@ -54,7 +58,7 @@ class VLMTrainConfig:
 
     vlm_preset: str = "cpu"  # VLMConfig preset the run starts from
     vlm: dict = dataclasses.field(default_factory=dict)  # resolved VLMConfig (filled by resolve())
-    steps: int = 400  # optimizer steps (about 0.7 s CPU each at batch 32, one thread)
+    steps: int = 600  # optimizer steps (about 0.7 s CPU each at batch 32, one thread)
     batch_size: int = 32  # frames per step; SigLIP needs a batch of mixed captions
     lr: float = 1e-3  # AdamW peak; the tower is trained from scratch
     weight_decay: float = 0.05
@@ -102,20 +106,27 @@ class VLMTrainConfig:
 
 
 class SigLIPHead(nn.Module):
-    """z = normalize(W pool(h_k)); logits = exp(t') z . u + b."""
+    """Per fact f: z_f = normalize(W_f pool(h_k)); logit_{f,v} = exp(t'_f) z_f . u_{f,v} + b_f."""
 
     def __init__(self, width: int):
         super().__init__()
-        self.proj = nn.Linear(width, width)
-        self.log_t = nn.Parameter(torch.tensor(math.log(10.0)))
-        self.bias = nn.Parameter(torch.tensor(-10.0))
+        self.proj = nn.ModuleDict({f: nn.Linear(width, width) for f in C.CLAUSE_FACTS})
+        self.log_t = nn.Parameter(torch.full((len(C.CLAUSE_FACTS),), math.log(10.0)))
+        self.bias = nn.Parameter(torch.full((len(C.CLAUSE_FACTS),), -2.0))
 
     def image_embedding(self, vlm: VLM, static: torch.Tensor, wrist: torch.Tensor) -> torch.Tensor:
-        q, mask = vlm(static, wrist, [""] * static.shape[0])  # views only: no instruction to copy the task from
-        return F.normalize(self.proj(pool(q, mask)), dim=-1)  # (B, D)
+        """Views only (no instruction the task could be copied from) -> z (B, n_facts, D), unit norm."""
+        q, mask = vlm(static, wrist, [""] * static.shape[0])
+        h = pool(q, mask)  # (B, D)
+        return F.normalize(torch.stack([self.proj[f](h) for f in C.CLAUSE_FACTS], 1), dim=-1)
 
-    def logits(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return self.log_t.exp() * z @ u.T + self.bias  # (B, M)
+    def logits(self, z: torch.Tensor, bank: ClauseBank, task: torch.Tensor) -> list[torch.Tensor]:
+        """Per fact, (B, V_f) logits against the clauses of each sample's task."""
+        out = []
+        for j, f in enumerate(C.CLAUSE_FACTS):
+            u = bank.u[f][task]  # (B, V_f, D)
+            out.append(self.log_t[j].exp() * torch.einsum("bd,bvd->bv", z[:, j], u) + self.bias[j])
+        return out
 
 
 def siglip_loss(logits: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
@@ -124,14 +135,43 @@ def siglip_loss(logits: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
     return -F.logsigmoid(y * logits).sum() / logits.shape[0]
 
 
-@torch.no_grad()
 def caption_embeddings(vlm: VLM, texts: list[str], batch: int = 256) -> torch.Tensor:
-    """u = normalize(pool(LM_k([CLS, c, SEP]))): (M, D)."""
+    """u = normalize(pool(LM_k([CLS, c, SEP]))): (M, D). Gradients flow only if the LM is trainable."""
     out = []
     for i in range(0, len(texts), batch):
         h, m = vlm.text_states(texts[i : i + batch])
         out.append(F.normalize(pool(h, m), dim=-1))
     return torch.cat(out)
+
+
+class ClauseBank:
+    """u_{f,v} for every task, fact and value: the layer-k embeddings of each clause, centred per (task, fact).
+
+    Centring (subtracting the mean over a fact's values, then normalising) removes what the clauses of
+    one fact share ("the gripper is ..."), so "open" and "closed" point in opposite directions.
+    ``u[f]``: (n_tasks, V_f, D); ``values[f]``: the V_f values (task: the canonical instructions).
+    """
+
+    def __init__(self, vlm: VLM, tasks: list[str]):
+        self.tasks = list(tasks)
+        canon = [C.canonical_instruction(t) for t in self.tasks]
+        self.values = {"task": canon, **{f: list(v) for f, v in C.FACTS.items()}}
+        texts, where = [], {}
+        for ti, t in enumerate(self.tasks):
+            for f in C.CLAUSE_FACTS:
+                for v in self.values[f]:
+                    where[(ti, f, v)] = len(texts)
+                    texts.append(C.clause(f, v, C.object_noun(t)))
+        with torch.set_grad_enabled(not vlm.cfg.freeze_lm):
+            e = caption_embeddings(vlm, texts)
+        self.u = {}
+        for f in C.CLAUSE_FACTS:
+            idx = torch.tensor([[where[(ti, f, v)] for v in self.values[f]] for ti in range(len(self.tasks))])
+            u = e[idx]  # (n_tasks, V_f, D)
+            self.u[f] = F.normalize(u - u.mean(1, keepdim=True), dim=-1)
+
+    def labels(self, facts: list[dict]) -> dict[str, torch.Tensor]:
+        return {f: torch.tensor([self.values[f].index(x[f]) for x in facts]) for f in C.CLAUSE_FACTS}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -230,40 +270,51 @@ def image_embeddings(vlm: VLM, head: SigLIPHead, frames: Frames, batch: int = 12
 
 @torch.no_grad()
 def retrieval(vlm: VLM, head: SigLIPHead, frames: Frames) -> dict:
-    """Top-1/top-5 over all captions of the dataset's tasks, and per-fact accuracy (one fact varied).
+    """Image-to-caption retrieval over every caption of the dataset's tasks, and per-fact accuracy.
 
-    Chance: 1 / (number of candidate captions) for top-1; 1 / (values of the fact) per fact.
+    A caption's score is the sum over its clauses of log sigmoid(logit_{f, v}) (the facts as
+    independent sigmoid predictions). Candidates: n_tasks x 9 x 2 x 3 x 3 captions; chance top-1 is one
+    over that; per fact, chance is one over the number of its values.
     """
-    z = image_embeddings(vlm, head, frames)  # (F, D)
-    pool_caps = [c for t in frames.tasks for c in C.all_captions(t)]
-    index = {c: i for i, c in enumerate(pool_caps)}
-    u = caption_embeddings(vlm, pool_caps)  # (M, D)
-    sims = z @ u.T  # (F, M); ranking needs no temperature or bias
-    true = torch.tensor([index[c] for c in frames.captions])
-    rank = (sims > sims.gather(1, true[:, None])).sum(1)  # 0 = retrieved first
-    out = {
-        "frames": len(frames),
-        "candidates": len(pool_caps),
-        "top1": float((rank == 0).float().mean()),
-        "top5": float((rank < 5).float().mean()),
-        "chance_top1": 1.0 / len(pool_caps),
-    }
-    task_ok = []  # task fact: the true caption against the same facts under every other task
-    for fact, values in C.FACTS.items():
-        ok = []
-        for i, f in enumerate(frames.facts):
-            cand = [index[c] for c in C.variants(f, fact)]
-            ok.append(int(np.argmax(sims[i, cand].numpy())) == values.index(f[fact]))
-        out[f"fact_{fact}"] = float(np.mean(ok))
-        out[f"chance_{fact}"] = 1.0 / len(values)
-    for i, f in enumerate(frames.facts):
-        cand = []
-        for t in frames.tasks:
-            g = {**f, "task": C.canonical_instruction(t), "noun": C.object_noun(t)}
-            cand.append(index[C.render(g)])
-        task_ok.append(int(np.argmax(sims[i, cand].numpy())) == int(frames.task[i]))
-    out["fact_task"] = float(np.mean(task_ok))
-    out["chance_task"] = 1.0 / len(frames.tasks)
+    was = vlm.training
+    vlm.eval()
+    bank = ClauseBank(vlm, frames.tasks)
+    labels = bank.labels(frames.facts)
+    n_tasks = len(frames.tasks)
+    scores = {f: [] for f in C.CLAUSE_FACTS}  # per fact (F, n_tasks, V_f): logits under every task's clauses
+    for i in range(0, len(frames), 128):
+        z = head.image_embedding(vlm, frames.static[i : i + 128], frames.wrist[i : i + 128])
+        for ti in range(n_tasks):
+            task = torch.full((len(z),), ti)
+            for f, lg in zip(C.CLAUSE_FACTS, head.logits(z, bank, task)):
+                scores[f].append((ti, i, lg))
+    vlm.train(was)
+    full = {}
+    for f in C.CLAUSE_FACTS:
+        t = torch.zeros(len(frames), n_tasks, len(bank.values[f]))
+        for ti, i, lg in scores[f]:
+            t[i : i + len(lg), ti] = lg
+        full[f] = t
+    true_task = torch.as_tensor(frames.task)
+    ar = torch.arange(len(frames))
+    # caption score (F, n_tasks, 9, 2, 3, 3): task clause + the other clauses under that task
+    ls = {f: F.logsigmoid(full[f]) for f in C.CLAUSE_FACTS}
+    task_term = ls["task"][ar, true_task]  # (F, n_tasks): the task clause's logits do not depend on the task slot
+    total = task_term[:, :, None, None, None, None] + ls["where"][:, :, :, None, None, None]
+    total = total + ls["gripper"][:, :, None, :, None, None] + ls["hand"][:, :, None, None, :, None]
+    total = total + ls["phase"][:, :, None, None, None, :]
+    total = total.flatten(1)  # (F, M), in the order of [c for t in tasks for c in all_captions(t)]
+    per_task = total.shape[1] // n_tasks
+    lab = labels
+    true = true_task * per_task + ((lab["where"] * 2 + lab["gripper"]) * 3 + lab["hand"]) * 3 + lab["phase"]
+    rank = (total > total.gather(1, true[:, None])).sum(1)
+    out = {"frames": len(frames), "candidates": total.shape[1], "top1": float((rank == 0).float().mean()),
+           "top5": float((rank < 5).float().mean()), "chance_top1": 1.0 / total.shape[1]}  # fmt: skip
+    out["fact_task"] = float((full["task"][ar, true_task].argmax(1) == lab["task"]).float().mean())
+    out["chance_task"] = 1.0 / n_tasks
+    for f in C.FACTS:
+        out[f"fact_{f}"] = float((full[f][ar, true_task].argmax(1) == lab[f]).float().mean())
+        out[f"chance_{f}"] = 1.0 / len(bank.values[f])
     return out
 
 
@@ -326,10 +377,13 @@ def train(data_dir, cfg: VLMTrainConfig, out_dir, log_every: int = 10) -> tuple[
     train_f, held_f = load_frames(data_dir, cfg.heldout_fraction, vcfg.image_size)
     vlm, head = VLM(vcfg), SigLIPHead(vcfg.lm_width)
     params = _trainable(vlm, head)
+    scalars = {"head.log_t", "head.bias"}  # temperature and bias: a faster rate (they start far from their optimum)
     decay = [p for n, p in params.items() if p.ndim >= 2]
-    no_decay = [p for n, p in params.items() if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay,
-                             "weight_decay": 0.0}], lr=cfg.lr)  # fmt: skip
+    no_decay = [p for n, p in params.items() if p.ndim < 2 and n not in scalars]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay, "scale": 1.0},
+                             {"params": no_decay, "weight_decay": 0.0, "scale": 1.0},
+                             {"params": [params[n] for n in sorted(scalars)], "weight_decay": 0.0, "scale": 20.0}],
+                            lr=cfg.lr)  # fmt: skip
     start = 0
     if (out_dir / "partial.json").is_file():
         sd, saved_cfg, extra = load_checkpoint(out_dir, KIND, name="partial")
@@ -338,9 +392,8 @@ def train(data_dir, cfg: VLMTrainConfig, out_dir, log_every: int = 10) -> tuple[
             _load_opt_state(opt, params, sd)
             start = int(extra["step"])
             print(f"resuming {out_dir} from step {start}")
-    uniq = sorted(set(train_f.captions))
-    cap_id = torch.tensor([uniq.index(c) for c in train_f.captions])
-    u_all = None if not vcfg.freeze_lm else caption_embeddings(vlm, uniq)  # frozen LM: once
+    bank = ClauseBank(vlm, train_f.tasks) if vcfg.freeze_lm else None  # frozen LM: clause embeddings once
+    all_labels = ClauseBank.labels(bank or ClauseBank(vlm, train_f.tasks), train_f.facts)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + start)
     rng = np.random.default_rng(cfg.seed * 1000 + start)
     eval_sub = held_f.subset(np.random.default_rng(cfg.seed).permutation(len(held_f))[: cfg.eval_frames])
@@ -352,20 +405,23 @@ def train(data_dir, cfg: VLMTrainConfig, out_dir, log_every: int = 10) -> tuple[
         idx = torch.as_tensor(rng.choice(len(train_f), cfg.batch_size, replace=False))
         s = random_shift(train_f.static[idx], cfg.shift, gen)
         w = random_shift(train_f.wrist[idx], cfg.shift, gen)
-        ids = cap_id[idx]
-        u = u_all[ids] if u_all is not None else F.normalize(pool(*vlm.text_states([uniq[i] for i in ids])), dim=-1)
+        step_bank = bank or ClauseBank(vlm, train_f.tasks)  # a trainable ("scratch") LM: re-embed each step
         z = head.image_embedding(vlm, s, w)
-        loss = siglip_loss(head.logits(z, u), ids[:, None] == ids[None, :])
+        task = torch.as_tensor(train_f.task)[idx]
+        logits = head.logits(z, step_bank, task)
+        losses = {f: siglip_loss(lg, F.one_hot(all_labels[f][idx], lg.shape[1]).bool())
+                  for f, lg in zip(C.CLAUSE_FACTS, logits)}  # fmt: skip
+        loss = sum(losses.values())
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
+            g["lr"] = lr_at(step, cfg) * g["scale"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(list(params.values()), 1.0)
         opt.step()
         done = step + 1
         if done % log_every == 0 or done == cfg.steps:
-            logger.log(step=done, loss=float(loss.detach()), lr=lr_at(step, cfg), t=float(head.log_t.detach().exp()),
-                       b=float(head.bias.detach()), elapsed_s=time.perf_counter() - t0)  # fmt: skip
+            logger.log(step=done, loss=float(loss.detach()), lr=lr_at(step, cfg), elapsed_s=time.perf_counter() - t0,
+                       **{f"loss_{f}": float(v.detach()) for f, v in losses.items()})  # fmt: skip
         if done % cfg.eval_every == 0 and done < cfg.steps:
             metrics = retrieval(vlm, head, eval_sub)
             logger.log(step=done, split="heldout_subset", **metrics)

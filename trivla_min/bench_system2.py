@@ -1,0 +1,74 @@
+"""Benchmark System 2: Q_vl latency for both views plus the instruction, by select_layer.
+
+    python -m trivla_min.bench system2 [--threads 1] [--presets cpu,cpu64] [--layers 1,2,3,4,5,6]
+
+One call = ViT + pixel shuffle + connector on both views, the sequence build (instruction word
+pieces cached by string, as a policy would per episode) and the LM cut at select_layer, batch 1.
+Weights do not change the cost, so a randomly initialised vision tower is timed with the real
+frozen MiniLM. Rows: fp32, and the whole model cast to bf16 (``vlm.to(torch.bfloat16)``; bf16
+autocast was slower here, casting the weights on every call).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import torch
+
+from trivla_min.bench import machine_info
+from trivla_min.utils import print_json_line, time_fn, torch_threads
+from trivla_min.vlm import VLM, VLMConfig
+
+INSTRUCTION = "open the drawer by sliding it toward the robot"  # 12 word pieces, a long-ish instruction
+
+
+def measure(vlm: VLM, layers, n: int = 30, warmup: int = 5, dtype=torch.float32) -> list[dict]:
+    """p50/p90 of one forward (batch 1) per select_layer, plus the vision side alone (layer None)."""
+    vlm = vlm.to(dtype).eval()
+    g = torch.Generator().manual_seed(0)
+    s = torch.randint(0, 256, (1, 3, vlm.cfg.image_size, vlm.cfg.image_size), generator=g, dtype=torch.uint8)
+    w = torch.randint(0, 256, s.shape, generator=g, dtype=torch.uint8)
+    ins = [INSTRUCTION]
+    rows = []
+    with torch.inference_mode():
+        n_tokens = vlm(s, w, ins, select_layer=0)[0].shape[1]
+        r = time_fn(lambda: vlm.encode_images(s, w), n=n, warmup=warmup)
+        rows.append({"part": "vision+connector", "select_layer": None, "tokens": n_tokens, **r})
+        for k in layers:
+            r = time_fn(lambda k=k: vlm(s, w, ins, select_layer=k), n=n, warmup=warmup)
+            rows.append({"part": "system2", "select_layer": k, "tokens": n_tokens, **r})
+    for row in rows:
+        row["dtype"] = str(dtype).removeprefix("torch.")
+    vlm.to(torch.float32)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m trivla_min.bench system2", description=__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the policy budget is for 1)")
+    ap.add_argument("--presets", default="cpu,cpu64", help="VLM presets (cpu: 16 tokens/view, cpu64: 64)")
+    ap.add_argument("--layers", default="1,2,3,4,5,6", help="select_layer values to time")
+    ap.add_argument("--n", type=int, default=30, help="timed calls per setting (after warm-up)")
+    ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 rows")
+    a = ap.parse_args(argv)
+    layers = [int(x) for x in a.layers.split(",")]
+    results = []
+    with torch_threads(a.threads) as threads:
+        for preset in a.presets.split(","):
+            vlm = VLM(VLMConfig.preset(preset, select_layer=max(layers)))
+            cfg = vlm.cfg
+            print(f"\n{preset}: {cfg.image_size} px, patch {cfg.patch_size}, {cfg.tokens_per_view} tokens per view, "
+                  f"ViT {cfg.vit_layers}x{cfg.vit_width}, LM {cfg.lm}; threads={threads}")  # fmt: skip
+            for dtype in [torch.float32] + ([] if a.no_bf16 else [torch.bfloat16]):
+                for row in measure(vlm, layers, n=a.n, dtype=dtype):
+                    row["preset"] = preset
+                    results.append(row)
+                    k = "vision" if row["select_layer"] is None else f"layer {row['select_layer']}"
+                    print(f"  {row['dtype']:>8} {k:>8}  N={row['tokens']:3d}  p50 {row['p50_ms']:6.1f} ms  "
+                          f"p90 {row['p90_ms']:6.1f} ms")  # fmt: skip
+    load = os.getloadavg()[0]  # the machine is shared: a high load inflates every number above
+    print(f"\n1-minute load average during the run: {load:.1f} on {os.cpu_count()} cores")
+    print_json_line({"bench": "system2", "threads": threads, "machine": machine_info(), "load_average": load,
+                     "rows": results})  # fmt: skip
+    return 0
