@@ -89,6 +89,7 @@ def bench_variant(variant: str, threads: int, n: int, preset: str = "cpu") -> di
         "threads": threads,
         "chunk_p50_ms": chunk["p50_ms"],
         "chunk_p90_ms": chunk["p90_ms"],
+        "chunk_min_ms": float(min(policy.timer.samples["chunk"]) * 1e3),  # least disturbed by other load
         "chunk_rate_hz": rate,
         "action_rate_hz": rate * steps,
         "n_action_steps": steps,
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{variant:<12} threads {threads}: chunk p50 {r['chunk_p50_ms']:.2f} ms  "
                   f"p90 {r['chunk_p90_ms']:.2f} ms  -> {r['chunk_rate_hz']:.1f} chunks/s, "
                   f"{r['action_rate_hz']:.0f} actions/s (n_action_steps {r['n_action_steps']})")  # fmt: skip
-            print(f"{'':<12} parts p50 ms: {parts}")
+            print(f"{'':<12} parts p50 ms: {parts}  (chunk min {r['chunk_min_ms']:.2f} ms)")
     full = [r for r in results if r.get("variant") == "s2s3" and r.get("available") and r["threads"] == 1]
     if full:
         ok = full[0]["chunk_p50_ms"] <= TARGET_MS

@@ -11,7 +11,8 @@ Protocol (a pure function of the command line):
   MetaWorld is deterministic given the variation, so a repeat differs only through the
   policy's noise (flow sampling); repeats measure the policy's stochasticity, not new scenes.
 - instruction: the canonical one, or with ``--instructions FILE.json`` ({task: [phrasing, ...]})
-  the phrasings round-robin over episodes (phrasing ``i % len``).
+  the phrasings round-robin over episodes (phrasing ``i % len``); ``--instructions heldout``
+  uses the two paraphrases per task that no demonstration was labelled with.
 - success: the first step at which ``info["success"]`` is True ends the episode as a success;
   otherwise the episode runs ``--max-steps`` (MetaWorld's 500) and fails.
 - the policy executes ``n_action_steps`` actions of each chunk of H = 10, then re-plans.
@@ -128,6 +129,8 @@ def _worker(job: dict) -> dict:
     from trivla_min.env import MetaWorldEnv
 
     policy = _load_policy(job["ckpt"], job["n_action_steps"])
+    if "instruction" in policy.config.encoders:  # load MiniLM and embed before timing
+        policy.instructions(sorted({p["instruction"] for p in job["plans"]}))
     policy.timer.clear()
     policy.timer.enabled = True
     records, log = [], None
@@ -257,6 +260,12 @@ def evaluate(
 
 
 def _load_instructions(path: Path, tasks: list[str]) -> dict:
+    """{task: [phrasing, ...]} from a JSON file; the word ``heldout`` means the two paraphrases
+    per task never used in training (trivla_min.language.heldout_instructions)."""
+    if str(path) == "heldout" and not path.exists():
+        from trivla_min.language import heldout_instructions
+
+        return {t: list(heldout_instructions(t)) for t in tasks}
     table = read_json(path, what="instructions file")
     if not isinstance(table, dict):
         raise ValueError(f"{path}: expected a JSON object {{task: [phrasing, ...]}}")
@@ -291,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--tasks", help="comma-separated task names")
     p.add_argument("--episodes-per-task", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--instructions", type=Path, help="JSON {task: [phrasing, ...]} used instead of the canonical")
+    p.add_argument("--instructions", type=Path,
+                   help="JSON {task: [phrasing, ...]}, or heldout (unseen paraphrases)")  # fmt: skip
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2, help="worker processes (spawn), one torch thread each")
     p.add_argument("--n-action-steps", type=int, help="override the policy's re-planning interval")
