@@ -78,7 +78,6 @@ _POLICY = {}
 
 
 def _load_policy(ckpt: str, n_action_steps: int | None):
-    import torch
 
     from trivla_min.policy import policy_from_checkpoint
 
@@ -90,8 +89,7 @@ def _load_policy(ckpt: str, n_action_steps: int | None):
             if not 1 <= n_action_steps <= policy.config.head["chunk"]:
                 raise ValueError(f"--n-action-steps must be in 1..{policy.config.head['chunk']}, got {n_action_steps}")
             policy.config.n_action_steps = n_action_steps
-        policy.eval()
-        torch.set_grad_enabled(False)
+        policy.eval()  # inference paths are under torch.no_grad(); no global grad switch
         _POLICY[key] = policy
     return _POLICY[key]
 
