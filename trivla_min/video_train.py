@@ -1,0 +1,426 @@
+"""Training System 3 on demonstration frames: ``trivla-min train-video``.
+
+    trivla-min train-video --data data/mt10_dev --preset cpu --out runs/video_cpu
+
+Two stages, one run directory:
+
+1. the autoencoder on single frames of both views (MSE on pixels in [-1, 1]); afterwards the
+   per-channel latent mean / std of the training frames are stored in the model (standardised z);
+2. the VideoUNet on cached latents with the paper's x0 objective (eq. 1)::
+
+       L_D = E_{x_0, eps, t ~ U(0,1)} || V(x_t, l_emb, s_0) - x_0 ||^2,
+       x_0 = z(s_{t+stride k}), k = 1..T,   s_0 = s_t,   l_emb = MiniLM tokens of the instruction
+
+   where the instruction is replaced by the learned null embedding with p = language_dropout.
+
+The last ``heldout_slots`` episodes of every task are never trained on; ``evaluate`` reports on
+them. Run directory: ``config.json`` (resolved config), ``metrics.jsonl`` (one row per log step),
+``train_state.{json,safetensors}`` (resumable, written every ``save_every`` steps, atomically),
+``model.{json,safetensors}`` (final), ``eval.json`` (held-out metrics). Rerunning the same
+command on a finished run loads it; on a partial run it resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from trivla_min.dataset import VIEWS, DemoDataset
+from trivla_min.utils import (
+    JsonlLogger,
+    atomic_write_json,
+    config_to_dict,
+    derive_seed,
+    load_checkpoint,
+    progress,
+    read_json,
+    save_checkpoint,
+    seed_everything,
+)
+from trivla_min.video import VideoConfig, VideoModel, alpha_bar, psnr, to_uint8
+from trivla_min.video import preset as video_preset
+
+KIND = "trivla-video"
+
+# ---------------------------------------------------------------------------------------------
+# Data: frames and latents of the demonstrations, split by episode slot
+# ---------------------------------------------------------------------------------------------
+
+
+class VideoData:
+    """All frames of a dataset in memory, per episode and view: frames[ep][view] uint8 (L, 3, H, W).
+
+    ``train`` / ``heldout`` are episode indices (held out: slot >= episodes_per_task - heldout_slots).
+    Windows follow ``dataset.DemoWindows``: future frames t + stride k, k = 1..T, clamped at the end.
+    """
+
+    def __init__(self, root: str | os.PathLike, cfg: VideoConfig):
+        self.ds = DemoDataset(root)
+        if self.ds.image_size != cfg.autoencoder.image_size:
+            raise ValueError(
+                f"dataset {root} has {self.ds.image_size}px frames, the config expects {cfg.autoencoder.image_size}"
+            )
+        epp = self.ds.spec["episodes_per_task"]
+        if cfg.heldout_slots >= epp:
+            raise ValueError(f"heldout_slots={cfg.heldout_slots} leaves no training episode (dataset has {epp}/task)")
+        self.frames = [
+            {v: torch.from_numpy(np.ascontiguousarray(np.asarray(self.ds.array(i, v)).transpose(0, 3, 1, 2)))
+             for v in VIEWS}
+            for i in range(len(self.ds))
+        ]  # fmt: skip
+        self.state = [np.asarray(self.ds.array(i, "state")) for i in range(len(self.ds))]
+        self.instructions = [e["instruction"] for e in self.ds.episodes]
+        self.lengths = [len(s) for s in self.state]
+        cut = epp - cfg.heldout_slots
+        self.train = [i for i, e in enumerate(self.ds.episodes) if e["slot"] < cut]
+        self.heldout = [i for i, e in enumerate(self.ds.episodes) if e["slot"] >= cut]
+        self.frames_T, self.stride = cfg.unet.frames, cfg.video_stride
+        self.latents: list[dict[str, torch.Tensor]] | None = None
+
+    def future_index(self, ep: int, t: int) -> np.ndarray:
+        return np.minimum(t + self.stride * np.arange(1, self.frames_T + 1), self.lengths[ep] - 1)
+
+    def random_frames(self, n: int, rng: np.random.Generator) -> torch.Tensor:
+        """n random training frames of either view: uint8 (n, 3, H, W)."""
+        out = []
+        for _ in range(n):
+            ep = self.train[rng.integers(len(self.train))]
+            out.append(self.frames[ep][VIEWS[rng.integers(2)]][rng.integers(self.lengths[ep])])
+        return torch.stack(out)
+
+    def windows(self, episodes: list[int], n: int, rng: np.random.Generator) -> list[tuple[int, str, int]]:
+        """n random (episode, view, t) windows of the given episodes."""
+        out = []
+        for _ in range(n):
+            ep = episodes[rng.integers(len(episodes))]
+            out.append((ep, VIEWS[rng.integers(2)], int(rng.integers(self.lengths[ep]))))
+        return out
+
+    @torch.no_grad()
+    def encode_all(self, model: VideoModel, batch: int = 256) -> None:
+        """Cache standardised latents of every frame: latents[ep][view] (L, 4, h, w)."""
+        self.latents = []
+        for fr in self.frames:
+            self.latents.append(
+                {v: torch.cat([model.autoencoder.encode(x) for x in fr[v].split(batch)]) for v in VIEWS}
+            )
+
+    def latent_batch(self, wins) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+        """x_0 (B, T, 4, h, w), z_0 (B, 4, h, w) and instructions of windows."""
+        x0 = torch.stack([self.latents[ep][v][self.future_index(ep, t)] for ep, v, t in wins])
+        z0 = torch.stack([self.latents[ep][v][t] for ep, v, t in wins])
+        return x0, z0, [self.instructions[ep] for ep, _, _ in wins]
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints and the optimiser state (flattened to tensors: no pickles)
+# ---------------------------------------------------------------------------------------------
+
+
+def _opt_tensors(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+    tensors, scalars = {}, {}
+    for i, st in opt.state_dict()["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v) and v.ndim > 0:
+                tensors[f"opt.{i}.{k}"] = v
+            else:
+                scalars[f"{i}.{k}"] = float(v)
+    return tensors, scalars
+
+
+def _load_opt(opt: torch.optim.Optimizer, tensors: dict, scalars: dict) -> None:
+    sd = opt.state_dict()
+    state = {}
+    for key, v in scalars.items():
+        i, k = key.split(".", 1)
+        state.setdefault(int(i), {})[k] = torch.tensor(v)
+    for key, v in tensors.items():
+        _, i, k = key.split(".", 2)
+        state.setdefault(int(i), {})[k] = v
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+def _jsonable(cfg) -> dict:
+    """The config as it reads back from JSON (tuples become lists), for comparing runs."""
+    return json.loads(json.dumps(config_to_dict(cfg)))
+
+
+def lr_at(step: int, total: int, base: float, warmup: int = 50) -> float:
+    """Linear warm-up then cosine decay to 10% of ``base``."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    p = (step - warmup) / max(1, total - warmup)
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def load_video_model(run_dir: str | os.PathLike) -> VideoModel:
+    """Load the finished model of a run directory (``model.{json,safetensors}``)."""
+    state, cfg, extra = load_checkpoint(run_dir, KIND)
+    if not extra.get("done"):
+        raise ValueError(f"{run_dir}/model.json is not a finished System 3 model")
+    model = VideoModel(VideoConfig(**cfg))
+    model.load_state_dict(state)
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+
+
+def _null_language(model: VideoModel, ctx, mask, drop: torch.Tensor):
+    """Replace the l_emb of rows where ``drop`` by the learned null token (language dropout)."""
+    if not drop.any():
+        return ctx, mask
+    ctx, mask = ctx.clone(), mask.clone()
+    ctx[drop] = 0.0
+    ctx[drop, 0] = model.unet.null_text[0]
+    mask[drop] = False
+    mask[drop, 0] = True
+    return ctx, mask
+
+
+def train_video(
+    data_dir: str | os.PathLike,
+    cfg: VideoConfig,
+    out_dir: str | os.PathLike,
+    threads: int | None = None,
+    log_every: int = 25,
+    verbose: bool = True,
+    stop_after: int | None = None,
+) -> VideoModel | None:
+    """Train (or resume) both stages in ``out_dir``; returns the trained model in eval mode.
+
+    ``stop_after``: stop after that many optimiser steps in this call, right after a checkpoint
+    (an interrupted run, for tests of resume); returns None then."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if threads:
+        torch.set_num_threads(threads)
+    say = print if verbose else (lambda *a, **k: None)
+    atomic_write_json(out / "config.json", config_to_dict(cfg))
+    seed_everything(cfg.seed)
+    data = VideoData(data_dir, cfg)
+    model = VideoModel(cfg)
+    stage, step = "autoencoder", 0
+    ae_opt = torch.optim.AdamW(model.autoencoder.parameters(), lr=cfg.ae_lr, weight_decay=0.0)
+    un_opt = torch.optim.AdamW(model.unet.parameters(), lr=cfg.unet_lr, weight_decay=0.01)
+    if (out / "train_state.json").is_file():
+        state, saved_cfg, extra = load_checkpoint(out, KIND, name="train_state")
+        if saved_cfg != _jsonable(cfg):
+            raise ValueError(f"{out} holds a partial run with a different config; use another --out")
+        model.load_state_dict({k: v for k, v in state.items() if not k.startswith("opt.")})
+        stage, step = extra["stage"], extra["step"]
+        opt = ae_opt if stage == "autoencoder" else un_opt
+        _load_opt(opt, {k: v for k, v in state.items() if k.startswith("opt.")}, extra["opt_scalars"])
+        say(f"resuming {out}: stage {stage}, step {step}")
+
+    def step_rngs(stage: str, step: int):
+        """Per-step random streams: a resumed run draws exactly what an uninterrupted one would."""
+        s = derive_seed(cfg.seed, stage, step)
+        return np.random.default_rng(s), torch.Generator().manual_seed(s)
+
+    logger = JsonlLogger(out / "metrics.jsonl")
+    calls = 0
+    t_start = time.perf_counter()
+
+    def checkpoint(stage, step, opt, done=False):
+        tens, scal = _opt_tensors(opt)
+        sd = dict(model.state_dict())
+        sd.update(tens)
+        extra = {"stage": stage, "step": step, "opt_scalars": scal, "done": done}
+        save_checkpoint(out, sd, cfg, KIND, extra=extra, name="train_state")
+
+    # --- stage 1: autoencoder --------------------------------------------------------------
+    if stage == "autoencoder":
+        model.autoencoder.train()
+        bar = progress(range(step, cfg.ae_steps), total=cfg.ae_steps - step, desc="autoencoder")
+        for step in bar:
+            for g in ae_opt.param_groups:
+                g["lr"] = lr_at(step, cfg.ae_steps, cfg.ae_lr)
+            rng, _ = step_rngs("autoencoder", step)
+            x = model.autoencoder.to_float(data.random_frames(cfg.ae_batch, rng))
+            loss = F.mse_loss(model.autoencoder.decode_raw(model.autoencoder.encode_raw(x)), x)
+            ae_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            ae_opt.step()
+            if step % log_every == 0 or step == cfg.ae_steps - 1:
+                mse255 = loss.item() * 127.5**2
+                row = {"stage": "autoencoder", "step": step, "loss": loss.item(),
+                       "psnr_db": 10 * math.log10(255**2 / max(mse255, 1e-9)),
+                       "elapsed_s": time.perf_counter() - t_start}  # fmt: skip
+                logger.log(**row)
+                say(f"[ae {step:5d}/{cfg.ae_steps}] loss {row['loss']:.5f} psnr {row['psnr_db']:.2f} dB")
+            if (step + 1) % cfg.save_every == 0:
+                checkpoint("autoencoder", step + 1, ae_opt)
+            calls += 1
+            if stop_after is not None and calls >= stop_after:
+                checkpoint("autoencoder", step + 1, ae_opt)
+                return None
+        model.autoencoder.eval()
+        set_latent_stats(model, data, step_rngs("latent-stats", 0)[0])
+        stage, step = "unet", 0
+        checkpoint(stage, step, un_opt)
+
+    # --- stage 2: UNet on cached latents ----------------------------------------------------
+    model.autoencoder.eval()
+    data.encode_all(model)
+    instructions = sorted(set(data.instructions))
+    for s in instructions:
+        model.text_tokens(s)  # cache l_emb once per instruction
+    model.unet.train()
+    bar = progress(range(step, cfg.unet_steps), total=cfg.unet_steps - step, desc="video unet")
+    for step in bar:
+        for g in un_opt.param_groups:
+            g["lr"] = lr_at(step, cfg.unet_steps, cfg.unet_lr)
+        rng, gen = step_rngs("unet", step)
+        x0, z0, texts = data.latent_batch(data.windows(data.train, cfg.unet_batch, rng))
+        ctx, mask = model.language(texts)
+        drop = torch.rand(len(texts), generator=gen) < cfg.language_dropout
+        ctx, mask = _null_language(model, ctx, mask, drop)
+        t = torch.rand(len(texts), generator=gen)
+        eps = torch.randn(x0.shape, generator=gen)
+        ab = alpha_bar(t).view(-1, 1, 1, 1, 1)
+        x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * eps  # q(x_t | x_0)
+        loss = F.mse_loss(model.unet(x_t, t, z0, ctx, mask), x0)  # paper eq. 1 (x0-prediction)
+        un_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.unet.parameters(), 1.0)
+        un_opt.step()
+        if step % log_every == 0 or step == cfg.unet_steps - 1:
+            row = {"stage": "unet", "step": step, "loss": loss.item(), "lr": un_opt.param_groups[0]["lr"],
+                   "elapsed_s": time.perf_counter() - t_start}  # fmt: skip
+            logger.log(**row)
+            say(f"[unet {step:5d}/{cfg.unet_steps}] loss {row['loss']:.5f}")
+        if (step + 1) % cfg.save_every == 0:
+            checkpoint("unet", step + 1, un_opt)
+        calls += 1
+        if stop_after is not None and calls >= stop_after:
+            checkpoint("unet", step + 1, un_opt)
+            return None
+    model.eval()
+    elapsed = time.perf_counter() - t_start
+    save_checkpoint(out, model.state_dict(), cfg, KIND, extra={"done": True, "train_seconds_this_call": elapsed})
+    checkpoint("unet", cfg.unet_steps, un_opt, done=True)
+    logger.log(stage="done", elapsed_s=elapsed)
+    logger.close()
+    say(f"trained in {elapsed:.0f} s -> {out}")
+    return model
+
+
+@torch.no_grad()
+def set_latent_stats(model: VideoModel, data: VideoData, rng: np.random.Generator, n: int = 1024) -> None:
+    """Per-channel mean / std of raw latents of n training frames -> the autoencoder's buffers."""
+    x = model.autoencoder.to_float(data.random_frames(n, rng))
+    z = torch.cat([model.autoencoder.encode_raw(b) for b in x.split(256)])
+    model.autoencoder.latent_mean.copy_(z.mean((0, 2, 3)))
+    model.autoencoder.latent_std.copy_(z.std((0, 2, 3)).clamp_min(1e-3))
+
+
+def train_or_load_video(
+    data_dir: str | os.PathLike, preset: str | VideoConfig, out_dir: str | os.PathLike, **kwargs
+) -> VideoModel:
+    """Load ``out_dir/model`` if it is a finished run of the same config; otherwise train/resume."""
+    cfg = video_preset(preset) if isinstance(preset, str) else preset
+    out = Path(out_dir)
+    if (out / "model.json").is_file():
+        meta = read_json(out / "model.json", what="checkpoint config")
+        if meta.get("config") == _jsonable(cfg) and meta.get("extra", {}).get("done"):
+            return load_video_model(out)
+        raise ValueError(f"{out} holds a System 3 model with a different config; delete it or use another --out")
+    return train_video(data_dir, cfg, out, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Held-out evaluation: autoencoder PSNR, one-step and full predictions against copying s_0
+# ---------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def evaluate(model: VideoModel, data: VideoData, n_windows: int = 48, seed: int = 1, steps: int | None = None) -> dict:
+    """Metrics on held-out episodes (pixels uint8, 0..255).
+
+    - autoencoder PSNR over all held-out frames of both views
+    - future-frame MSE per frame k of: the full N-step prediction, the decoded one-step x0_hat,
+      copying the current frame (the baseline), and copying its autoencoder reconstruction
+      (the same baseline through the autoencoder, so that reconstruction error is shared);
+      also on "moving" pixels only (|truth - current| > 16 in any channel), where motion shows.
+    """
+    rng = np.random.default_rng(seed)
+    ae = model.autoencoder
+    fr = torch.cat([data.frames[ep][v] for ep in data.heldout for v in VIEWS])
+    rec = torch.cat([to_uint8(ae.decode(ae.encode(b))) for b in fr.split(256)])
+    out = {"ae_psnr_db": psnr(rec, fr), "heldout_episodes": len(data.heldout), "heldout_frames": int(len(fr))}
+    wins = data.windows(data.heldout, n_windows, rng)
+    cur = torch.stack([data.frames[ep][v][t] for ep, v, t in wins])  # (B, 3, H, W)
+    truth = torch.stack([data.frames[ep][v][data.future_index(ep, t)] for ep, v, t in wins])  # (B, T, 3, H, W)
+    texts = [data.instructions[ep] for ep, _, _ in wins]
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn((len(wins), *model.feature_noise.shape), generator=g)
+    t0 = time.perf_counter()
+    full = to_uint8(model.predict(cur, texts, steps=steps, noise=noise))
+    out["full_sampling_s_per_clip"] = (time.perf_counter() - t0) / len(wins)
+    one = to_uint8(model.one_step_prediction(cur, texts, noise=noise))
+    copy = cur[:, None].expand_as(truth)
+    copy_ae = to_uint8(ae.decode(ae.encode(cur)))[:, None].expand_as(truth)
+    moving = ((truth.int() - copy.int()).abs().amax(2, keepdim=True) > 16).expand_as(truth)
+    out["moving_pixel_fraction"] = moving.float().mean().item()
+    for name, pred in [("full", full), ("one_step", one), ("copy", copy), ("copy_ae", copy_ae)]:
+        err = (pred.float() - truth.float()).pow(2)  # (B, T, 3, H, W)
+        out[f"mse_{name}"] = err.mean().item()
+        out[f"mse_{name}_per_frame"] = err.mean((0, 2, 3, 4)).tolist()
+        out[f"mse_{name}_moving"] = err[moving].mean().item() if moving.any() else float("nan")
+    out["n_windows"], out["sample_steps"] = len(wins), steps or model.cfg.sample_steps
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="trivla-min train-video", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="dataset directory (trivla-min-demos)")
+    p.add_argument("--preset", default="cpu", choices=["tiny", "cpu", "paper"])
+    p.add_argument("--out", required=True, help="run directory (resumed / loaded if it exists)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1: faster than 2 on a shared 2-core machine)"
+    )
+    p.add_argument("--ae-steps", type=int, help="override the preset's autoencoder steps")
+    p.add_argument("--unet-steps", type=int, help="override the preset's UNet steps")
+    p.add_argument("--eval-windows", type=int, default=48, help="held-out windows for eval.json (0: skip)")
+    a = p.parse_args(argv)
+    cfg = video_preset(a.preset)
+    over = {k: v for k, v in [("ae_steps", a.ae_steps), ("unet_steps", a.unet_steps)] if v is not None}
+    if over:
+        cfg = dataclasses.replace(cfg, **over)
+    if not Path(a.data).exists():
+        print(f"error: no dataset at {a.data} (make one with python -m data_tools.make_demos)", file=sys.stderr)
+        return 2
+    try:
+        model = train_or_load_video(a.data, cfg, a.out, threads=a.threads)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.eval_windows:
+        torch.set_num_threads(a.threads)
+        res = evaluate(model, VideoData(a.data, cfg), n_windows=a.eval_windows)
+        atomic_write_json(Path(a.out) / "eval.json", res)
+        print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in res.items() if "per_frame" not in k})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
