@@ -47,7 +47,7 @@ def save_small(src: Path, dst: Path, width: int) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=Path("data/mt10_dev"))
-    p.add_argument("--task", default="drawer-open")
+    p.add_argument("--task", default="pick-place")
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("docs/img"))
     args = p.parse_args(argv)
