@@ -117,7 +117,7 @@ print("caption of a held-out frame:\n ", held_f.captions[len(held_f) // 2])
 # %%
 t0 = time.perf_counter()
 if QUICK:
-    vlm, info = train_or_load_vlm(DATA, "cpu", OUT / "vlm_cpu_quick", steps=8, eval_every=100, eval_frames=64)
+    vlm, info = train_or_load_vlm(DATA, "cpu", OUT / "vlm_cpu_quick", steps=4, eval_every=100, eval_frames=64)
 else:
     vlm, info = train_or_load_vlm(DATA, "cpu", OUT / "vlm_cpu")
 ret = info["heldout"]
@@ -194,7 +194,7 @@ print("wrote", FIG / "01_token_similarity.png")
 # %%
 from trivla_min.bench_system2 import measure
 
-lat = {r["select_layer"]: r for r in measure(full, range(0, 7), n=5 if QUICK else 20, warmup=2)}
+lat = {r["select_layer"]: r for r in measure(full, range(0, 7), n=3 if QUICK else 20, warmup=1 if QUICK else 3)}
 for k in range(0, 7):
     print(f"  layer {k}: p50 {lat[k]['p50_ms']:5.1f} ms  p90 {lat[k]['p90_ms']:5.1f} ms  (N = {lat[k]['tokens']})")
 print(f"  vision tower + connector alone: p50 {lat[None]['p50_ms']:.1f} ms")
@@ -310,14 +310,21 @@ if fair is not None:
 # %%
 from trivla_min.tasks import MT10, MT50
 
+para = {}
 for name, tasks in (("MT10", list(MT10)), ("MT50", list(MT50))):
-    res = paraphrase_test(full, tasks, static, wrist, positions="text")
-    line = "  ".join(f"L{r['layer']} {r['pass_fraction']:.2f}" for r in res["layers"])
-    print(f"{name}: pass fraction by layer: {line}")
-    print(f"  failed at layer 3: {res['layers'][3]['failed']}")
-res_all = paraphrase_test(full, list(MT10), static, wrist, positions="all")
-print("MT10, pooling over all positions (images included):",
-      "  ".join(f"L{r['layer']} {r['pass_fraction']:.2f}" for r in res_all["layers"]))  # fmt: skip
+    for mode in ("text", "text_only"):
+        para[name, mode] = res = paraphrase_test(full, tasks, static, wrist, positions=mode)
+        print(f"{name}, {'Q_vl, text positions' if mode == 'text' else 'MiniLM alone, no images'}:")
+        print("  mutual pass  " + "  ".join(f"L{r['layer']} {r['pass_fraction']:.2f}" for r in res["layers"]))
+        print("  nearest-train" + "  ".join(f"L{r['layer']} {r['nearest_train_accuracy']:.2f}" for r in res["layers"]))
+print("MT10 tasks failing the mutual test with Q_vl at layer 3:", para["MT10", "text"]["layers"][3]["failed"])
+
+# %% [markdown]
+# The strict mutual test is hard even for MiniLM's own sentence embedding (no images): held-out
+# paraphrases are often worded quite differently from each other ("pull the drawer open" /
+# "slide the drawer out of the cabinet") while another task's instruction shares most of their
+# words ("slide the open drawer closed"). The softer score asks what the policy needs: does an
+# unseen phrasing land nearest to its own task's training instructions?
 
 # %%
 sim, texts = paraphrase_similarity(vlm, list(MT10), static, wrist)
@@ -343,8 +350,9 @@ print("wrote", FIG / "01_paraphrase_similarity.png")
 #   episodes is the check that it learned something transferable.
 # - Probes and latency per layer put GR00T's middle-layer claim to the test; docs/SYSTEM2.md
 #   records the numbers of a full run.
-# - MiniLM's middle layers separate held-out paraphrases of different tasks to the degree printed
-#   in section 8; near-identical tasks are the usual failures.
+# - Held-out paraphrases: the strict "closer to each other than to any other task" test fails for
+#   most tasks even with MiniLM's own sentence embedding; the nearest-training-instruction score is
+#   the useful one (section 8, docs/SYSTEM2.md).
 #
 # ## Exercises
 #

@@ -240,13 +240,14 @@ def vlm_data(request, tmp_path_factory):
 
 def test_pretraining_tiny_and_train_or_load(vlm_data, tmp_path):
     from trivla_min import vlm_train
+    from trivla_min.utils import read_json, read_jsonl
 
     out = tmp_path / "run"
     rc = vlm_train.main(["--data", str(vlm_data), "--preset", "tiny", "--out", str(out)])
     assert rc == 0 and (out / "model.json").is_file() and not (out / "partial.json").exists()
-    m = vlm_train.read_json(out / "retrieval.json")
+    m = read_json(out / "retrieval.json")
     assert 0 <= m["top1"] <= 1 and m["candidates"] > 1 and {"fact_task", "fact_gripper", "fact_where"} <= set(m)
-    rows = vlm_train.read_jsonl(out / "metrics.jsonl")
+    rows = read_jsonl(out / "metrics.jsonl")
     assert rows[-1]["split"] == "heldout" and np.isfinite([r["loss"] for r in rows if "loss" in r]).all()
     vlm, extra = vlm_train.train_or_load_vlm(vlm_data, "tiny", out)  # loads, does not retrain
     assert extra["heldout"]["top1"] == m["top1"]
@@ -283,5 +284,8 @@ def test_paraphrase_test_structure(tiny_vlm):
     assert [r["layer"] for r in res["layers"]] == [0, 1, 2]
     for r in res["layers"]:
         assert 0 <= r["pass_fraction"] <= 1 and len(r["failed"]) == round(3 * (1 - r["pass_fraction"]))
+        assert 0 <= r["nearest_train_accuracy"] <= 1
+    ref = paraphrase_test(tiny_vlm, ["reach", "drawer-open"], s, w, positions="text_only")
+    assert len(ref["layers"]) == 3
     with pytest.raises(ValueError, match="positions"):
         paraphrase_test(tiny_vlm, ["reach"], s, w, positions="images")

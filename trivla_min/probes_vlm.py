@@ -10,7 +10,8 @@ then measured once on held-out episodes (R^2 for regression, accuracy for classi
 
 Paraphrase test: for each task, embed its two held-out paraphrases (never used in training) with the
 same pair of views and pool Q_vl; the task passes when the two are closer (cosine) to each other
-than either is to any instruction (canonical or paraphrase) of any other task.
+than either is to any instruction (canonical or paraphrase) of any other task. A softer score: is
+the nearest training instruction of a held-out paraphrase one of its own task's?
 """
 
 from __future__ import annotations
@@ -39,11 +40,12 @@ def _predict(x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def r2(y: np.ndarray, p: np.ndarray) -> float:
-    """Coefficient of determination averaged over target columns."""
+    """Coefficient of determination, variance-weighted over target columns: 1 - sum SSE / sum SS.
+
+    (A plain mean over columns explodes on a coordinate that barely varies, e.g. a drawer's height.)
+    """
     y, p = y.reshape(len(y), -1), p.reshape(len(p), -1)
-    ss_res = ((y - p) ** 2).sum(0)
-    ss_tot = ((y - y.mean(0)) ** 2).sum(0) + 1e-12
-    return float(np.mean(1 - ss_res / ss_tot))
+    return float(1 - ((y - p) ** 2).sum() / (((y - y.mean(0)) ** 2).sum() + 1e-12))
 
 
 def probe(
@@ -82,11 +84,20 @@ def pooled_layers(vlm, static, wrist, instructions, batch: int = 64) -> np.ndarr
 
 @torch.no_grad()
 def paraphrase_test(vlm, tasks: list[str], static: torch.Tensor, wrist: torch.Tensor, positions: str = "text") -> dict:
-    """Per kept layer: fraction of tasks whose two held-out paraphrases are mutual nearest (see module doc).
+    """Per kept layer, two scores of the held-out paraphrases (see the module docstring):
+
+    ``pass_fraction``: fraction of tasks whose two held-out paraphrases are closer to each other
+    than either is to any instruction of any other task (strict). ``nearest_train_accuracy``:
+    fraction of held-out paraphrases whose nearest *training* instruction (canonical + 2 training
+    paraphrases of every task) belongs to their own task: what a policy conditioned on Q_vl needs.
 
     ``static``/``wrist``: one uint8 (1, 3, H, W) frame shown with every instruction. ``positions``:
-    "text" pools the instruction tokens only, "all" every valid position (images included).
+    "text" pools the instruction tokens of the full prompt, "all" every valid position (images
+    included), "text_only" runs [CLS] text [SEP] with no images (MiniLM's own sentence embedding
+    at layer k, the reference).
     """
+    if positions not in ("text", "all", "text_only"):
+        raise ValueError(f"positions must be 'text', 'all' or 'text_only', got {positions!r}")
     texts, owner, held = [], [], []
     for ti, t in enumerate(tasks):
         for s in all_instructions(t):
@@ -95,18 +106,22 @@ def paraphrase_test(vlm, tasks: list[str], static: torch.Tensor, wrist: torch.Te
             held.append(s in heldout_instructions(t))
     owner, held = np.array(owner), np.array(held)
     n = len(texts)
-    hs, mask = vlm.all_layers(static.expand(n, -1, -1, -1), wrist.expand(n, -1, -1, -1), texts)
-    lay = vlm.layout(texts)
-    t0 = lay.segments["text"][0]
-    if positions == "text":
-        keep = torch.zeros_like(mask)
-        for i, n_t in enumerate(lay.text_lengths):
-            keep[i, t0 : t0 + n_t] = True
-        mask = keep
-    elif positions != "all":
-        raise ValueError(f"positions must be 'text' or 'all', got {positions!r}")
+    if positions == "text_only":
+        k_max = len(vlm.lm.encoder.layer)
+        per_layer = [vlm.text_states(texts, select_layer=k) for k in range(k_max + 1)]
+    else:
+        hs, mask = vlm.all_layers(static.expand(n, -1, -1, -1), wrist.expand(n, -1, -1, -1), texts)
+        if positions == "text":
+            lay = vlm.layout(texts)
+            t0 = lay.segments["text"][0]
+            keep = torch.zeros_like(mask)
+            for i, n_t in enumerate(lay.text_lengths):
+                keep[i, t0 : t0 + n_t] = True
+            mask = keep
+        per_layer = [(h, mask) for h in hs]
+    train_idx = np.flatnonzero(~held)
     result = {"tasks": len(tasks), "positions": positions, "layers": []}
-    for k, h in enumerate(hs):
+    for k, (h, mask) in enumerate(per_layer):
         e = torch.nn.functional.normalize(pool(h, mask), dim=-1).numpy()
         sim = e @ e.T
         passed, margins = [], []
@@ -116,8 +131,10 @@ def paraphrase_test(vlm, tasks: list[str], static: torch.Tensor, wrist: torch.Te
             worst = max(sim[p1, other].max(), sim[p2, other].max())
             margins.append(sim[p1, p2] - worst)
             passed.append(margins[-1] > 0)
+        nearest = [owner[train_idx[np.argmax(sim[j, train_idx])]] == owner[j] for j in np.flatnonzero(held)]
         result["layers"].append(
             {"layer": k, "pass_fraction": float(np.mean(passed)), "mean_margin": float(np.mean(margins)),
+             "nearest_train_accuracy": float(np.mean(nearest)),
              "failed": [tasks[i] for i in range(len(tasks)) if not passed[i]]}
         )  # fmt: skip
     return result

@@ -29,6 +29,7 @@ SmolLM2, which is causal (docs/SYSTEM2.md).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 
@@ -191,12 +192,21 @@ class Connector(nn.Sequential):
 # ---------------------------------------------------------------------------------------------
 
 
+_MINILM = []  # the pretrained MiniLM, loaded once per process (5-15 s); each VLM gets a copy
+
+
+def _pretrained_minilm():
+    if not _MINILM:
+        from trivla_min.text import load_minilm
+
+        _MINILM.append(load_minilm())
+    return _MINILM[0]
+
+
 def build_lm(cfg: VLMConfig):
     """A ``transformers.BertModel`` with only its first ``select_layer`` layers and no pooler."""
     if cfg.lm == "minilm":
-        from trivla_min.text import load_minilm
-
-        model = load_minilm()
+        model = copy.deepcopy(_pretrained_minilm())
     else:
         from transformers import BertConfig, BertModel
 
