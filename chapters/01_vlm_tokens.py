@@ -181,7 +181,7 @@ for ax, k in zip(axes, (0, 3)):
     ax.set_xticks([])
     ax.set_yticks([])
 fig.tight_layout()
-fig.savefig(FIG / "01_token_similarity.png", dpi=110)
+fig.savefig(FIG / "01_token_similarity.png", dpi=110, bbox_inches="tight")
 print("wrote", FIG / "01_token_similarity.png")
 
 # %% [markdown]
@@ -189,15 +189,19 @@ print("wrote", FIG / "01_token_similarity.png")
 #
 # One call: both views plus the instruction, batch 1, one thread (`python -m trivla_min.bench
 # system2` prints the same table for both presets). Cutting at layer k skips layers above k, so the
-# cost grows about linearly in k. The whole policy's budget is 28 ms per chunk.
+# cost grows about linearly in k. The whole policy's budget is 28 ms per chunk. The machine is
+# shared, so wall time includes waiting for a core; the CPU time of the calling thread is the
+# model's own cost.
 
 # %%
 from trivla_min.bench_system2 import measure
 
 lat = {r["select_layer"]: r for r in measure(full, range(0, 7), n=3 if QUICK else 20, warmup=1 if QUICK else 3)}
 for k in range(0, 7):
-    print(f"  layer {k}: p50 {lat[k]['p50_ms']:5.1f} ms  p90 {lat[k]['p90_ms']:5.1f} ms  (N = {lat[k]['tokens']})")
-print(f"  vision tower + connector alone: p50 {lat[None]['p50_ms']:.1f} ms")
+    r = lat[k]
+    print(f"  layer {k}: wall p50 {r['p50_ms']:5.1f} ms, p90 {r['p90_ms']:5.1f} ms; "
+          f"CPU p50 {r['cpu_p50_ms']:5.1f} ms  (N = {r['tokens']})")  # fmt: skip
+print(f"  vision tower + connector alone: wall p50 {lat[None]['p50_ms']:.1f} ms, CPU {lat[None]['cpu_p50_ms']:.1f} ms")
 
 # %% [markdown]
 # ## 6. What each layer knows: linear probes on held-out episodes
@@ -233,28 +237,28 @@ for k in range(7):
     for name in y_tr:
         r = probe(x_tr[k], y_tr[name][0], x_te[k], y_te[name][0], tr.episode, classify=y_tr[name][1])
         results[name].append(r["score"])
-print("layer  " + "  ".join(f"{n:>11}" for n in results) + "   p50 ms")
+print("layer  " + "  ".join(f"{n:>11}" for n in results) + "   CPU p50 ms")
 for k in range(7):
-    print(f"{k:5d}  " + "  ".join(f"{results[n][k]:11.3f}" for n in results) + f"   {lat[k]['p50_ms']:6.1f}")
+    print(f"{k:5d}  " + "  ".join(f"{results[n][k]:11.3f}" for n in results) + f"   {lat[k]['cpu_p50_ms']:6.1f}")
 
 # %% [markdown]
 # The same probes, drawn with the latency of each cut:
 
 # %%
-fig, ax = plt.subplots(figsize=(7, 4))
+fig, ax = plt.subplots(figsize=(9, 4))
 for name, vals in results.items():
     ax.plot(range(7), vals, marker="o", label=f"{name} ({'R^2' if name == 'object xyz' else 'accuracy'})")
 ax.set_xlabel("select_layer k (0 = embeddings)")
 ax.set_ylabel("held-out probe score")
 ax.axvline(3, color="gray", ls="--", lw=0.8)
 ax2 = ax.twinx()
-ax2.plot(range(7), [lat[k]["p50_ms"] for k in range(7)], color="k", ls=":", marker="s", label="latency p50")
+ax2.plot(range(7), [lat[k]["cpu_p50_ms"] for k in range(7)], color="k", ls=":", marker="s", label="CPU time p50")
 ax2.set_ylabel("ms per call, 1 thread")
-ax.legend(loc="lower left", fontsize=8)
-ax2.legend(loc="lower right", fontsize=8)
+ax.legend(loc="upper left", bbox_to_anchor=(1.15, 1.0), fontsize=8)
+ax2.legend(loc="upper left", bbox_to_anchor=(1.15, 0.6), fontsize=8)
 ax.set_title("Q_vl by layer: linear probes (held-out episodes) and latency")
 fig.tight_layout()
-fig.savefig(FIG / "01_probes_by_layer.png", dpi=110)
+fig.savefig(FIG / "01_probes_by_layer.png", dpi=110, bbox_inches="tight")
 print("wrote", FIG / "01_probes_by_layer.png")
 
 # %% [markdown]
@@ -328,14 +332,18 @@ print("MT10 tasks failing the mutual test with Q_vl at layer 3:", para["MT10", "
 
 # %%
 sim, texts = paraphrase_similarity(vlm, list(MT10), static, wrist)
-fig, ax = plt.subplots(figsize=(8, 7))
-ax.imshow(sim, cmap="magma")
+fig, ax = plt.subplots(figsize=(9, 7))
+im = ax.imshow(sim, cmap="magma")
+for b in range(2, len(texts), 2):  # task boundaries: two held-out paraphrases per task
+    ax.axhline(b - 0.5, color="w", lw=0.5)
+    ax.axvline(b - 0.5, color="w", lw=0.5)
 ax.set_yticks(range(len(texts)))
 ax.set_yticklabels(texts, fontsize=6)
 ax.set_xticks([])
+fig.colorbar(im, ax=ax, fraction=0.04)
 ax.set_title("held-out paraphrases (2 per MT10 task), cosine of text-pooled Q_vl, layer 3", fontsize=9)
 fig.tight_layout()
-fig.savefig(FIG / "01_paraphrase_similarity.png", dpi=110)
+fig.savefig(FIG / "01_paraphrase_similarity.png", dpi=110, bbox_inches="tight")
 print("wrote", FIG / "01_paraphrase_similarity.png")
 
 # %% [markdown]

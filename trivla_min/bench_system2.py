@@ -5,22 +5,42 @@
 One call = ViT + pixel shuffle + connector on both views, the sequence build (instruction word
 pieces cached by string, as a policy would per episode) and the LM cut at select_layer, batch 1.
 Weights do not change the cost, so a randomly initialised vision tower is timed with the real
-frozen MiniLM. Rows: fp32, and the whole model cast to bf16 (``vlm.to(torch.bfloat16)``; bf16
-autocast was slower here, casting the weights on every call).
+frozen MiniLM. Wall time and the calling thread's CPU time are both reported: on this shared
+machine wall time includes waiting for a core. Rows: fp32, and the whole model cast to bf16
+(``vlm.to(torch.bfloat16)``; bf16 autocast was slower here, casting the weights on every call).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import time
 
 import torch
 
 from trivla_min.bench import machine_info
-from trivla_min.utils import print_json_line, time_fn, torch_threads
+from trivla_min.utils import percentiles_ms, print_json_line, torch_threads
 from trivla_min.vlm import VLM, VLMConfig
 
 INSTRUCTION = "open the drawer by sliding it toward the robot"  # 12 word pieces, a long-ish instruction
+
+
+def time_wall_and_cpu(fn, n: int, warmup: int) -> dict:
+    """Wall-clock p50/p90 (``p50_ms``, ...) and CPU time of the calling thread (``cpu_p50_ms``, ...).
+
+    On a shared machine wall time includes waiting for a core; with one torch thread all compute
+    runs on the calling thread, so its CPU time is the cost the model itself has.
+    """
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(n):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    c = percentiles_ms(cpu)
+    return {**percentiles_ms(wall), "cpu_p50_ms": c["p50_ms"], "cpu_p90_ms": c["p90_ms"]}
 
 
 def measure(vlm: VLM, layers, n: int = 30, warmup: int = 5, dtype=torch.float32) -> list[dict]:
@@ -33,10 +53,10 @@ def measure(vlm: VLM, layers, n: int = 30, warmup: int = 5, dtype=torch.float32)
     rows = []
     with torch.inference_mode():
         n_tokens = vlm(s, w, ins, select_layer=0)[0].shape[1]
-        r = time_fn(lambda: vlm.encode_images(s, w), n=n, warmup=warmup)
+        r = time_wall_and_cpu(lambda: vlm.encode_images(s, w), n=n, warmup=warmup)
         rows.append({"part": "vision+connector", "select_layer": None, "tokens": n_tokens, **r})
         for k in layers:
-            r = time_fn(lambda k=k: vlm(s, w, ins, select_layer=k), n=n, warmup=warmup)
+            r = time_wall_and_cpu(lambda k=k: vlm(s, w, ins, select_layer=k), n=n, warmup=warmup)
             rows.append({"part": "system2", "select_layer": k, "tokens": n_tokens, **r})
     for row in rows:
         row["dtype"] = str(dtype).removeprefix("torch.")
@@ -65,8 +85,9 @@ def main(argv: list[str] | None = None) -> int:
                     row["preset"] = preset
                     results.append(row)
                     k = "vision" if row["select_layer"] is None else f"layer {row['select_layer']}"
-                    print(f"  {row['dtype']:>8} {k:>8}  N={row['tokens']:3d}  p50 {row['p50_ms']:6.1f} ms  "
-                          f"p90 {row['p90_ms']:6.1f} ms")  # fmt: skip
+                    print(f"  {row['dtype']:>8} {k:>8}  N={row['tokens']:3d}  wall p50 {row['p50_ms']:6.1f} "
+                          f"p90 {row['p90_ms']:6.1f} ms   cpu p50 {row['cpu_p50_ms']:6.1f} "
+                          f"p90 {row['cpu_p90_ms']:6.1f} ms")  # fmt: skip
     load = os.getloadavg()[0]  # the machine is shared: a high load inflates every number above
     print(f"\n1-minute load average during the run: {load:.1f} on {os.cpu_count()} cores")
     print_json_line({"bench": "system2", "threads": threads, "machine": machine_info(), "load_average": load,
