@@ -263,27 +263,34 @@ print("wrote", FIG / "01_probes_by_layer.png")
 
 # %% [markdown]
 # **Question:** the tower above was trained with its loss at layer 3. Is "layer 3 beats layer 6"
-# then just what it was trained for? **Answer:** partly, so here is the fair version: a tower
-# pretrained with its loss at layer 6 (the last layer, as a VLM is normally trained), probed at
-# every layer. If layer 3 still wins, the middle layer is better *despite* the training target.
+# then just what it was trained for? **Answer:** partly, so here is the fair version: two towers
+# pretrained with the same (smaller, 200-step) budget, one with its loss at layer 3 and one at
+# layer 6 (the last layer, as a VLM is normally trained), each probed at every layer. If layer 3
+# still wins for the layer-6 tower, the middle layer is better *despite* the training target.
 
 # %%
+fair = {}
 if QUICK:
-    fair = None
-    print("quick mode: the layer-6 pretraining run is skipped")
+    print("quick mode: the two 200-step pretraining runs are skipped")
 else:
-    fair, fair_info = train_or_load_vlm(DATA, "cpu", OUT / "vlm_cpu_layer6", vlm_overrides={"select_layer": 6})
-    fx_tr = pooled_layers(fair, tr.static, tr.wrist, [""] * len(tr))
-    fx_te = pooled_layers(fair, te.static, te.wrist, [""] * len(te))
-    fair_results = {name: [] for name in y_tr}
-    for k in range(7):
-        for name in y_tr:
-            r = probe(fx_tr[k], y_tr[name][0], fx_te[k], y_te[name][0], tr.episode, classify=y_tr[name][1])
-            fair_results[name].append(r["score"])
-    print(f"layer-6-trained tower, held-out retrieval top-1 {fair_info['heldout']['top1']:.3f}")
-    print("layer  " + "  ".join(f"{n:>11}" for n in fair_results))
-    for k in range(7):
-        print(f"{k:5d}  " + "  ".join(f"{fair_results[n][k]:11.3f}" for n in fair_results))
+    for layer in (3, 6):
+        m, m_info = train_or_load_vlm(DATA, "cpu", OUT / f"vlm_cpu_s200_layer{layer}", steps=200,
+                                      vlm_overrides={"select_layer": layer})  # fmt: skip
+        if layer == 3:  # probe all 6 layers: copy the tower into an uncut model
+            m6 = VLM(VLMConfig(**{**m.cfg.__dict__, "select_layer": 6})).eval()
+            m6.load_trainable_state_dict(m.trainable_state_dict())
+            m = m6
+        fx_tr = pooled_layers(m, tr.static, tr.wrist, [""] * len(tr))
+        fx_te = pooled_layers(m, te.static, te.wrist, [""] * len(te))
+        fair[layer] = {name: [] for name in y_tr}
+        for k in range(7):
+            for name in y_tr:
+                r = probe(fx_tr[k], y_tr[name][0], fx_te[k], y_te[name][0], tr.episode, classify=y_tr[name][1])
+                fair[layer][name].append(r["score"])
+        print(f"tower trained at layer {layer} (200 steps): held-out retrieval top-1 {m_info['heldout']['top1']:.3f}")
+        print("  layer  " + "  ".join(f"{n:>11}" for n in fair[layer]))
+        for k in range(7):
+            print(f"  {k:5d}  " + "  ".join(f"{fair[layer][n][k]:11.3f}" for n in fair[layer]))
 
 # %% [markdown]
 # ## 7. The verdict on "a middle layer beats the last layer and is faster"
@@ -299,9 +306,9 @@ def verdict(res, label):
     )
 
 
-verdict(results, "tower trained at layer 3")
-if fair is not None:
-    verdict(fair_results, "tower trained at layer 6")
+verdict(results, "tower trained at layer 3 (600 steps)")
+for layer, res in fair.items():
+    verdict(res, f"tower trained at layer {layer} (200 steps)")
 
 # %% [markdown]
 # ## 8. Language understanding: held-out paraphrases

@@ -289,3 +289,21 @@ def test_paraphrase_test_structure(tiny_vlm):
     assert len(ref["layers"]) == 3
     with pytest.raises(ValueError, match="positions"):
         paraphrase_test(tiny_vlm, ["reach"], s, w, positions="images")
+
+
+def test_scratch_lm_is_trained_with_the_tower(vlm_data, tmp_path):
+    from trivla_min import vlm_train
+
+    cfg = vlm_train.VLMTrainConfig.preset("tiny", steps=2, eval_every=5, save_every=5).resolve(
+        lm="scratch", freeze_lm=False
+    )
+    torch.manual_seed(0)
+    before = VLM(cfg.vlm_config()).lm.encoder.layer[0].output.dense.weight.clone()  # same seed -> same init
+    vlm, _, m = vlm_train.train(vlm_data, cfg, tmp_path / "scratch")
+    assert vlm.lm.encoder.layer[0].output.dense.weight.requires_grad
+    assert not torch.equal(vlm.lm.encoder.layer[0].output.dense.weight, before)
+    assert 0 <= m["top1"] <= 1
+    loaded, _, _ = vlm_train.load_vlm(tmp_path / "scratch")  # a scratch LM is saved with the checkpoint
+    torch.testing.assert_close(
+        loaded.lm.encoder.layer[0].output.dense.weight, vlm.lm.encoder.layer[0].output.dense.weight
+    )
