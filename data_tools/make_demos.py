@@ -15,8 +15,6 @@ that are complete, discards half-written ones and produces exactly the same data
 from __future__ import annotations
 
 import argparse
-import contextlib
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -25,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from trivla_min import dataset as ds
-from trivla_min.utils import atomic_write_json, derive_seed, progress, read_json
+from trivla_min.utils import atomic_write_json, derive_seed, progress, read_json, spawn_pool
 
 DEFAULTS = {"max_steps": 300, "post_success_steps": 5, "max_attempts": 8}
 
@@ -141,23 +139,6 @@ def _worker_init(parent_pid: int | None = None):
     os.environ["OMP_NUM_THREADS"] = "1"
 
 
-@contextlib.contextmanager
-def _workers_skip_main_script():
-    """Spawned workers re-run the ``__main__`` *script* (e.g. ``python chapters/00_x.py``) unless
-    it has no ``__file__``; the workers need nothing from it (their function lives here), so hide
-    it while the pool starts. ``python -m`` mains and notebooks are unaffected."""
-    main = sys.modules.get("__main__")
-    spec = getattr(main, "__spec__", None)
-    path = getattr(main, "__file__", None) if spec is None else None
-    if path is not None:
-        del main.__file__
-    try:
-        yield
-    finally:
-        if path is not None:
-            main.__file__ = path
-
-
 def make_spec(args: argparse.Namespace, tasks: list[str]) -> dict:
     from trivla_min.env import EnvConfig
 
@@ -226,8 +207,7 @@ def generate(root: Path, spec: dict, workers: int = 2, log=print, quiet: bool = 
             results = map(make_episode, todo)
             pool = None
         else:
-            with _workers_skip_main_script():
-                pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
+            pool = spawn_pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
             results = pool.imap_unordered(make_episode, todo, chunksize=1)
         try:
             for row in results:

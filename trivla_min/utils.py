@@ -287,3 +287,35 @@ def repo_root() -> Path:
 def default_out_dir() -> Path:
     """Where generated artefacts go: $TRIVLA_OUT or ./runs (git-ignored)."""
     return Path(os.environ.get("TRIVLA_OUT", "runs"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Worker processes
+# ---------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _main_script_hidden():
+    """Spawned workers re-run the ``__main__`` *script* (``python chapters/00_x.py``) unless it has
+    no ``__file__``. Workers need nothing from it (their functions live in modules), so hide it
+    while they start. ``python -m`` mains and notebooks are unaffected."""
+    import sys
+
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None) if getattr(main, "__spec__", None) is None else None
+    if path is not None:
+        del main.__file__
+    try:
+        yield
+    finally:
+        if path is not None:
+            main.__file__ = path
+
+
+def spawn_pool(workers: int, initializer=None, initargs=()):
+    """A ``multiprocessing`` pool of fresh interpreters ("spawn": safe with EGL and torch threads)
+    that also works when called from a plain script such as a chapter."""
+    import multiprocessing as mp
+
+    with _main_script_hidden():
+        return mp.get_context("spawn").Pool(workers, initializer=initializer, initargs=initargs)
