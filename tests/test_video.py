@@ -305,3 +305,24 @@ def test_diffusers_adapter_tiny_config(tmp_path):
         DiffusersVideoFeatures(unet, vae, feature_blocks=(2,))
     with pytest.raises(FileNotFoundError):
         DiffusersVideoFeatures.from_pretrained(tmp_path / "missing")
+
+
+# --- the linear probe ------------------------------------------------------------------------------------------
+
+
+def test_kernel_ridge_matches_primal_closed_form():
+    import numpy as np
+
+    from trivla_min.probes_video import ridge_cv_predict
+
+    rng = np.random.default_rng(0)
+    x, xte = rng.normal(size=(60, 5)), rng.normal(size=(20, 5))
+    w_true = rng.normal(size=(5, 2))
+    y = x @ w_true + 3.0
+    groups = np.repeat(np.arange(6), 10)
+    pred, lam = ridge_cv_predict(x, {"y": y}, groups, xte, rel_lams=(1e-6,))["y"]
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    a = (x - mu) / sd
+    w = np.linalg.solve(a.T @ a + lam * np.eye(5), a.T @ (y - y.mean(0)))  # primal ridge
+    np.testing.assert_allclose(pred, ((xte - mu) / sd) @ w + y.mean(0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(pred, xte @ w_true + 3.0, atol=1e-3)  # noiseless: recovered

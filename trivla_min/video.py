@@ -140,6 +140,8 @@ class VideoConfig:
     unet_batch: int = 16
     unet_lr: float = 1e-3
     heldout_slots: int = 2  # the last K episode slots of every task are held out (never trained on)
+    data_tasks: tuple[str, ...] = ()  # train on these tasks only (empty: all tasks of the dataset)
+    data_episodes_per_task: int = 0  # use the first K episodes of each task (0: all)
     seed: int = 0
     save_every: int = 250  # steps between resumable checkpoints
 
@@ -156,6 +158,8 @@ class VideoConfig:
             raise ValueError(f"language_dropout must be in [0, 1), got {self.language_dropout}")
         if self.language not in ("minilm",):
             raise ValueError(f"language must be 'minilm' (the only pretrained text model here), got {self.language!r}")
+        if self.data_episodes_per_task < 0:
+            raise ValueError(f"data_episodes_per_task must be >= 0, got {self.data_episodes_per_task}")
         if self.heldout_slots < 0:
             raise ValueError(f"heldout_slots must be >= 0, got {self.heldout_slots}")
         if self.unet.latent_channels != self.autoencoder.latent_channels:

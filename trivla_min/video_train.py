@@ -65,12 +65,14 @@ class VideoData:
     """
 
     def __init__(self, root: str | os.PathLike, cfg: VideoConfig):
-        self.ds = DemoDataset(root)
+        self.ds = DemoDataset(
+            root, tasks=list(cfg.data_tasks) or None, episodes_per_task=cfg.data_episodes_per_task or None
+        )
         if self.ds.image_size != cfg.autoencoder.image_size:
             raise ValueError(
                 f"dataset {root} has {self.ds.image_size}px frames, the config expects {cfg.autoencoder.image_size}"
             )
-        epp = self.ds.spec["episodes_per_task"]
+        epp = cfg.data_episodes_per_task or self.ds.spec["episodes_per_task"]
         if cfg.heldout_slots >= epp:
             raise ValueError(f"heldout_slots={cfg.heldout_slots} leaves no training episode (dataset has {epp}/task)")
         self.frames = [
@@ -383,6 +385,37 @@ def evaluate(model: VideoModel, data: VideoData, n_windows: int = 48, seed: int 
         out[f"mse_{name}_moving"] = err[moving].mean().item() if moving.any() else float("nan")
     out["n_windows"], out["sample_steps"] = len(wins), steps or model.cfg.sample_steps
     return out
+
+
+@torch.no_grad()
+def vp_examples(model: VideoModel, data: VideoData, n: int = 3, pool: int = 32, seed: int = 2, view: str = "static"):
+    """Held-out examples for the paper's Figure "vp": the n windows with the most motion (largest
+    copy-baseline error) among ``pool`` random held-out windows of ``view``.
+
+    Returns numpy uint8 arrays current (n, H, W, 3), truth / full / one_step (n, T, H, W, 3),
+    F_p (n, T, C, H_p, W_p) float32 and the window list."""
+    rng = np.random.default_rng(seed)
+    wins = [(ep, view, t) for ep, _, t in data.windows(data.heldout, pool, rng)]
+    cur = torch.stack([data.frames[ep][v][t] for ep, v, t in wins])
+    truth = torch.stack([data.frames[ep][v][data.future_index(ep, t)] for ep, v, t in wins])
+    motion = (truth.float() - cur[:, None].float()).pow(2).mean((1, 2, 3, 4))
+    pick = motion.argsort(descending=True)[:n].tolist()
+    wins = [wins[i] for i in pick]
+    cur, truth = cur[pick], truth[pick]
+    texts = [data.instructions[ep] for ep, _, _ in wins]
+    noise = model.feature_noise.expand(len(wins), *model.feature_noise.shape)
+    full = to_uint8(model.predict(cur, texts, noise=noise))
+    one = to_uint8(model.one_step_prediction(cur, texts, noise=noise))
+    fp = model.features(cur, texts, noise=noise)
+
+    def hwc(x):
+        return x.movedim(-3, -1).numpy()
+
+    return {
+        "current": hwc(cur), "truth": hwc(truth), "full": hwc(full), "one_step": hwc(one),
+        "F_p": fp.numpy().astype(np.float32), "windows": [[int(ep), v, int(t)] for ep, v, t in wins],
+        "instructions": texts,
+    }  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
