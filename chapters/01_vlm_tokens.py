@@ -302,7 +302,8 @@ def verdict(res, label):
     print(f"{label}: layer 3 vs layer 6: " + ", ".join(f"{n} {res[n][3]:.3f} vs {res[n][6]:.3f}" for n in res))
     print(
         f"  layer 3 better on {sum(wins.values())} of {len(wins)} probes; "
-        f"{lat[6]['p50_ms'] / lat[3]['p50_ms']:.1f}x faster ({lat[3]['p50_ms']:.1f} vs {lat[6]['p50_ms']:.1f} ms)"
+        f"{lat[6]['cpu_p50_ms'] / lat[3]['cpu_p50_ms']:.1f}x less CPU time per call "
+        f"({lat[3]['cpu_p50_ms']:.1f} vs {lat[6]['cpu_p50_ms']:.1f} ms)"
     )
 
 
@@ -316,13 +317,14 @@ for layer, res in fair.items():
 # `trivla_min.language` keeps two paraphrases of every task out of all training. For each task we
 # embed both (with the same pair of views) and pool Q_vl over the instruction's tokens; the task
 # passes if the two are closer to each other than either is to any of the five instructions of any
-# other task. Over MT10 (the tasks in our data) and over all 50 tasks:
+# other task. Over MT10 (the tasks in our data) and over all 50 tasks (not in quick mode). The
+# same tests on MiniLM alone (text only, no images) are the reference.
 
 # %%
 from trivla_min.tasks import MT10, MT50
 
 para = {}
-for name, tasks in (("MT10", list(MT10)), ("MT50", list(MT50))):
+for name, tasks in (("MT10", list(MT10)),) + ((("MT50", list(MT50)),) if not QUICK else ()):
     for mode in ("text", "text_only"):
         para[name, mode] = res = paraphrase_test(full, tasks, static, wrist, positions=mode)
         print(f"{name}, {'Q_vl, text positions' if mode == 'text' else 'MiniLM alone, no images'}:")
