@@ -8,6 +8,7 @@ CI=true where it fails, so CI can never pass by skipping.
 from __future__ import annotations
 
 import os
+import pickle
 import shutil
 import socket
 import subprocess
@@ -136,6 +137,9 @@ def test_episode_log_append_contract():
         log.append(dict(obs, static=img.astype(np.float32)), np.zeros(4), sim_state=np.zeros(5))
     with pytest.raises(ValueError, match="action"):
         log.append(obs, sim_state=np.zeros(5))
+    # Evaluation workers return their log to the parent process: it must pickle.
+    back = pickle.loads(pickle.dumps(log))
+    assert len(back) == 2 and np.array_equal(back.predicted_paths[0], log.predicted_paths[0])
 
 
 def test_feature_pca_keeps_its_basis():
@@ -178,6 +182,23 @@ def test_rrd_verifies_and_reads_back(tiny_dataset, tmp_path):
     bad.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     r = subprocess.run([cli, "rrd", "verify", str(bad)], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
+
+
+def test_view_cli(tiny_dataset, tmp_path, capsys):
+    from data_tools.view import main
+
+    out = tmp_path / "ep.rrd"
+    assert main([str(tiny_dataset), "--task", "reach", "--episode", "1", "--rrd", str(out), "--no-scene"]) == 0
+    assert out.stat().st_size > 10_000 and not any(e.startswith("/scene/") for e in _summary(out))
+    assert main([str(tiny_dataset), "--episode", "99", "--rrd", str(out)]) == 2
+    assert "out of range" in capsys.readouterr().err
+    assert main([str(tiny_dataset)]) == 2  # nothing to do
+
+
+def _summary(path):
+    from trivla_min.viz_rerun import read_rrd_summary
+
+    return read_rrd_summary(path)
 
 
 # -- viser ---------------------------------------------------------------------------------------
@@ -240,12 +261,16 @@ def test_html_export_renders_in_headless_chromium(tiny_dataset, tmp_path):
         if IN_CI:
             pytest.fail("chromium is missing under CI: .ci/run must apt-get install chromium")
         pytest.skip("chromium is not installed (apt-get install chromium); CI runs this test")
-    png = screenshot_html(html, tmp_path / "shot.png", size=(480, 360), wait_s=6.0)
-    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
-    assert img.shape == (360, 480, 3)
-    background = img[5, 5]  # a corner: the page background
-    differs = np.abs(img - background).sum(-1) > 30
+    # Software WebGL on a loaded 2-core machine can be slow to draw: one retry with a longer wait.
+    for attempt, wait in enumerate((6.0, 20.0)):
+        png = screenshot_html(html, tmp_path / f"shot{attempt}.png", size=(480, 360), wait_s=wait)
+        img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+        assert img.shape == (360, 480, 3)
+        background = img[5, 5]  # a corner: the page background
+        differs = np.abs(img - background).sum(-1) > 30
+        # The red Sawyer arm is drawn: strongly red pixels exist.
+        red = (img[..., 0] > 120) & (img[..., 0] > img[..., 1] + 40) & (img[..., 0] > img[..., 2] + 40)
+        if differs.mean() > 0.05 and red.mean() > 0.002:
+            break
     assert differs.mean() > 0.05, f"the screenshot is blank: only {differs.mean():.1%} of pixels differ"
-    # The red Sawyer arm is drawn: strongly red pixels exist.
-    red = (img[..., 0] > 120) & (img[..., 0] > img[..., 1] + 40) & (img[..., 0] > img[..., 2] + 40)
     assert red.mean() > 0.002, f"no robot in the screenshot ({red.mean():.2%} red pixels)"
