@@ -23,9 +23,11 @@
 # **Prerequisites.** Chapter 00 (a dataset; this chapter uses `data/mt10_dev` if it exists, else
 # chapter 00's `runs/ch00_mt10`, or `runs/ch00_quick` in quick mode). `pip install -e .[hf]`.
 #
-# **Runtime on a 2-core CPU.** Quick mode (`TRIVLA_QUICK=1`): under 2 minutes, with an almost
-# untrained vision tower, so its numbers mean nothing. Default: about 20-40 minutes the first time
-# (two pretraining runs of about 10-15 minutes each), a few minutes once `runs/` holds them.
+# **Runtime on a 2-core CPU.** Quick mode (`TRIVLA_QUICK=1`): about 1 minute on an idle machine,
+# with an almost untrained vision tower (4 steps), so its numbers mean nothing. Default: the
+# pretraining run takes about 10 minutes on an idle machine (600 steps of 0.7 s CPU each; much
+# longer when the machine is shared), then a few minutes of probes; once `runs/vlm_cpu` exists it
+# is loaded.
 #
 # **What you should see.** A token layout of 1 + 2 x 17 + text + 1 positions; retrieval well above
 # chance; a table and figure of probe scores and latency for layers 0-6; a similarity map of the
@@ -216,7 +218,7 @@ print(f"  vision tower + connector alone: wall p50 {lat[None]['p50_ms']:.1f} ms,
 from trivla_min.probes_vlm import paraphrase_similarity, paraphrase_test, pooled_layers, probe
 
 rng = np.random.default_rng(0)
-n_tr, n_te = (240, 160) if QUICK else (2400, len(held_f))
+n_tr, n_te = (240, 160) if QUICK else (1500, 1000)
 tr = train_f.subset(np.sort(rng.permutation(len(train_f))[:n_tr]))
 te = held_f.subset(np.sort(rng.permutation(len(held_f))[:n_te]))
 t0 = time.perf_counter()
@@ -263,34 +265,25 @@ print("wrote", FIG / "01_probes_by_layer.png")
 
 # %% [markdown]
 # **Question:** the tower above was trained with its loss at layer 3. Is "layer 3 beats layer 6"
-# then just what it was trained for? **Answer:** partly, so here is the fair version: two towers
-# pretrained with the same (smaller, 200-step) budget, one with its loss at layer 3 and one at
-# layer 6 (the last layer, as a VLM is normally trained), each probed at every layer. If layer 3
-# still wins for the layer-6 tower, the middle layer is better *despite* the training target.
+# then just what it was trained for? **Answer:** partly. A control that costs no training: the
+# same probes on an *untrained* (randomly initialised) tower and connector. Random patch features
+# still carry a lot of the scene; what the frozen MiniLM's layers do to them is then the LM's
+# doing alone, with no training target at any layer. (The fully fair test, two towers trained
+# with their loss at layer 3 and at layer 6, is exercise 4.)
 
 # %%
-fair = {}
-if QUICK:
-    print("quick mode: the two 200-step pretraining runs are skipped")
-else:
-    for layer in (3, 6):
-        m, m_info = train_or_load_vlm(DATA, "cpu", OUT / f"vlm_cpu_s200_layer{layer}", steps=200,
-                                      vlm_overrides={"select_layer": layer})  # fmt: skip
-        if layer == 3:  # probe all 6 layers: copy the tower into an uncut model
-            m6 = VLM(VLMConfig(**{**m.cfg.__dict__, "select_layer": 6})).eval()
-            m6.load_trainable_state_dict(m.trainable_state_dict())
-            m = m6
-        fx_tr = pooled_layers(m, tr.static, tr.wrist, [""] * len(tr))
-        fx_te = pooled_layers(m, te.static, te.wrist, [""] * len(te))
-        fair[layer] = {name: [] for name in y_tr}
-        for k in range(7):
-            for name in y_tr:
-                r = probe(fx_tr[k], y_tr[name][0], fx_te[k], y_te[name][0], tr.episode, classify=y_tr[name][1])
-                fair[layer][name].append(r["score"])
-        print(f"tower trained at layer {layer} (200 steps): held-out retrieval top-1 {m_info['heldout']['top1']:.3f}")
-        print("  layer  " + "  ".join(f"{n:>11}" for n in fair[layer]))
-        for k in range(7):
-            print(f"  {k:5d}  " + "  ".join(f"{fair[layer][n][k]:11.3f}" for n in fair[layer]))
+torch.manual_seed(0)
+control = VLM(VLMConfig(**{**vlm.cfg.__dict__, "select_layer": 6})).eval()  # random tower, same MiniLM
+cx_tr = pooled_layers(control, tr.static, tr.wrist, [""] * len(tr))
+cx_te = pooled_layers(control, te.static, te.wrist, [""] * len(te))
+control_results = {name: [] for name in y_tr}
+for k in range(7):
+    for name in y_tr:
+        r = probe(cx_tr[k], y_tr[name][0], cx_te[k], y_te[name][0], tr.episode, classify=y_tr[name][1])
+        control_results[name].append(r["score"])
+print("untrained tower:\nlayer  " + "  ".join(f"{n:>11}" for n in control_results))
+for k in range(7):
+    print(f"{k:5d}  " + "  ".join(f"{control_results[n][k]:11.3f}" for n in control_results))
 
 # %% [markdown]
 # ## 7. The verdict on "a middle layer beats the last layer and is faster"
@@ -307,9 +300,8 @@ def verdict(res, label):
     )
 
 
-verdict(results, "tower trained at layer 3 (600 steps)")
-for layer, res in fair.items():
-    verdict(res, f"tower trained at layer {layer} (200 steps)")
+verdict(results, "pretrained tower (loss at layer 3)")
+verdict(control_results, "untrained tower (control)")
 
 # %% [markdown]
 # ## 8. Language understanding: held-out paraphrases
@@ -379,6 +371,12 @@ print("wrote", FIG / "01_paraphrase_similarity.png")
 #    facts does the wrist view carry better than the static view?
 # 3. Fill in `tokens_for` below: the sequence length N for a given number of tokens per view and
 #    instruction word pieces. The cell checks it against `VLM.layout`.
+# 4. The fair middle-layer test: pretrain two towers with the same budget, one with its loss at
+#    layer 3 and one at layer 6 (`trivla-min train-vlm --data data/mt10_dev --preset cpu --steps 200
+#    --select-layer 3 --out runs/vlm_s200_l3 --threads 1`, then `--select-layer 6 --out
+#    runs/vlm_s200_l6`; about 10 and 15 minutes on an idle 2-core machine), load them with
+#    `trivla_min.vlm_train.load_vlm` and rerun section 6 on both. Does layer 3 still win for the
+#    tower trained at layer 6?
 
 
 # %%
