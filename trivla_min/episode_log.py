@@ -148,7 +148,9 @@ class EpisodeLog:
     instruction: str
     variation: int | None = None  # MetaWorld variation 0..49 (needed to rebuild the 3-D scene)
     source: str = "eval"  # "dataset" or "eval": where the episode came from
-    meta: dict = field(default_factory=dict)  # free-form: checkpoint, seed, dataset path, ...
+    meta: dict = field(default_factory=dict)  # free-form: checkpoint, seed, dataset path, cameras
+    # (meta "static_camera" / "wrist_camera": the MuJoCo cameras of the views; default corner3 /
+    # gripperPOV, trivla_min.env's defaults; viz_viser places the frustums there)
     static: list = field(default_factory=list)  # [uint8 (H, W, 3)] * L
     wrist: list = field(default_factory=list)  # [uint8 (H, W, 3)] * L
     state: list = field(default_factory=list)  # [float32 (4,)] * L
@@ -255,7 +257,14 @@ class EpisodeLog:
             instruction=rec["instruction"],
             variation=int(rec["variation"]),
             source="dataset",
-            meta={"dataset": str(data.root), "episode": episode, "path": rec["path"], "seed": rec.get("seed")},
+            meta={
+                "dataset": str(data.root),
+                "episode": episode,
+                "path": rec["path"],
+                "seed": rec.get("seed"),
+                "static_camera": data.spec.get("static_camera", "corner3"),
+                "wrist_camera": data.spec.get("wrist_camera", "gripperPOV"),
+            },
         )
         arrays = {name: np.asarray(data.array(episode, name)) for name in ("static", "wrist", "state", "action")}
         success = np.asarray(data.array(episode, "success"))

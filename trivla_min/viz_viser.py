@@ -166,10 +166,14 @@ class EpisodeScene:
     """An episode's 3-D scene, precomputed: geom meshes once, their poses and the camera poses at
     every step (L mj_forward calls on the episode's task and variation)."""
 
-    def __init__(self, log, static_camera: str = "corner3", wrist_camera: str = "gripperPOV"):
+    def __init__(self, log, static_camera: str | None = None, wrist_camera: str | None = None):
         log.check()
         self.log = log
-        self.cameras = {"static": static_camera, "wrist": wrist_camera}
+        # Cameras: as given, else as the log's meta records them, else the env's defaults.
+        self.cameras = {
+            "static": static_camera or log.meta.get("static_camera", "corner3"),
+            "wrist": wrist_camera or log.meta.get("wrist_camera", "gripperPOV"),
+        }
         self.geoms: list[SceneGeom] = []
         self.pos = self.wxyz = None  # (L, N, 3), (L, N, 4)
         self.cam_pose: dict[str, list] = {}  # view -> [(position (3,), wxyz (4,))] * L
