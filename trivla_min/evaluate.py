@@ -242,12 +242,19 @@ def evaluate(
         plans = plan_episodes(task, episodes_per_task, seed, phr)
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
                      "plans": plans, "record": record_first and j == 0})  # fmt: skip
+    t0 = time.perf_counter()
+
+    def report(r: dict) -> dict:
+        k = sum(e["success"] for e in r["episodes"])
+        print(f"  {r['task']:<24} {k}/{len(r['episodes'])} successes  ({time.perf_counter() - t0:.0f} s)", flush=True)
+        return r
+
     if workers <= 1 or len(jobs) == 1:
-        results = [_worker(job) for job in jobs]
+        results = [report(_worker(job)) for job in jobs]
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(min(workers, len(jobs))) as pool:
-            results = list(pool.imap(_worker, jobs))
+            results = [report(r) for r in pool.imap(_worker, jobs)]
     episodes = [e for r in results for e in r["episodes"]]
     timings: dict[str, list[float]] = {}
     for r in results:
