@@ -1,13 +1,13 @@
 """Regenerate docs/img/rerun.png and docs/img/viser.png: real screenshots of both viewers.
 
-    python figures/viewer_screenshots.py [--data data/mt10_dev] [--task drawer-open] [--episode 0]
+    python figures/viewer_screenshots.py [--data data/mt10_dev] [--task pick-place] [--episode 0]
 
 One demonstration episode is recorded with trivla_min.viz_rerun and exported with
 trivla_min.viz_viser. There is no trained policy in these pictures: the orange "predicted" paths
 are the expert's own next 10 actions, taken every 10 steps (what a perfect chunk predictor would
 show). Needs Debian's chromium; the rerun web viewer (``rerun --web-viewer``) and the viser page
 are both rendered with software WebGL in headless Chromium and captured with the DevTools
-protocol (trivla_min.viz_viser.screenshot_url). Takes about 1.5 minutes.
+protocol (trivla_min.screenshot.screenshot_url). Takes about 2 minutes.
 """
 
 from __future__ import annotations
@@ -24,8 +24,9 @@ from PIL import Image
 
 from trivla_min.dataset import DemoDataset
 from trivla_min.episode_log import EpisodeLog, chunk_to_ee_path
+from trivla_min.screenshot import screenshot_html, screenshot_url
 from trivla_min.viz_rerun import record_rrd
-from trivla_min.viz_viser import export_html, free_port, screenshot_html, screenshot_url
+from trivla_min.viz_viser import export_html, free_port
 
 MAX_BYTES = 200_000
 

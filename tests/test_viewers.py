@@ -250,7 +250,8 @@ def test_scene_covers_the_model(tiny_dataset):
 def test_html_export_renders_in_headless_chromium(tiny_dataset, tmp_path):
     from PIL import Image
 
-    from trivla_min.viz_viser import export_html, find_chromium, screenshot_html
+    from trivla_min.screenshot import find_chromium, screenshot_html
+    from trivla_min.viz_viser import export_html
 
     log = _demo_log(tiny_dataset)
     html = export_html(log, tmp_path / "ep.html")
