@@ -25,9 +25,9 @@
 #
 # **Runtime on a 2-core CPU.** Quick mode (`TRIVLA_QUICK=1`): about 1 minute on an idle machine,
 # with an almost untrained vision tower (4 steps), so its numbers mean nothing. Default: the
-# pretraining run takes about 10 minutes on an idle machine (600 steps of 0.7 s CPU each; much
-# longer when the machine is shared), then a few minutes of probes; once `runs/vlm_cpu` exists it
-# is loaded.
+# pretraining runs take about 10 + 5 + 7 minutes on an idle machine (600 steps at layer 3, and
+# 200 steps each at layers 3 and 6; much longer when the machine is shared), then a few minutes of
+# probes; runs found in `runs/` with the same config are loaded instead.
 #
 # **What you should see.** A token layout of 1 + 2 x 17 + text + 1 positions; retrieval well above
 # chance; a table and figure of probe scores and latency for layers 0-6; a similarity map of the
@@ -268,8 +268,7 @@ print("wrote", FIG / "01_probes_by_layer.png")
 # then just what it was trained for? **Answer:** partly. A control that costs no training: the
 # same probes on an *untrained* (randomly initialised) tower and connector. Random patch features
 # still carry a lot of the scene; what the frozen MiniLM's layers do to them is then the LM's
-# doing alone, with no training target at any layer. (The fully fair test, two towers trained
-# with their loss at layer 3 and at layer 6, is exercise 4.)
+# doing alone, with no training target at any layer.
 
 # %%
 torch.manual_seed(0)
@@ -286,6 +285,34 @@ for k in range(7):
     print(f"{k:5d}  " + "  ".join(f"{control_results[n][k]:11.3f}" for n in control_results))
 
 # %% [markdown]
+# And the fair test: two towers pretrained with the same 200-step budget, one with its loss at
+# layer 3 and one at layer 6 (the last layer, as a VLM is normally trained), each probed at every
+# layer. If layer 3 still wins for the layer-6 tower, the middle layer is better *despite* the
+# training target. (Two more pretraining runs: skipped in quick mode; train or load otherwise.)
+
+# %%
+fair = {}
+for layer in () if QUICK else (3, 6):
+    m, m_info = train_or_load_vlm(DATA, "cpu", OUT / f"vlm_s200_l{layer}", steps=200,
+                                  vlm_overrides={"select_layer": layer})  # fmt: skip
+    if layer < 6:  # probe all six layers: copy the tower into an uncut model
+        m6 = VLM(VLMConfig(**{**m.cfg.__dict__, "select_layer": 6})).eval()
+        m6.load_trainable_state_dict(m.trainable_state_dict())
+        m = m6
+    fx_tr = pooled_layers(m, tr.static, tr.wrist, [""] * len(tr))
+    fx_te = pooled_layers(m, te.static, te.wrist, [""] * len(te))
+    fair[layer] = {name: [] for name in y_tr}
+    for k in range(7):
+        for name in y_tr:
+            r = probe(fx_tr[k], y_tr[name][0], fx_te[k], y_te[name][0], tr.episode, classify=y_tr[name][1])
+            fair[layer][name].append(r["score"])
+    print(f"tower trained at layer {layer} (200 steps), held-out retrieval top-1 {m_info['heldout']['top1']:.3f}")
+    print("layer  " + "  ".join(f"{n:>11}" for n in fair[layer]))
+    for k in range(7):
+        print(f"{k:5d}  " + "  ".join(f"{fair[layer][n][k]:11.3f}" for n in fair[layer]))
+print("quick mode: skipped" if QUICK else "")
+
+# %% [markdown]
 # ## 7. The verdict on "a middle layer beats the last layer and is faster"
 
 
@@ -300,8 +327,10 @@ def verdict(res, label):
     )
 
 
-verdict(results, "pretrained tower (loss at layer 3)")
+verdict(results, "pretrained tower (loss at layer 3, 600 steps)")
 verdict(control_results, "untrained tower (control)")
+for layer, res in fair.items():
+    verdict(res, f"tower with its loss at layer {layer} (200 steps)")
 
 # %% [markdown]
 # ## 8. Language understanding: held-out paraphrases
@@ -371,12 +400,9 @@ print("wrote", FIG / "01_paraphrase_similarity.png")
 #    facts does the wrist view carry better than the static view?
 # 3. Fill in `tokens_for` below: the sequence length N for a given number of tokens per view and
 #    instruction word pieces. The cell checks it against `VLM.layout`.
-# 4. The fair middle-layer test: pretrain two towers with the same budget, one with its loss at
-#    layer 3 and one at layer 6 (`trivla-min train-vlm --data data/mt10_dev --preset cpu --steps 200
-#    --select-layer 3 --out runs/vlm_s200_l3 --threads 1`, then `--select-layer 6 --out
-#    runs/vlm_s200_l6`; about 10 and 15 minutes on an idle 2-core machine), load them with
-#    `trivla_min.vlm_train.load_vlm` and rerun section 6 on both. Does layer 3 still win for the
-#    tower trained at layer 6?
+# 4. Cast the model to bf16 (`measure(full, range(7), dtype=torch.bfloat16)` in section 5, and
+#    `full.to(torch.bfloat16)` before `pooled_layers`): how much CPU time does it save per call, and
+#    do the layer-3 probe scores move?
 
 
 # %%
