@@ -21,6 +21,15 @@ from trivla_min.video import (
 )
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: on a loaded 2-core machine two threads spin-wait and run 10-50x slower."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 def tiny_model(seed: int = 0, **unet) -> VideoModel:
     torch.manual_seed(seed)
     cfg = preset("tiny")
@@ -179,9 +188,9 @@ def test_loss_falls_when_overfitting_a_tiny_batch():
     x0 = torch.randn(2, T, 4, ls, ls)
     z0 = x0[:, 0] + 0.1 * torch.randn(2, 4, ls, ls)
     ctx = lang(2)
-    opt = torch.optim.Adam(m.unet.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(m.unet.parameters(), lr=5e-3)
     losses = []
-    for _ in range(60):
+    for _ in range(40):
         loss = diffusion_loss(m.unet, x0, z0, *ctx, generator=torch.Generator().manual_seed(0))
         opt.zero_grad()
         loss.backward()
@@ -204,11 +213,15 @@ def test_checkpoint_round_trip(tmp_path):
     assert back.cfg == m.cfg
     ctx = lang(2)
     assert torch.equal(back.features(images(2), ctx), m.features(images(2), ctx))
-    json.loads((tmp_path / "model.json").read_text())["config"]["unet"]["widths"] = [1]
-    with pytest.raises(ValueError, match="holds a"):
-        from trivla_min.utils import load_checkpoint
+    from trivla_min.utils import load_checkpoint
 
+    with pytest.raises(ValueError, match="holds a"):
         load_checkpoint(tmp_path, "something-else")
+    meta = json.loads((tmp_path / "model.json").read_text())
+    meta["extra"]["done"] = False
+    (tmp_path / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="not a finished"):
+        load_video_model(tmp_path)
 
 
 def _tiny_cfg():

@@ -150,6 +150,7 @@ class VideoConfig:
             self.autoencoder = AutoencoderConfig(**_tuples(self.autoencoder))
         if isinstance(self.unet, dict):
             self.unet = VideoUNetConfig(**_tuples(self.unet))
+        self.data_tasks = tuple(self.data_tasks)  # JSON gives a list
         _check_positive(self, "video_stride", "sample_steps", "ae_batch", "unet_batch", "save_every")
         _check_positive(self, "max_text_tokens")
         if self.ae_steps < 0 or self.unet_steps < 0:
