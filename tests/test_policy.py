@@ -211,6 +211,9 @@ def test_train_resume_and_load(tiny_dataset, tmp_path):
     full.reset(seed=1)
     again.reset(seed=1)
     np.testing.assert_array_equal(full.predict_action_chunk(obs, INSTR), again.predict_action_chunk(obs, INSTR))
+    # the re-planning interval is inference-only: changing it loads the same weights
+    replan = train(tiny_dataset, tmp_path / "a", cfg, policy_overrides={"n_action_steps": 3}, quiet=True)
+    assert replan.config.n_action_steps == 3 and len(read_jsonl(tmp_path / "a" / "metrics.jsonl")) == rows
     loaded = policy_from_checkpoint(tmp_path / "a")
     assert loaded.action_norm.to_dict() == full.action_norm.to_dict()
     with pytest.raises(ValueError, match="different config"):

@@ -66,7 +66,7 @@ class PolicyConfig:
     cnn_channels: tuple[int, ...] = (16, 32, 64, 128)  # stride-2 stages: 64 px -> 4 x 4 tokens per view
     instruction_dim: int = 384  # all-MiniLM-L6-v2 sentence embedding (trivla_min.text)
     vl_dim: int = 384  # width of Q_vl from System 2 (projected to D)
-    n_action_steps: int = 8  # actions executed per chunk before re-planning (measured: docs/POLICY.md)
+    n_action_steps: int = 5  # actions executed per chunk before re-planning; 5 >= 8, 10 on MT10 (docs/POLICY.md)
     shift_augment: int = 4  # random shift of +-k pixels at training (DrQ; diffusion_policy crops)
     head: dict = field(default_factory=dict)  # DiTConfig overrides on top of the preset
     video_former: dict = field(default_factory=dict)  # VideoFormerConfig overrides on top of the preset

@@ -201,8 +201,16 @@ def _load_optimizer_tensors(opt: torch.optim.Optimizer, tensors: dict) -> None:
     opt.load_state_dict(sd)
 
 
+INFERENCE_ONLY = ("n_action_steps",)  # policy fields that do not change training
+
+
 def _same(saved: dict, current: dict) -> bool:
-    return saved == current
+    """Configs equal up to inference-only policy fields (changing those needs no retraining)."""
+
+    def strip(c: dict) -> dict:
+        return {**c, "policy": {k: v for k, v in (c["policy"] or {}).items() if k not in INFERENCE_ONLY}}
+
+    return strip(saved) == strip(current)
 
 
 def train(
@@ -229,7 +237,9 @@ def train(
             {"policy": saved_cfg, "train": extra.get("train_config")}, {k: configs[k] for k in ("policy", "train")}
         ):
             say(f"{out} holds a finished policy with this config: loading it, no training")
-            return _attach(policy_from_checkpoint(out), sources)
+            policy = policy_from_checkpoint(out)
+            policy.config.n_action_steps = pcfg.n_action_steps  # inference-only: the caller's value
+            return _attach(policy, sources)
         raise ValueError(f"{out} holds a finished policy trained with a different config; choose a new --out")
 
     dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
