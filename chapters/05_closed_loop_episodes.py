@@ -1,0 +1,202 @@
+# %% [markdown]
+# # Chapter 05: closed-loop episodes, seen in rerun and viser
+#
+# **What this reproduces from the paper.** The paper's success rates come from closed-loop
+# rollouts: the policy sees a frame, predicts a 10-step action chunk, executes part of it, sees
+# again. This chapter runs such rollouts on MetaWorld's *held-out* variations (40-49, never in a
+# demonstration) and looks at them the way people in this field debug policies: both camera
+# views, every predicted chunk drawn as an end-effector path next to the path the arm really took.
+#
+# **Goals.**
+# 1. Load (or train) a policy and run it closed-loop with `trivla_min.evaluate`.
+# 2. Read the result the way the evaluation reports it: success with a 95% interval, lengths,
+#    per-system latency.
+# 3. Record an episode for rerun (`.rrd`) and as a self-contained viser page (`.html`), and check
+#    both files.
+#
+# **Prerequisites.** Chapters 00 and 03. A trained policy run directory in `TRIVLA_POLICY`
+# (from `trivla-min train-policy` or chapter 04) gives meaningful rollouts; without it, the
+# chapter trains a small policy itself (quick mode: a few seconds, untrained in all but name).
+#
+# **Runtime on a 2-core CPU.** About 1 minute in quick mode; about 10 minutes otherwise (a
+# small policy is trained on three tasks unless `TRIVLA_POLICY` is set).
+#
+# **What you should see.** A success table, a figure of executed and predicted hand paths, an
+# `.rrd` file that `rerun rrd verify` accepts and an HTML page you can open in any browser.
+
+# %%
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from trivla_min.utils import seed_everything
+
+QUICK = os.environ.get("TRIVLA_QUICK", "0") == "1"
+OUT = Path(os.environ.get("TRIVLA_OUT", "runs"))
+FIG = Path("figures/out")
+FIG.mkdir(parents=True, exist_ok=True)
+seed_everything(0)
+torch.set_num_threads(1)
+print(f"quick mode: {QUICK}; artefacts in {OUT}/")
+
+# %% [markdown]
+# ## 1. A policy: load one, or train a small one
+#
+# `train` is train-or-load: if the run directory already holds a finished policy with the same
+# configuration, it is loaded and nothing is trained.
+
+# %%
+from data_tools.make_demos import main as make_demos  # noqa: E402
+from trivla_min.policy_train import train, train_config  # noqa: E402
+
+TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
+policy_dir = os.environ.get("TRIVLA_POLICY")
+if policy_dir and (Path(policy_dir) / "model.json").is_file():
+    print("using the trained policy in", policy_dir)
+else:
+    data_dir = OUT / ("ch05_data_quick" if QUICK else "ch05_data")
+    n_eps = 2 if QUICK else 15
+    assert make_demos(["--tasks", ",".join(TASKS), "--episodes-per-task", str(n_eps), "--out", str(data_dir)]) == 0
+    cfg = train_config("tiny", steps=30) if QUICK else train_config("cpu", steps=1500)
+    policy_dir = OUT / ("ch05_policy_quick" if QUICK else "ch05_policy")
+    train(data_dir, policy_dir, cfg)
+    print("policy in", policy_dir, "(quick mode: barely trained, expect failures)" if QUICK else "")
+
+# %% [markdown]
+# ## 2. Closed-loop evaluation on held-out variations
+#
+# `evaluate` runs each task in its own worker process (both cores), plans episodes on the
+# held-out variations with seeded flow noise, and returns a summary. Success is counted at the
+# first step MetaWorld reports it.
+
+# %%
+from trivla_min.evaluate import evaluate, markdown  # noqa: E402
+
+episodes = 2 if QUICK else 10
+max_steps = 60 if QUICK else 300
+summary, records, log = evaluate(policy_dir, TASKS, episodes, seed=0, max_steps=max_steps, workers=2,
+                                 record_first=True)  # fmt: skip
+meta = {"ckpt": str(policy_dir), "episodes_per_task": episodes, "seed": 0, "n_action_steps": "default",
+        "max_steps": max_steps, "command": "evaluate(...) in chapter 05", "note": "chapter 05 run"}  # fmt: skip
+print(markdown(summary, meta))
+
+# %% [markdown]
+# **Question:** with 10 episodes per task, how much can a success rate be trusted?
+# **Answer:** little. A task that succeeds 7 times in 10 has a 95% Wilson interval of about
+# 0.40-0.89: the evaluation prints intervals so that nobody reads a 0.1 difference as a result.
+
+# %%
+for r in records[:5]:
+    print(f"{r['task']:<22} variation {r['variation']}  {r['instruction']!r:<45} "
+          f"success={r['success']}  steps={r['steps']}  chunks={r['chunks']}")  # fmt: skip
+
+# %% [markdown]
+# ## 3. What the policy predicted, against what the arm did
+#
+# The first episode was recorded step by step into an `EpisodeLog`: frames, state, actions, the
+# MuJoCo state, and every predicted chunk converted to a hand path (q_t + 1 cm x cumulative
+# actions, MetaWorld's action scale). Drawn from above and from the side:
+
+# %%
+ee = log.ee_path()  # (L, 3) executed hand positions
+fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), gridspec_kw={"width_ratios": [1, 1, 1.2]})
+for ax, (i, j, name) in zip(axes[:2], [(0, 1, "top (x, y)"), (1, 2, "side (y, z)")]):
+    ax.plot(ee[:, i], ee[:, j], "-", color="tab:blue", lw=2, label="executed")
+    for k, (_t, path) in enumerate(sorted(log.predicted_paths.items())):
+        ax.plot(path[:, i], path[:, j], "-", color="tab:orange", alpha=0.8, lw=1, label="predicted" if k == 0 else None)
+        ax.plot(path[0, i], path[0, j], "o", color="tab:orange", ms=3)
+    ax.set_title(name, fontsize=9), ax.set_aspect("equal", adjustable="datalim"), ax.legend(fontsize=7)
+t_mid = len(log) // 2
+axes[2].imshow(np.concatenate([log.static[t_mid], log.wrist[t_mid]], axis=1))
+axes[2].set_title(f"step {t_mid}: static | wrist", fontsize=9), axes[2].axis("off")
+fig.suptitle(f"{log.task}, held-out variation {log.variation}: '{log.instruction}' "
+             f"({'success' if log.succeeded else 'failure'} in {len(log)} steps)", fontsize=9)  # fmt: skip
+fig.tight_layout()
+fig.savefig(FIG / "05_paths.png", dpi=110)
+plt.close(fig)
+print("wrote", FIG / "05_paths.png", "|", len(log.predicted_paths), "chunks predicted over", len(log), "steps")
+
+# %% [markdown]
+# ## 4. rerun: a recording to scrub through
+#
+# `record_rrd` logs the episode on a `step` timeline (camera views, state and action plots, the
+# 3-D scene, executed and predicted paths) with a default layout, and saves it without opening a
+# viewer. Open it later with `rerun FILE.rrd`.
+
+# %%
+from trivla_min.viz_rerun import read_rrd_summary, record_rrd  # noqa: E402
+
+rrd = record_rrd(log, OUT / "ch05_episode.rrd")
+ok = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)], capture_output=True)
+print(rrd, f"{rrd.stat().st_size / 1e6:.1f} MB", "| rerun rrd verify:", "ok" if ok.returncode == 0 else "FAILED")
+assert ok.returncode == 0
+entities = read_rrd_summary(rrd)
+print(len(entities), "entity paths, e.g.", sorted(entities)[:6])
+
+# %% [markdown]
+# ## 5. viser: the 3-D scene in a page that needs no Python
+#
+# `export_html` rebuilds the MuJoCo scene (every geom as a mesh), poses it at every step from the
+# recorded simulator state, draws the paths and the camera frustums with their images, and writes
+# one self-contained page. For a live server instead (on 127.0.0.1 unless you say otherwise):
+# `from trivla_min.viz_viser import serve; serve(log, port=8080, block=True)`.
+
+# %%
+from trivla_min.viz_viser import export_html  # noqa: E402
+
+html = export_html(log, OUT / "ch05_episode.html")
+print(html, f"{html.stat().st_size / 1e6:.1f} MB")
+
+# %%
+from trivla_min.screenshot import find_chromium, screenshot_html  # noqa: E402
+
+if not QUICK and find_chromium():
+    png = screenshot_html(html, FIG / "05_viser.png", size=(900, 640), wait_s=25)
+    print("screenshot of the page:", png)
+else:
+    print("screenshot skipped", "(quick mode)" if QUICK else "(no chromium found)")
+
+# %% [markdown]
+# ## Summary
+#
+# - Evaluation is closed-loop on held-out variations, with seeded noise, intervals, lengths and
+#   per-system latency; a few episodes per task give wide intervals.
+# - Every predicted chunk can be drawn as a hand path: where the prediction and the executed path
+#   part, the policy was surprised by the world (or the world by the policy).
+# - rerun recordings and viser pages are files: they travel with a bug report.
+#
+# ## Exercises
+#
+# 1. Rerun the evaluation with `n_action_steps=5` (re-plan twice per chunk). Does success change?
+#    What does it cost in latency per executed action?
+# 2. Evaluate with held-out phrasings: `evaluate(..., instructions={t: list(heldout_instructions(t))
+#    for t in TASKS})` (`trivla_min.language`). Which tasks does a rephrasing break?
+# 3. Fill in `path_error` below: the mean distance (m) between each predicted path's *second*
+#    point and the executed hand position one step later. The cell checks your answer.
+
+
+# %%
+def path_error(log) -> float:
+    # YOUR CODE HERE; return None to skip the check
+    return None
+
+
+answer = path_error(log)
+if answer is not None:
+    ee = log.ee_path()
+    expected = float(np.mean([np.linalg.norm(p[1] - ee[t + 1]) for t, p in log.predicted_paths.items()
+                              if t + 1 < len(ee)]))  # fmt: skip
+    assert abs(answer - expected) < 1e-6, f"got {answer}, expected {expected}"
+    print("correct:", answer)
+else:
+    print("exercise 3 not attempted")
