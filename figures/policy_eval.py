@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     ax.set_ylabel("success rate (95% Wilson CI)")
     n = runs[0]["overall"]["episodes"] // max(1, len(tasks))
     ax.set_title(f"closed loop on held-out variations, {n} episodes per task")
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=120)
