@@ -156,7 +156,8 @@ np.savez_compressed(RUN / "fig_video_one_step.npz", **ex)
 atomic_write_json(RUN / "fig_video_one_step.json", info)
 from runpy import run_path
 
-run_path("figures/fig_video_one_step.py", run_name="fig")["main"](["--run", str(RUN)])
+out_png = FIG / ("video_one_step_quick.png" if QUICK else "video_one_step.png")
+run_path("figures/fig_video_one_step.py", run_name="fig")["main"](["--run", str(RUN), "--out", str(out_png)])
 
 # %% [markdown]
 # ## 5. Future-frame error against copying the current frame
