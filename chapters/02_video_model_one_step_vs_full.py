@@ -17,8 +17,8 @@
 # **Prerequisites.** Chapter 1 (the data); a dataset at `$TRIVLA_DATA` (default `data/mt10_dev`:
 # `python -m data_tools.make_demos --suite mt10 --episodes-per-task 10 --out data/mt10_dev`).
 #
-# **Runtime on the 2-core CPU.** Default (`cpu` preset): training about 15-40 min the first time
-# (600 autoencoder + 1000 UNet steps; it depends on how loaded the machine is), then it loads from
+# **Runtime on the 2-core CPU.** Default (`cpu` preset): training about 20-55 min the first time
+# (600 autoencoder + 1000 UNet steps; 54 min was measured on a heavily shared machine), then it loads from
 # `runs/video_cpu` and the chapter takes about 3-5 minutes. Quick mode (`TRIVLA_QUICK=1`): the
 # `tiny` preset with a few dozen steps, under 2 minutes; **its numbers and pictures are not
 # meaningful** (an untrained model), it only checks that everything runs.
