@@ -17,14 +17,16 @@
 # **Prerequisites.** Chapter 1 (the data); a dataset at `$TRIVLA_DATA` (default `data/mt10_dev`:
 # `python -m data_tools.make_demos --suite mt10 --episodes-per-task 10 --out data/mt10_dev`).
 #
-# **Runtime on the 2-core CPU.** Default (`cpu` preset): training about 20-55 min the first time
-# (600 autoencoder + 1000 UNet steps; 54 min was measured on a heavily shared machine), then it loads from
-# `runs/video_cpu` and the chapter takes about 3-5 minutes. Quick mode (`TRIVLA_QUICK=1`): the
-# `tiny` preset with a few dozen steps, under 2 minutes; **its numbers and pictures are not
-# meaningful** (an untrained model), it only checks that everything runs.
+# **Runtime on the 2-core CPU.** Default (`cpu` preset): training about 20-55 min the first
+# time (600 autoencoder + 1000 UNet steps; 54 min was measured on a heavily shared machine),
+# then it loads from `runs/video_cpu` and the chapter takes about 5-6 minutes (probes and full
+# sampling). Quick mode (`TRIVLA_QUICK=1`): the `tiny` preset with a few dozen steps on 2 tasks,
+# under 2 minutes; **its numbers and pictures are not meaningful** (an untrained model), it
+# only checks that everything runs.
 #
-# **What you should see.** Full predictions in which the arm moves where the truth moves; one-step
-# predictions that are blurrier but already displaced in the same direction; F_p maps that change
+# **What you should see.** Blurry predictions that put the arm where the truth has it, with a
+# future-frame error well below copying the current frame; one-step predictions close to the
+# full ones (here the full samples are barely sharper: a small model, minutes of training); F_p maps that change
 # over the T frames; one step about N times cheaper than full sampling.
 
 # %%
