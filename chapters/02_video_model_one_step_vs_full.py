@@ -26,7 +26,7 @@
 #
 # **What you should see.** Blurry predictions that put the arm where the truth has it, with a
 # future-frame error well below copying the current frame; one-step predictions close to the
-# full ones (here the full samples are barely sharper: a small model, minutes of training); F_p maps that change
+# full ones (here the full samples are barely sharper: a small model, a short run); F_p maps that change
 # over the T frames; one step about N times cheaper than full sampling.
 
 # %%
