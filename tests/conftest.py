@@ -9,6 +9,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRIVLA_QUICK", "1")
 
 import pytest
+import torch
+
+# One intra-op thread: on a 2-core machine two threads are rarely faster for the tiny models of
+# the tests, and when the second core is busy they can be many times slower.
+torch.set_num_threads(1)
 
 TINY_TASKS = "reach,button-press-topdown"
 
