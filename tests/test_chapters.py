@@ -30,10 +30,17 @@ def test_chapter_has_the_house_format(chapter):
     assert kinds.count("code") >= 5 and kinds.count("markdown") >= kinds.count("code") // 2
 
 
+@pytest.fixture(scope="module")
+def runs_dir(tmp_path_factory):
+    """One artefact directory for all chapters, run in order, as a reader runs them (a chapter may
+    use what an earlier one made, e.g. chapter 00's dataset)."""
+    return tmp_path_factory.mktemp("chapter_runs")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("chapter", CHAPTERS, ids=lambda p: p.stem)
-def test_chapter_runs_in_quick_mode(chapter, tmp_path):
-    env = dict(os.environ, TRIVLA_QUICK="1", TRIVLA_OUT=str(tmp_path / "runs"), MPLBACKEND="Agg")
+def test_chapter_runs_in_quick_mode(chapter, runs_dir):
+    env = dict(os.environ, TRIVLA_QUICK="1", TRIVLA_OUT=str(runs_dir), MPLBACKEND="Agg")
     r = subprocess.run([sys.executable, str(chapter)], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=600)  # fmt: skip
     assert r.returncode == 0, f"{chapter.name} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
