@@ -122,7 +122,7 @@ env.close()
 env = MetaWorldEnv("pick-place", image_size=64)
 obs, _ = env.reset(variation=3)
 frames, states, actions = [obs["static"]], [obs["state"]], []
-for t in range(200):
+for t in range(200):  # noqa: B007 - t is read after the loop
     a = env.expert_action()
     obs, reward, success, truncated, info = env.step(a)
     frames.append(obs["static"])
