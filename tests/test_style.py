@@ -1,0 +1,38 @@
+"""The tree stays ruff-clean and free of generated files (CI enforces what the README promises)."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _ruff() -> list[str]:
+    exe = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
+    if exe is None:
+        pytest.fail("ruff is not installed (pip install -e '.[dev]')")
+    return [exe]
+
+
+def test_ruff_check_is_clean():
+    r = subprocess.run([*_ruff(), "check", "."], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_ruff_format_is_clean():
+    r = subprocess.run([*_ruff(), "format", "--check", "."], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_no_notebooks_or_generated_artefacts_tracked():
+    r = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip("not a git checkout")
+    files = r.stdout.split()
+    bad = [f for f in files if f.endswith((".ipynb", ".rrd", ".safetensors", ".npy", ".mp4", ".viser"))]
+    assert not bad, f"generated files are tracked: {bad}"
+    big = [f for f in files if (ROOT / f).is_file() and (ROOT / f).stat().st_size > 300_000]
+    assert not big, f"files over 300 kB are tracked: {big}"
