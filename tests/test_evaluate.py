@@ -105,3 +105,72 @@ def test_record_flags(tiny_ckpt, tmp_path, capsys):
         assert rc == 0 and rrd.is_file() and rrd.stat().st_size > 0
     else:
         assert rc == 2 and "viewers not installed" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# s2s3 end to end: tiny System 2/3 runs -> train-policy CLI -> eval CLI re-attaches them
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_sources(tiny_dataset, tmp_path_factory):
+    """Tiny System 3 and System 2 runs trained here for a few steps (seconds)."""
+    import dataclasses
+
+    from trivla_min.utils import torch_threads
+    from trivla_min.video import preset
+    from trivla_min.video_train import train_or_load_video
+    from trivla_min.vlm_train import train_or_load_vlm
+
+    root = tmp_path_factory.mktemp("sources")
+    with torch_threads(1):
+        train_or_load_video(tiny_dataset, dataclasses.replace(preset("tiny"), ae_steps=4, unet_steps=4),
+                            root / "video", verbose=False)  # fmt: skip
+        train_or_load_vlm(tiny_dataset, "tiny", root / "vlm", steps=3)
+    return root / "video", root / "vlm"
+
+
+def test_s2s3_train_and_eval_reattach_sources(tiny_dataset, tiny_sources, tmp_path, capsys):
+    from trivla_min.policy import load_policy_with_sources
+    from trivla_min.policy_train import main as train_main
+    from trivla_min.utils import load_checkpoint
+
+    video, vlm = tiny_sources
+    run = tmp_path / "s2s3"
+    args = ["--data", str(tiny_dataset), "--variant", "s2s3", "--video", str(video), "--vlm", str(vlm),
+            "--preset", "tiny", "--steps", "3", "--out", str(run)]  # fmt: skip
+    assert train_main(args) == 0
+    assert "building the condition cache" in capsys.readouterr().out
+    info = json.loads((run / "condition_cache" / "cache.json").read_text())
+    assert set(info["keys"]) == {"F_p_static", "F_p_wrist", "Q_vl", "Q_vl_mask"}
+    _, cfg, extra = load_checkpoint(run, "trivla-policy")
+    assert extra["sources"]["video"]["path"] == str(video.resolve())
+    assert extra["sources"]["vlm"]["path"] == str(vlm.resolve())
+    vs = json.loads((video / "model.json").read_text())["config"]["unet"]
+    assert cfg["video_former"]["frames"] == vs["frames"] and cfg["video_former"]["feature_size"] == vs["feature_size"]
+    assert cfg["vl_dim"] == 32  # tiny VLM's LM width, inferred from the loaded module
+    assert train_main(args) == 0  # finished: cache reused, nothing trained
+    out = capsys.readouterr().out
+    assert "reusing the condition cache" in out and "loading it, no training" in out
+
+    policy = load_policy_with_sources(run)
+    assert set(policy.sources) == {"video", "vlm"}
+    res_dir = tmp_path / "eval"
+    rc = ev.main(["--ckpt", str(run), "--tasks", "reach", "--episodes-per-task", "1", "--max-steps", "6",
+                  "--workers", "1", "--out", str(res_dir)])  # fmt: skip
+    assert rc == 0
+    res = json.loads((res_dir / "results.json").read_text())
+    for part in ("system3", "system2", "video_former", "head"):
+        assert res["latency_ms"][part]["n"] >= 1, part
+
+    moved = tmp_path / "vlm_moved"
+    vlm.rename(moved)
+    try:
+        assert ev.main(["--ckpt", str(run), "--tasks", "reach", "--episodes-per-task", "1", "--max-steps", "2",
+                        "--workers", "1", "--out", str(tmp_path / "e2")]) == 2  # fmt: skip
+        assert "missing now" in capsys.readouterr().err
+        rc = ev.main(["--ckpt", str(run), "--tasks", "reach", "--episodes-per-task", "1", "--max-steps", "2",
+                      "--workers", "1", "--vlm", str(moved), "--out", str(tmp_path / "e3")])  # fmt: skip
+        assert rc == 0  # --vlm override
+    finally:
+        moved.rename(vlm)

@@ -237,3 +237,53 @@ def test_condition_cache_round_trip(tiny_dataset, tmp_path):
                       "Q_vl", "Q_vl_mask")}  # fmt: skip
     assert torch.isfinite(p(batch))  # the policy reads the cached outputs from the batch
     assert read_json_roundtrip({"a": (1, 2)}) == {"a": [1, 2]}
+
+
+class _VarLengthVLM(torch.nn.Module):
+    """Q_vl whose length grows with the instruction (as the real VLM's text tokens do)."""
+
+    def forward(self, static, wrist, instructions):
+        n = 3 + max(len(t.split()) for t in instructions)
+        q = torch.ones(static.shape[0], n, 384)
+        mask = torch.zeros(static.shape[0], n, dtype=torch.bool)
+        for i, t in enumerate(instructions):
+            mask[i, : 3 + len(t.split())] = True
+        return q, mask
+
+
+def test_condition_cache_pads_variable_length_q_vl(tiny_dataset, tmp_path):
+    from types import SimpleNamespace
+
+    from trivla_min.dataset import DemoWindows, WindowConfig
+    from trivla_min.policy_train import CachedWindows, cache_matches
+
+    windows = DemoWindows(tiny_dataset, WindowConfig(with_video=False), episodes_per_task=1)
+    texts = sorted({e["instruction"] for e in windows.data.episodes})
+    assert len({len(t.split()) for t in texts}) > 1  # the two tasks' instructions differ in length
+    meta = {"sources": {"vlm": "fake"}}
+    build_condition_cache(windows, SimpleNamespace(sources={"vlm": _VarLengthVLM()}), tmp_path / "c", 16, meta)
+    cached = CachedWindows(windows, tmp_path / "c")
+    n_max = 3 + max(len(t.split()) for t in texts)
+    for i in (0, len(windows) - 1):
+        item = cached[i]
+        assert item["Q_vl"].shape == (n_max, 384)
+        assert int(item["Q_vl_mask"].sum()) == 3 + len(item["instruction"].split())
+    assert cache_matches(tmp_path / "c", windows, meta)
+    assert not cache_matches(tmp_path / "c", windows, {"sources": {"vlm": "other"}})
+
+
+def test_source_errors_name_what_is_missing(tiny_dataset, tmp_path):
+    from trivla_min.policy import load_policy_with_sources, source_identity
+    from trivla_min.policy_train import main, train_with_sources
+
+    with pytest.raises(ValueError, match="pass --video RUN"):
+        train_with_sources(tiny_dataset, tmp_path / "r", train_config("tiny", variant="s3"))
+    with pytest.raises(FileNotFoundError, match="no finished model"):
+        source_identity("video", tmp_path / "nope")
+    assert main(["--data", str(tiny_dataset), "--variant", "s2s3", "--video", str(tmp_path / "nope"),
+                 "--vlm", str(tmp_path / "nope"), "--preset", "tiny", "--out", str(tmp_path / "r")]) == 2  # fmt: skip
+    assert main(["--data", str(tiny_dataset), "--video", str(tmp_path), "--preset", "tiny",
+                 "--out", str(tmp_path / "r")]) == 2  # policy_only takes no sources  # fmt: skip
+    run = tmp_path / "p"
+    train(tiny_dataset, run, train_config("tiny", steps=2), quiet=True)
+    assert load_policy_with_sources(run).sources == {}  # policy_only: nothing to attach

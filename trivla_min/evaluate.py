@@ -77,14 +77,14 @@ def plan_episodes(task: str, episodes: int, seed: int, phrasings: list[str] | No
 _POLICY = {}
 
 
-def _load_policy(ckpt: str, n_action_steps: int | None):
+def _load_policy(ckpt: str, n_action_steps: int | None, video: str | None = None, vlm: str | None = None):
+    """The checkpoint's policy with its frozen System 2/3 re-attached (recorded runs, or overrides)."""
+    from trivla_min.policy import load_policy_with_sources
 
-    from trivla_min.policy import policy_from_checkpoint
-
-    key = (ckpt, n_action_steps)
+    key = (ckpt, n_action_steps, video, vlm)
     if key not in _POLICY:
         _POLICY.clear()
-        policy = policy_from_checkpoint(ckpt)
+        policy = load_policy_with_sources(ckpt, video=video, vlm=vlm)
         if n_action_steps is not None:
             if not 1 <= n_action_steps <= policy.config.head["chunk"]:
                 raise ValueError(f"--n-action-steps must be in 1..{policy.config.head['chunk']}, got {n_action_steps}")
@@ -126,7 +126,7 @@ def _worker(job: dict) -> dict:
     torch.set_num_threads(1)
     from trivla_min.env import MetaWorldEnv
 
-    policy = _load_policy(job["ckpt"], job["n_action_steps"])
+    policy = _load_policy(job["ckpt"], job["n_action_steps"], job.get("video"), job.get("vlm"))
     if "instruction" in policy.config.encoders:  # load MiniLM and embed before timing
         policy.instructions(sorted({p["instruction"] for p in job["plans"]}))
     policy.timer.clear()
@@ -227,8 +227,13 @@ def evaluate(
     workers: int = 2,
     n_action_steps: int | None = None,
     record_first: bool = False,
+    video: str | Path | None = None,
+    vlm: str | Path | None = None,
 ) -> tuple[dict, list[dict], object]:
-    """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None)."""
+    """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None).
+
+    ``video`` / ``vlm``: System 3 / 2 run directories overriding those recorded in an s3 / s2s3
+    checkpoint (by default the recorded ones are re-attached)."""
     if episodes_per_task < 1:
         raise ValueError(f"episodes per task must be >= 1, got {episodes_per_task}")
     if not 1 <= max_steps <= 500:
@@ -236,12 +241,15 @@ def evaluate(
     ckpt = str(Path(ckpt).resolve())
     if not (Path(ckpt) / "model.json").is_file():
         raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing): train it with train-policy")
+    video, vlm = (str(Path(v).resolve()) if v is not None else None for v in (video, vlm))
+    _POLICY.clear()  # load afresh: fail here, clearly, if a recorded System 2/3 run is missing now
+    _load_policy(ckpt, n_action_steps, video, vlm)
     jobs = []
     for j, task in enumerate(tasks):
         phr = (instructions or {}).get(task)
         plans = plan_episodes(task, episodes_per_task, seed, phr)
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
-                     "plans": plans, "record": record_first and j == 0})  # fmt: skip
+                     "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm})  # fmt: skip
     t0 = time.perf_counter()
 
     def report(r: dict) -> dict:
@@ -313,6 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record-rrd", type=Path, help="record the first episode as a rerun .rrd")
     p.add_argument("--record-html", type=Path, help="record the first episode as a viser HTML page")
     p.add_argument("--out", type=Path, help="results directory (default: CKPT/eval_<tasks>_s<seed>)")
+    p.add_argument("--video", type=Path, help="System 3 run overriding the one recorded in an s3/s2s3 checkpoint")
+    p.add_argument("--vlm", type=Path, help="System 2 run overriding the one recorded in an s2s3 checkpoint")
     args = p.parse_args(argv)
     try:
         tasks = resolve_tasks(args.suite, args.tasks)
@@ -324,8 +334,13 @@ def main(argv: list[str] | None = None) -> int:
     name = args.suite or ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
     out = args.out or args.ckpt / f"eval_{name}_s{args.seed}"
     t0 = time.perf_counter()
-    summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions, args.max_steps,
-                                      args.workers, args.n_action_steps, recorders is not None)  # fmt: skip
+    try:
+        summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
+                                          args.max_steps, args.workers, args.n_action_steps, recorders is not None,
+                                          video=args.video, vlm=args.vlm)  # fmt: skip
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     wall = time.perf_counter() - t0
     from trivla_min.policy import policy_from_checkpoint
 

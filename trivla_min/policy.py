@@ -450,3 +450,104 @@ def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
     policy.set_normalizers(Normalizer.from_stats(norm["state"]), Normalizer.from_stats(norm["action"]))
     policy.eval()
     return policy
+
+
+# ---------------------------------------------------------------------------------------------
+# Frozen System 2 / 3 sources from their run directories
+# ---------------------------------------------------------------------------------------------
+
+SOURCE_KINDS = {"video": "System 3 (trivla-min train-video)", "vlm": "System 2 (trivla-min train-vlm)"}
+
+
+def source_identity(kind: str, run_dir) -> dict:
+    """{kind, path (resolved), config_sha256} of a finished System 2/3 run: what a policy
+    checkpoint records so that evaluation re-attaches the same frozen module."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    if kind not in SOURCE_KINDS:
+        raise ValueError(f"source kind must be one of {sorted(SOURCE_KINDS)}, got {kind!r}")
+    path = Path(run_dir).resolve()
+    meta_file = path / "model.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{SOURCE_KINDS[kind]} run {path} has no finished model (model.json missing)")
+    config = json.loads(meta_file.read_text()).get("config")
+    sha = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+    return {"kind": kind, "path": str(path), "config_sha256": sha}
+
+
+def load_source(kind: str, run_dir):
+    """The frozen module of a finished run: System 3 VideoModel or System 2 VLM (eval mode)."""
+    source_identity(kind, run_dir)  # clear error if the run is missing or unfinished
+    if kind == "video":
+        from trivla_min.video_train import load_video_model
+
+        model = load_video_model(run_dir)
+    else:
+        from trivla_min.vlm_train import load_vlm
+
+        model = load_vlm(run_dir)[0].freeze()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model.eval()
+
+
+def source_overrides(video=None, vlm=None) -> dict:
+    """PolicyConfig fields that must match the loaded sources: the Video Former's frames T,
+    feature_channels C and feature_size H_p of F_p (System 3), and vl_dim D_vl of Q_vl (System 2)."""
+    out: dict = {}
+    if video is not None:
+        u = video.cfg.unet
+        out["video_former"] = {"frames": u.frames, "feature_channels": u.feature_channels,
+                               "feature_size": u.feature_size}  # fmt: skip
+    if vlm is not None:
+        out["vl_dim"] = vlm.cfg.lm_width
+    return out
+
+
+def load_policy_with_sources(run, video=None, vlm=None, name: str = "model") -> TriVLAPolicy:
+    """:func:`policy_from_checkpoint` plus the frozen System 2/3 recorded in its checkpoint
+    (``extra["sources"]``), re-attached. ``video`` / ``vlm``: run directories that override the
+    recorded ones (their F_p / Q_vl shapes must match the policy's config)."""
+    from pathlib import Path
+
+    from trivla_min.utils import load_checkpoint
+
+    policy = policy_from_checkpoint(run, name=name)
+    _, _, extra = load_checkpoint(run, CHECKPOINT_KIND, name=name)
+    recorded = extra.get("sources") or {}
+    given = {"video": video, "vlm": vlm}
+    loaded = {}
+    for kind in ("video", "vlm"):
+        if kind not in policy.config.encoders:
+            continue
+        if given[kind] is not None:
+            path = Path(given[kind])
+        elif kind in recorded:
+            path = Path(recorded[kind]["path"])
+            if not (path / "model.json").is_file():
+                raise FileNotFoundError(
+                    f"policy {run} was trained on {SOURCE_KINDS[kind]} from {path}, which is missing now "
+                    f"(no model.json there): restore it or pass --{kind} RUN"
+                )
+            now = source_identity(kind, path)["config_sha256"]
+            if now != recorded[kind]["config_sha256"]:
+                raise ValueError(
+                    f"{SOURCE_KINDS[kind]} run {path} has changed since policy {run} was trained (config "
+                    f"{now[:12]} != recorded {recorded[kind]['config_sha256'][:12]}): pass --{kind} to override"
+                )
+        else:
+            raise ValueError(
+                f"policy {run} (variant {policy.config.variant!r}) records no {SOURCE_KINDS[kind]} run: "
+                f"pass --{kind} RUN"
+            )
+        loaded[kind] = load_source(kind, path)
+    want = source_overrides(**loaded)
+    vf = policy.config.video_former
+    for key, v in want.get("video_former", {}).items():
+        if vf[key] != v:
+            raise ValueError(f"System 3 run gives F_p with {key} = {v}, the policy's Video Former expects {vf[key]}")
+    if "vl_dim" in want and want["vl_dim"] != policy.config.vl_dim:
+        raise ValueError(f"System 2 run gives Q_vl of width {want['vl_dim']}, policy expects {policy.config.vl_dim}")
+    return policy.attach_sources(**loaded)

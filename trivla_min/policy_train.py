@@ -117,13 +117,25 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 # ---------------------------------------------------------------------------------------------
 
 
-def build_condition_cache(windows: DemoWindows, policy: TriVLAPolicy, out: str | Path, batch_size: int = 32) -> Path:
+def build_condition_cache(
+    windows: DemoWindows, policy: TriVLAPolicy, out: str | Path, batch_size: int = 32, meta: dict | None = None
+) -> Path:
     """Run the attached System 2/3 sources once over every window; write float16 arrays
     ``out/{F_p_static,F_p_wrist,Q_vl}.npy`` (N, ...), the bool ``Q_vl_mask.npy`` and
-    ``out/cache.json`` (written last, so its presence means complete)."""
+    ``out/cache.json`` (written last, so its presence means complete; ``meta`` is stored in it,
+    e.g. the sources' identities, so that :func:`cache_matches` can tell a reusable cache)."""
     out = Path(out)
+    (out / "cache.json").unlink(missing_ok=True)  # incomplete until rewritten
     out.mkdir(parents=True, exist_ok=True)
     n, arrays = len(windows), {}
+    n_vl = None  # Q_vl length varies with the instruction's word pieces: pad to the longest, mask False
+    if "vlm" in policy.sources and n:
+        first = windows[0]
+        with torch.no_grad():
+            n_vl = max(
+                policy.sources["vlm"](first["static"][None], first["wrist"][None], [text])[0].shape[1]
+                for text in sorted({e["instruction"] for e in windows.data.episodes} | {first["instruction"]})
+            )
     for start in progress(range(0, n, batch_size), desc="condition cache"):
         items = [windows[i] for i in range(start, min(n, start + batch_size))]
         static = torch.stack([it["static"] for it in items])
@@ -136,7 +148,12 @@ def build_condition_cache(windows: DemoWindows, policy: TriVLAPolicy, out: str |
                 outs["F_p_wrist"] = policy.sources["video"].features(wrist, texts)
             if "vlm" in policy.sources:
                 q_vl = policy.sources["vlm"](static, wrist, texts)
-                outs["Q_vl"], outs["Q_vl_mask"] = q_vl if isinstance(q_vl, tuple) else (q_vl, None)
+                q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)
+                if vl_mask is not None and q_vl.shape[1] < n_vl:
+                    pad = n_vl - q_vl.shape[1]
+                    q_vl = torch.nn.functional.pad(q_vl, (0, 0, 0, pad))
+                    vl_mask = torch.nn.functional.pad(vl_mask, (0, pad), value=False)
+                outs["Q_vl"], outs["Q_vl_mask"] = q_vl, vl_mask
         for k, v in outs.items():
             if v is None:
                 continue
@@ -146,8 +163,18 @@ def build_condition_cache(windows: DemoWindows, policy: TriVLAPolicy, out: str |
             arrays[k][start : start + len(items)] = v.numpy().astype(dtype)
     for a in arrays.values():
         a.flush()
-    atomic_write_json(out / "cache.json", {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root)})
+    info = {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root), "meta": meta or {}}
+    atomic_write_json(out / "cache.json", read_json_roundtrip(info))
     return out
+
+
+def cache_matches(cache_dir: str | Path, windows: DemoWindows, meta: dict) -> bool:
+    """True if ``cache_dir`` holds a complete cache of these windows made with this ``meta``."""
+    f = Path(cache_dir) / "cache.json"
+    if not f.is_file():
+        return False
+    info = read_json(f, what="condition cache")
+    return info.get("windows") == len(windows) and info.get("meta") == read_json_roundtrip(meta)
 
 
 class CachedWindows:
@@ -221,21 +248,28 @@ def train(
     sources: dict | None = None,
     quiet: bool = False,
     stop_at: int | None = None,
+    source_info: dict | None = None,
 ) -> TriVLAPolicy | None:
     """Train (or load, or resume) a policy in ``out``; returns the EMA policy in eval mode.
 
-    ``stop_at``: stop after that step without finishing (as a kill would; returns None)."""
+    ``stop_at``: stop after that step without finishing (as a kill would; returns None).
+    ``source_info``: {kind: source_identity(...)} of the frozen System 2/3 runs, saved in the
+    checkpoint's ``extra["sources"]`` (see :func:`train_with_sources`)."""
     out = Path(out)
     pcfg = policy_config(cfg.preset, variant=cfg.variant, **(policy_overrides or {}))
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     configs = {"policy": config_to_dict(pcfg), "train": config_to_dict(cfg), "data": str(Path(data).resolve())}
     configs = read_json_roundtrip(configs)
+    recorded_sources = read_json_roundtrip(source_info or {})
 
     if (out / "model.json").is_file():
         _, saved_cfg, extra = load_checkpoint(out, CHECKPOINT_KIND)
         if _same(
             {"policy": saved_cfg, "train": extra.get("train_config")}, {k: configs[k] for k in ("policy", "train")}
         ):
+            if source_info is not None and extra.get("sources", {}) != recorded_sources:
+                raise ValueError(f"{out} holds a finished policy trained on other System 2/3 runs "
+                                 f"({extra.get('sources')}); choose a new --out")  # fmt: skip
             say(f"{out} holds a finished policy with this config: loading it, no training")
             policy = policy_from_checkpoint(out)
             policy.config.n_action_steps = pcfg.n_action_steps  # inference-only: the caller's value
@@ -262,6 +296,8 @@ def train(
             {"policy": saved_cfg, "train": extra["train_config"]}, {k: configs[k] for k in ("policy", "train")}
         ):
             raise ValueError(f"{out} holds a partial run with a different config; choose a new --out")
+        if source_info is not None and extra.get("sources", {}) != recorded_sources:
+            raise ValueError(f"{out} holds a partial run on other System 2/3 runs; choose a new --out")
         policy.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("raw.")})
         ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
         _load_optimizer_tensors(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")})
@@ -278,7 +314,8 @@ def train(
         tensors.update({f"ema.{k}": v for k, v in ema.items()})
         tensors.update(_optimizer_tensors(opt))
         save_checkpoint(out, tensors, pcfg, STATE_KIND, name="train_state",
-                        extra={"train_config": configs["train"], "step": step, "seconds": elapsed})  # fmt: skip
+                        extra={"train_config": configs["train"], "step": step, "seconds": elapsed,
+                               "sources": recorded_sources})  # fmt: skip
 
     policy.instructions(sorted({e["instruction"] for e in dataset.episodes}))  # load MiniLM once, up front
     policy.train()
@@ -329,10 +366,69 @@ def train(
     final.set_normalizers(windows.state_norm, windows.action_norm)
     extra = {"normalization": norm, "train_config": configs["train"], "data": configs["data"], "steps": cfg.steps,
              "train_seconds": elapsed, "weights": "ema", "windows": len(windows), "episodes": len(dataset),
-             "params": n_params}  # fmt: skip
+             "params": n_params, "sources": recorded_sources}  # fmt: skip
     save_checkpoint(out, final.state_dict(), pcfg, CHECKPOINT_KIND, extra=extra)
     say(f"saved {out / 'model.json'} after {elapsed:.0f} s of training")
     return _attach(final.eval(), sources)
+
+
+def train_with_sources(
+    data: str | Path,
+    out: str | Path,
+    cfg: TrainConfig,
+    video: str | Path | None = None,
+    vlm: str | Path | None = None,
+    policy_overrides: dict | None = None,
+    quiet: bool = False,
+    stop_at: int | None = None,
+) -> TriVLAPolicy | None:
+    """Train an s3 / s2s3 policy on frozen System 3 (``video`` run dir) and System 2 (``vlm``).
+
+    1. load the frozen modules (:func:`trivla_min.policy.load_source`);
+    2. set the Video Former's T, C, H_p and vl_dim from them (:func:`source_overrides`);
+    3. build ``out/condition_cache`` once (F_p^static, F_p^wrist, Q_vl per window), or reuse it
+       if complete and made from the same sources (path + config hash), data and windows;
+    4. :func:`train` on the cache, recording the sources in the checkpoint's ``extra["sources"]``
+       so that :func:`trivla_min.policy.load_policy_with_sources` re-attaches them."""
+    from types import SimpleNamespace
+
+    from trivla_min.policy import load_source, source_identity, source_overrides
+
+    need = [e for e in VARIANTS[cfg.variant] if e in ("video", "vlm")]
+    given = {"video": video, "vlm": vlm}
+    missing = [k for k in need if given[k] is None]
+    if missing:
+        flags = " ".join(f"--{k} RUN" for k in missing)
+        raise ValueError(f"variant {cfg.variant!r} needs the frozen {', '.join(missing)} run(s): pass {flags}")
+    extra_runs = [k for k in ("video", "vlm") if given[k] is not None and k not in need]
+    if extra_runs:
+        raise ValueError(f"variant {cfg.variant!r} does not use {extra_runs}; drop --{' --'.join(extra_runs)}")
+    info = {k: source_identity(k, given[k]) for k in need}
+    sources = {k: load_source(k, given[k]) for k in need}
+    overrides = {**(policy_overrides or {})}
+    inferred = source_overrides(**sources)
+    if "video_former" in inferred:
+        overrides["video_former"] = {**overrides.get("video_former", {}), **inferred["video_former"]}
+    if "vl_dim" in inferred:
+        overrides["vl_dim"] = inferred["vl_dim"]
+    pcfg = policy_config(cfg.preset, variant=cfg.variant, **overrides)
+    dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
+    windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
+    cache = Path(out) / "condition_cache"
+    meta = {"sources": info, "data": str(Path(data).resolve()), "chunk": pcfg.head["chunk"],
+            "episodes_per_task": cfg.episodes_per_task, "fraction": cfg.fraction}  # fmt: skip
+    if cache_matches(cache, windows, meta):
+        if not quiet:
+            print(f"reusing the condition cache {cache}", flush=True)
+    else:
+        if not quiet:
+            print(f"building the condition cache {cache} ({len(windows)} windows, {', '.join(need)})", flush=True)
+        t0 = time.perf_counter()
+        build_condition_cache(windows, SimpleNamespace(sources=sources), cache, meta=meta)
+        if not quiet:
+            print(f"condition cache built in {time.perf_counter() - t0:.0f} s", flush=True)
+    cfg = TrainConfig(**{**config_to_dict(cfg), "condition_cache": str(cache)})
+    return train(data, out, cfg, overrides, sources=sources, quiet=quiet, stop_at=stop_at, source_info=info)
 
 
 def read_json_roundtrip(obj):
@@ -360,19 +456,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a busy 2-core)")
-    p.add_argument("--condition-cache", help="cached System 2/3 outputs (build_condition_cache)")
+    p.add_argument("--video", type=Path, help="System 3 run directory (train-video), for variants s3 and s2s3")
+    p.add_argument("--vlm", type=Path, help="System 2 run directory (train-vlm), for variant s2s3")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
     overrides = {k: v for k, v in given.items() if v is not None}
-    cfg = train_config(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed,
-                       condition_cache=args.condition_cache, **overrides)  # fmt: skip
-    if cfg.variant != "policy_only" and cfg.condition_cache is None:
-        print(f"error: variant {cfg.variant!r} needs System 2/3 outputs. Their loaders are not wired into this "
-              "command yet: build a --condition-cache with build_condition_cache() from the real modules, "
-              "or use the Python API train(..., sources=...)", file=sys.stderr)  # fmt: skip
+    cfg = train_config(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed, **overrides)
+    try:
+        if cfg.variant == "policy_only":
+            if args.video or args.vlm:
+                raise ValueError("variant 'policy_only' uses no System 2/3: drop --video / --vlm")
+            train(args.data, args.out, cfg)
+        else:
+            train_with_sources(args.data, args.out, cfg, video=args.video, vlm=args.vlm)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
-    train(args.data, args.out, cfg)
     return 0
 
 
