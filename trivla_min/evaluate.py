@@ -3,6 +3,7 @@
     trivla-min eval --ckpt runs/policy_only --suite mt10 --episodes-per-task 10 --seed 0
     trivla-min eval --ckpt RUN --tasks reach,drawer-open --episodes-per-task 4 --seed 1 \\
         --instructions paraphrases.json --out runs/eval_para
+    trivla-min eval --ckpt runs/s2s3 --suite mt10     # re-attaches the System 2/3 runs it recorded
 
 Protocol (a pure function of the command line):
 - episode i of a task runs variation ``EVAL_VARIATIONS[i % 10]`` (40..49, never in training

@@ -2,6 +2,9 @@
 
     trivla-min train-policy --data data/mt10_30n --preset cpu --out runs/policy_only
     trivla-min train-policy --data data/mt10_30n --preset cpu --out runs/p10 --fraction 0.1
+    trivla-min train-policy --data data/mt10_dev --variant s3 --video runs/video_cpu --out runs/s3
+    trivla-min train-policy --data data/mt10_dev --variant s2s3 --video runs/video_cpu --vlm runs/vlm_cpu \
+        --out runs/s2s3
 
 Recipe: AdamW, linear warm-up then cosine decay of the learning rate, gradient clipping, an
 exponential moving average (EMA) of the weights that is what gets saved for evaluation.
@@ -23,7 +26,9 @@ batches as an uninterrupted one.
 Frozen System 2/3 outputs can be cached per training frame (``condition_cache``): a directory
 of arrays F_p_static, F_p_wrist, Q_vl indexed like the DemoWindows, built once with
 :func:`build_condition_cache` from the attached sources; the policy then reads them from the
-batch and never runs System 2/3 while training.
+batch and never runs System 2/3 while training. ``--video`` / ``--vlm`` (:func:`train_with_sources`)
+load the frozen runs, size the Video Former from them, build or reuse ``RUN/condition_cache``
+and record the runs in ``model.json``'s ``extra["sources"]`` for evaluation.
 """
 
 from __future__ import annotations
