@@ -160,6 +160,7 @@ def test_s2s3_train_and_eval_reattach_sources(tiny_dataset, tiny_sources, tmp_pa
                   "--workers", "1", "--out", str(res_dir)])  # fmt: skip
     assert rc == 0
     res = json.loads((res_dir / "results.json").read_text())
+    assert res["meta"]["sources"] == {"video": str(video.resolve()), "vlm": str(vlm.resolve())}
     for part in ("system3", "system2", "video_former", "head"):
         assert res["latency_ms"][part]["n"] >= 1, part
 

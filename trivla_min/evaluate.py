@@ -306,6 +306,17 @@ def _viewers():
     return record_rrd, export_html
 
 
+def _sources_used(ckpt: Path, video: Path | None, vlm: Path | None) -> dict:
+    """{kind: resolved run directory} of the System 2/3 runs the evaluated policy ran with."""
+    from trivla_min.policy import CHECKPOINT_KIND
+    from trivla_min.utils import load_checkpoint
+
+    _, cfg, extra = load_checkpoint(ckpt, CHECKPOINT_KIND)
+    recorded = {k: v["path"] for k, v in (extra.get("sources") or {}).items()}
+    given = {k: str(Path(v).resolve()) for k, v in (("video", video), ("vlm", vlm)) if v is not None}
+    return {k: v for k, v in {**recorded, **given}.items() if k in cfg["encoders"]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--ckpt", required=True, type=Path, help="run directory of train-policy (model.json)")
@@ -353,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"ckpt": str(args.ckpt), "command": command,
             "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
             "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
-            "instructions": str(args.instructions) if args.instructions else "canonical"}  # fmt: skip
+            "instructions": str(args.instructions) if args.instructions else "canonical",
+            "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "results.json", {"meta": meta, **summary})
     atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in episodes).encode())
