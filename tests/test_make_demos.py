@@ -1,3 +1,4 @@
+import math
 import os
 import random
 import signal
@@ -63,3 +64,18 @@ def test_resume_after_a_real_kill(tmp_path):
     assert not any((out / ".staging").glob("*"))
     for slot, ino in kept.items():
         assert (out / "episodes" / "reach" / slot / "episode.json").stat().st_ino == ino
+
+
+def test_worker_pools_start_from_a_plain_script(tmp_path):
+    """Chapters are plain scripts with no ``if __name__ == "__main__"`` guard; spawned workers must
+    not re-run them (multiprocessing's bootstrapping error), for demos and evaluation alike."""
+    script = tmp_path / "chapter_like.py"
+    script.write_text(
+        "import math\n"
+        "from trivla_min.utils import spawn_pool\n"
+        "with spawn_pool(2) as pool:\n"
+        "    print(sum(pool.map(math.isqrt, range(100))))\n"
+    )
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(sum(math.isqrt(i) for i in range(100)))

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -39,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from trivla_min.tasks import DIFFICULTY, resolve_tasks
-from trivla_min.utils import atomic_write_bytes, atomic_write_json, derive_seed, percentiles_ms, read_json
+from trivla_min.utils import atomic_write_bytes, atomic_write_json, derive_seed, percentiles_ms, read_json, spawn_pool
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -261,8 +260,7 @@ def evaluate(
     if workers <= 1 or len(jobs) == 1:
         results = [report(_worker(job)) for job in jobs]
     else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs))) as pool:
+        with spawn_pool(min(workers, len(jobs))) as pool:  # also safe when called from a chapter script
             results = [report(r) for r in pool.imap(_worker, jobs)]
     episodes = [e for r in results for e in r["episodes"]]
     timings: dict[str, list[float]] = {}
