@@ -42,13 +42,11 @@ def time_layer(task: str, size: int, steps: int) -> dict:
 
 
 def time_default(task: str, size: int, steps: int, static_camera: str = "corner3") -> dict:
-    import metaworld
     import mujoco
 
-    from trivla_min.env import VARIATION_SEED, _quiet_metaworld
+    from trivla_min.env import _mt1
 
-    _quiet_metaworld()
-    mt1 = metaworld.MT1(f"{task}-v3", seed=VARIATION_SEED)
+    mt1 = _mt1(task)  # the same 50 variations the layer uses (MT1 with VARIATION_SEED)
     env = mt1.train_classes[f"{task}-v3"](render_mode="rgb_array", width=size, height=size, camera_name=static_camera)
     env.set_task(mt1.train_tasks[0])
     env.reset()
