@@ -42,11 +42,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from trivla_min.bench_system3 import measure
-from trivla_min.probes_video import run_probes
-from trivla_min.utils import atomic_write_json, read_jsonl, seed_everything
+from trivla_min.utils import read_jsonl, seed_everything
 from trivla_min.video import count_parameters, preset, psnr, to_uint8
-from trivla_min.video_train import VideoData, evaluate, train_or_load_video, vp_examples
+from trivla_min.video_train import VideoData, log_figure_inputs, train_or_load_video
 
 QUICK = os.environ.get("TRIVLA_QUICK") == "1"
 DATA = Path(os.environ.get("TRIVLA_DATA", "data/mt10_dev"))
@@ -141,21 +139,9 @@ print({v: tuple(f.shape) for v, f in fp.items()}, "= (B, T, sum C_m, H_p, W_p); 
 # `figures/fig_video_one_step.py` draws the figure from them.
 
 # %%
-ex = vp_examples(model, data, n=3)
-ev = evaluate(model, data, n_windows=8 if QUICK else 64)
-timing = measure(model, n=10 if QUICK else 30)
-timing = {k: v for k, v in timing.items() if not k.startswith("_")}
-flat = {f"{k}_p50_ms": v["p50_ms"] for k, v in timing.items() if isinstance(v, dict) and "p50_ms" in v}
-flat.update({f"{k}_p90_ms": v["p90_ms"] for k, v in timing.items() if isinstance(v, dict) and "p90_ms" in v})
-flat["ratio_2views"] = flat["full_2views_p50_ms"] / flat["features_2views_p50_ms"]
-flat["ratio_1view"] = flat["full_1view_p50_ms"] / flat["features_1view_p50_ms"]
-flat["threads"] = torch.get_num_threads()
-probe = run_probes(model, data, ks=(4, 8, 16), every=6 if QUICK else 3)
-info = {"windows": ex.pop("windows"), "instructions": ex.pop("instructions"), "eval": ev, "timing": flat,
-        "probe": probe, "sample_steps": cfg.sample_steps, "video_stride": cfg.video_stride, "quick": QUICK,
-        "train_seconds": train_s}  # fmt: skip
-np.savez_compressed(RUN / "fig_video_one_step.npz", **ex)
-atomic_write_json(RUN / "fig_video_one_step.json", info)
+info = log_figure_inputs(model, data, RUN, quick=QUICK, train_seconds=train_s)  # vp_examples, evaluate, timing, probes
+ev, flat, probe = info["eval"], info["timing"], info["probe"]
+ex = dict(np.load(RUN / "fig_video_one_step.npz"))  # current, truth, full, one_step (uint8), F_p
 from runpy import run_path
 
 out_png = FIG / ("video_one_step_quick.png" if QUICK else "video_one_step.png")

@@ -62,30 +62,34 @@ def bench_variant(variant: str, threads: int, n: int, preset: str = "cpu") -> di
     policy.attach_sources(**sources).eval()
     ident = Normalizer(np.full(4, -1, np.float32), np.ones(4, np.float32))
     policy.set_normalizers(ident, ident)
+    return {"variant": variant, "available": True, **time_policy(policy, threads, n)}
+
+
+def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "open the drawer") -> dict:
+    """Latency of ``predict_action_chunk`` on a fixed random observation: p50/p90/min of the
+    chunk and p50/p90 of each part, rates, and parameter counts (policy, frozen System 2/3)."""
+    s = policy.config.image_size
     rng = np.random.default_rng(0)
     obs = {
-        "static": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
-        "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        "static": rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
         "state": rng.uniform(-1, 1, 4).astype(np.float32),
     }
-    instr = "open the drawer"
     params = sum(p.numel() for p in policy.parameters())
-    params_src = sum(p.numel() for s in sources.values() for p in s.parameters())
+    params_src = sum(p.numel() for src in policy.sources.values() for p in src.parameters())
     with torch_threads(threads), torch.no_grad():
         for _ in range(5):
-            policy.predict_action_chunk(obs, instr)
+            policy.predict_action_chunk(obs, instruction)
         policy.timer.clear()
         policy.timer.enabled = True
         for _ in range(n):
-            policy.predict_action_chunk(obs, instr)
+            policy.predict_action_chunk(obs, instruction)
         policy.timer.enabled = False
     parts = {k: percentiles_ms(v) for k, v in policy.timer.samples.items()}
     chunk = parts.pop("chunk")
     rate = 1000.0 / chunk["p50_ms"]
     steps = policy.config.n_action_steps
     return {
-        "variant": variant,
-        "available": True,
         "threads": threads,
         "chunk_p50_ms": chunk["p50_ms"],
         "chunk_p90_ms": chunk["p90_ms"],

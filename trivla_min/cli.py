@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-vlm": ("trivla_min.vlm_train", "pretrain System 2's vision tower on simulator captions"),
     "train-policy": ("trivla_min.policy_train", "train System 1 on frozen System 2 + 3 features"),
     "eval": ("trivla_min.evaluate", "closed-loop MetaWorld evaluation of a trained policy"),
+    "ablation": ("trivla_min.ablation", "the paper's Table 4: train, evaluate and time the three variants"),
     "reproduce": ("trivla_min.reproduce", "the end-to-end mini reproduction (README's main job)"),
     "bench": ("trivla_min.bench", "benchmarks: render, system2, system3, policy"),
 }

@@ -271,6 +271,24 @@ def evaluate(
     return summarize(episodes, timings), episodes, log
 
 
+def write_results(out: str | Path, summary: dict, episodes: list[dict], meta: dict) -> str:
+    """OUT/results.json ({"meta": ..., **summary}), OUT/episodes.jsonl and OUT/results.md, each
+    written atomically; returns the Markdown."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in episodes).encode())
+    md = markdown(summary, meta)
+    atomic_write_bytes(out / "results.md", md.encode())
+    atomic_write_json(out / "results.json", {"meta": meta, **summary})  # last: its presence means complete
+    return md
+
+
+def repeats_note(episodes_per_task: int) -> str:
+    if episodes_per_task > 10:
+        return "the 10 held-out variations repeat with new seeds, so repeats differ only by the policy's flow noise"
+    return "each episode a distinct held-out variation"
+
+
 def _load_instructions(path: Path, tasks: list[str]) -> dict:
     """{task: [phrasing, ...]} from a JSON file; the word ``heldout`` means the two paraphrases
     per task never used in training (trivla_min.language.heldout_instructions)."""
@@ -355,20 +373,14 @@ def main(argv: list[str] | None = None) -> int:
     from trivla_min.policy import policy_from_checkpoint
 
     n_steps = args.n_action_steps or policy_from_checkpoint(args.ckpt).config.n_action_steps
-    repeats = args.episodes_per_task > 10
-    note = ("the 10 held-out variations repeat with new seeds, so repeats differ only by the policy's flow noise"
-            if repeats else "each episode a distinct held-out variation")  # fmt: skip
+    note = repeats_note(args.episodes_per_task)
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = {"ckpt": str(args.ckpt), "command": command,
             "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
             "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
             "instructions": str(args.instructions) if args.instructions else "canonical",
             "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "results.json", {"meta": meta, **summary})
-    atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in episodes).encode())
-    md = markdown(summary, meta)
-    atomic_write_bytes(out / "results.md", md.encode())
+    md = write_results(out, summary, episodes, meta)
     print(md)
     if recorders is not None and log is not None:
         record_rrd, export_html = recorders

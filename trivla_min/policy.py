@@ -329,8 +329,12 @@ class TriVLAPolicy(nn.Module):
             else:
                 src = self._source("video")
                 with tm.section("system3"), torch.no_grad():
-                    f_static = src.features(static, list(batch["instruction"]))
-                    f_wrist = src.features(wrist, list(batch["instruction"]))
+                    texts = list(batch["instruction"])
+                    if hasattr(src, "features_views"):  # both views in one batched UNet pass
+                        f = src.features_views({"static": static, "wrist": wrist}, texts)
+                        f_static, f_wrist = f["static"], f["wrist"]
+                    else:
+                        f_static, f_wrist = src.features(static, texts), src.features(wrist, texts)
             with tm.section("video_former"):
                 tokens.append(self.video_former(f_static, f_wrist))
                 masks.append(None)

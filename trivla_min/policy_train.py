@@ -234,13 +234,19 @@ def _load_optimizer_tensors(opt: torch.optim.Optimizer, tensors: dict) -> None:
 
 
 INFERENCE_ONLY = ("n_action_steps",)  # policy fields that do not change training
+LOCATION_ONLY = ("condition_cache",)  # train fields naming where things are, not what is trained
 
 
 def _same(saved: dict, current: dict) -> bool:
-    """Configs equal up to inference-only policy fields (changing those needs no retraining)."""
+    """Configs equal up to inference-only policy fields (changing those needs no retraining) and
+    the condition cache's location (its contents are checked by :func:`cache_matches`; a run
+    directory may be moved)."""
 
     def strip(c: dict) -> dict:
-        return {**c, "policy": {k: v for k, v in (c["policy"] or {}).items() if k not in INFERENCE_ONLY}}
+        return {
+            "policy": {k: v for k, v in (c["policy"] or {}).items() if k not in INFERENCE_ONLY},
+            "train": {k: v for k, v in (c["train"] or {}).items() if k not in LOCATION_ONLY},
+        }
 
     return strip(saved) == strip(current)
 

@@ -423,6 +423,35 @@ def vp_examples(model: VideoModel, data: VideoData, n: int = 3, pool: int = 32, 
 # ---------------------------------------------------------------------------------------------
 
 
+def log_figure_inputs(
+    model: VideoModel, data: VideoData, run: str | os.PathLike, quick: bool = False, train_seconds: float | None = None
+) -> dict:
+    """Log what ``figures/fig_video_one_step.py`` draws: ``run/fig_video_one_step.npz`` (the held-out
+    examples of :func:`vp_examples`) and ``run/fig_video_one_step.json`` (held-out eval, one-step vs
+    full timing on this machine, the future-hand probe). Returns the JSON record."""
+    from trivla_min.bench_system3 import measure
+    from trivla_min.probes_video import run_probes
+
+    run = Path(run)
+    ex = vp_examples(model, data, n=3)
+    ev = evaluate(model, data, n_windows=8 if quick else 64)
+    timing = {k: v for k, v in measure(model, n=10 if quick else 30).items() if not k.startswith("_")}
+    flat = {f"{k}_p50_ms": v["p50_ms"] for k, v in timing.items() if isinstance(v, dict) and "p50_ms" in v}
+    flat.update({f"{k}_p90_ms": v["p90_ms"] for k, v in timing.items() if isinstance(v, dict) and "p90_ms" in v})
+    flat["ratio_2views"] = flat["full_2views_p50_ms"] / flat["features_2views_p50_ms"]
+    flat["ratio_1view"] = flat["full_1view_p50_ms"] / flat["features_1view_p50_ms"]
+    flat["threads"] = torch.get_num_threads()
+    probe = run_probes(model, data, ks=(4, 8, 16), every=6 if quick else 3)
+    info = {"windows": ex.pop("windows"), "instructions": ex.pop("instructions"), "eval": ev, "timing": flat,
+            "probe": probe, "sample_steps": model.cfg.sample_steps, "video_stride": model.cfg.video_stride,
+            "quick": quick, "train_seconds": train_seconds}  # fmt: skip
+    tmp = run / "fig_video_one_step.tmp.npz"
+    np.savez_compressed(tmp, **ex)
+    os.replace(tmp, run / "fig_video_one_step.npz")
+    atomic_write_json(run / "fig_video_one_step.json", info)
+    return info
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min train-video", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="dataset directory (trivla-min-demos)")

@@ -1,0 +1,70 @@
+"""The README's main job end to end (its `tiny` preset: every stage, seconds of training), and
+the `trivla-min ablation` command it runs: reuse of finished stages, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def tiny_repro(tmp_path_factory):
+    from trivla_min.reproduce import main
+
+    run = tmp_path_factory.mktemp("repro") / "tiny"
+    assert main(["--preset", "tiny", "--out", str(run), "--workers", "1"]) == 0
+    return run
+
+
+@pytest.mark.slow
+def test_reproduce_runs_every_stage(tiny_repro):
+    summary = json.loads((tiny_repro / "summary.json").read_text())
+    assert list(summary["stages"]) == ["demos", "inspect", "contact_sheet", "vlm", "video", "video_figure",
+                                       "ablation", "report"]  # fmt: skip
+    assert summary["stages"]["inspect"]["episodes"] == 6
+    for fig in ("contact_sheet.png", "video_one_step.png", "policy_eval.png"):
+        assert (tiny_repro / "figures" / fig).stat().st_size > 10_000, fig
+    table = json.loads((tiny_repro / "ablation" / "table4.json").read_text())
+    rows = {r["variant"]: r for r in table["blocks"][0]["rows"]}
+    assert set(rows) == {"policy_only", "s3", "s2s3"}
+    assert rows["policy_only"]["frozen_params"] == 0 < rows["s3"]["frozen_params"] < rows["s2s3"]["frozen_params"]
+    for r in rows.values():
+        assert r["episodes"] == 2 and 0 <= r["success"] <= 1 and r["latency_p50_ms"] > 0
+        assert r["ci95"][0] <= r["success"] <= r["ci95"][1]
+    assert set(rows["s2s3"]["parts_p50_ms"]) >= {"system2", "system3", "video_former", "head"}
+    report = (tiny_repro / "RESULTS.md").read_text()
+    assert "| s2s3 | S1 + S2 + S3 |" in report and "142.69 ms" in report  # ours, then the paper's row
+    # same settings, same evaluation protocol: the policy is loaded and nothing is re-evaluated
+    res = tiny_repro / "ablation" / "s3" / "eval_reach-drawer-close_e1_s0_T5" / "results.json"
+    before = res.stat().st_mtime_ns
+    from trivla_min.reproduce import main
+
+    assert main(["--preset", "tiny", "--out", str(tiny_repro), "--workers", "1"]) == 0
+    assert res.stat().st_mtime_ns == before
+
+
+@pytest.mark.slow
+def test_ablation_rejects_other_settings_and_bad_variants(tiny_repro, capsys):
+    from trivla_min.ablation import main
+
+    base = ["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm", str(tiny_repro / "vlm"),
+            "--out", str(tiny_repro / "ablation"), "--preset", "tiny", "--tasks", "reach,drawer-close",
+            "--episodes-per-task", "1", "--max-steps", "10", "--workers", "1"]  # fmt: skip
+    assert main([*base, "--steps", "5"]) == 2  # the tiny preset ran 4 steps
+    assert "other settings" in capsys.readouterr().err
+    assert main([*base, "--steps", "4", "--variants", "s4"]) == 2
+    assert "unknown ['s4']" in capsys.readouterr().err
+    assert main([*base[:2], "--video", "x", "--vlm", "y", "--out", "z", "--data", "/nonexistent"]) == 2
+    assert "not a dataset" in capsys.readouterr().err
+
+
+def test_table_lists_missing_rows(tmp_path):
+    from trivla_min.ablation import table
+
+    (tmp_path / "ablation.json").write_text(json.dumps({"variants": ["policy_only"], "suite": "mt10",
+                                                        "episodes_per_task": 20, "seed": 0, "n_action_steps": 5,
+                                                        "data_label": "mt10_30n"}))  # fmt: skip
+    md, js = table([tmp_path])
+    assert "Not run yet" in md and "mt10_30n policy_only" in md
+    assert js["blocks"][0]["rows"] == [] and js["paper"]["s2s3"]["latency_ms"] == 142.69

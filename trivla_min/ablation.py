@@ -1,0 +1,256 @@
+"""``trivla-min ablation``: the paper's Table 4 on MetaWorld, by one command.
+
+    trivla-min ablation --data data/mt10_30n --video runs/video_cpu --vlm runs/vlm_cpu \\
+        --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --episodes-per-task 20
+    trivla-min ablation ... --fraction 0.1 --out runs/ablation_mt10_30n_f10     # 10% of the demos
+    python -m figures.table4_ablation runs/ablation_mt10_30n runs/ablation_mt10_30n_f10  # table only
+
+The three rows of the paper's sub-system ablation (its Table 4, on CALVIN there):
+
+- ``policy_only``: System 1 alone; a plain trainable image encoder and the instruction's MiniLM
+  embedding stand in for Q_vl and Q_p;
+- ``s3``: plus System 3 (the frozen video model's one-step features through the Video Former);
+- ``s2s3``: plus System 2 (the frozen VLM's middle-layer tokens): the whole TriVLA-min.
+
+Every row is trained on the same demonstrations (``--fraction`` of each task's episodes), with
+the same seed, optimiser, schedule, batch and number of steps, and evaluated with the same
+closed-loop protocol (``trivla-min eval``: held-out variations, seed, re-planning interval).
+Each stage is skipped when its output is already complete, so a rerun only fills the gaps:
+
+    OUT/<variant>/                  a train-policy run (train-or-load; resumes after a kill)
+    OUT/<variant>/eval_<suite>_e<N>_s<seed>_T<n>/   results.{json,md}, episodes.jsonl
+    OUT/<variant>/latency.json      predict_action_chunk p50/p90 on one thread (bench policy's timer)
+    OUT/table4.{md,json}            the table
+
+Latency is measured with one torch thread, after the evaluation, on the trained checkpoint with
+its System 2/3 attached; the load average at that moment is stored next to it, because a busy
+2-core machine inflates it. Success is the mean over tasks with the Wilson 95% interval of the
+pooled episodes (equal episodes per task, so the two agree).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from trivla_min.utils import atomic_write_bytes, atomic_write_json, read_json
+
+ROWS = ("policy_only", "s3", "s2s3")
+SYSTEMS = {"policy_only": "S1", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3"}
+# The paper's Table 4 (CALVIN ABC-D, average length of 5-instruction chains; one H100).
+PAPER = {
+    "policy_only": {"avg_len": 3.68, "latency_ms": 29.29, "params": "0.53B"},
+    "s3": {"avg_len": 4.06, "latency_ms": 115.19, "params": "1.87B"},
+    "s2s3": {"avg_len": 4.37, "latency_ms": 142.69, "params": "3.39B"},
+}
+PROTOCOL_KEYS = ("tasks", "episodes_per_task", "seed", "max_steps", "n_action_steps", "instructions")
+
+
+def eval_dir(run: Path, suite: str, episodes: int, seed: int, n_action_steps: int) -> Path:
+    return run / f"eval_{suite}_e{episodes}_s{seed}_T{n_action_steps}"
+
+
+def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: int, n_action_steps: int,
+                 max_steps: int = 500, workers: int = 2, command: str = "") -> dict:  # fmt: skip
+    """results.json of ``out`` if it holds this protocol's evaluation of ``run``, else run it."""
+    from trivla_min.evaluate import evaluate, repeats_note, write_results
+
+    want = {"tasks": tasks, "episodes_per_task": episodes, "seed": seed, "max_steps": max_steps,
+            "n_action_steps": n_action_steps, "instructions": "canonical"}  # fmt: skip
+    f = out / "results.json"
+    if f.is_file():
+        res = read_json(f, what="evaluation results")
+        if {k: res["meta"].get(k) for k in PROTOCOL_KEYS} == want:
+            print(f"  {out} holds this evaluation: reusing it", flush=True)
+            return res
+        raise ValueError(f"{out} holds an evaluation with another protocol; move it away or choose a new --out")
+    t0 = time.perf_counter()
+    summary, episodes_, _ = evaluate(run, tasks, episodes, seed, None, max_steps, workers, n_action_steps)
+    meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes),
+            "wall_seconds": time.perf_counter() - t0, "workers": workers}  # fmt: skip
+    write_results(out, summary, episodes_, meta)
+    return {"meta": meta, **summary}
+
+
+def latency_or_load(run: Path, n_action_steps: int, n: int = 30, retime: bool = False) -> dict:
+    """OUT/<variant>/latency.json: one-thread chunk latency of the trained policy (+ sources)."""
+    from trivla_min.bench_policy import time_policy
+    from trivla_min.policy import load_policy_with_sources
+
+    f = run / "latency.json"
+    if f.is_file() and not retime:
+        return read_json(f, what="latency record")
+    policy = load_policy_with_sources(run)
+    policy.config.n_action_steps = n_action_steps
+    r = time_policy(policy, threads=1, n=n)
+    r["load_average_1min"] = os.getloadavg()[0]
+    atomic_write_json(f, r)
+    return r
+
+
+def _fmt_ms(r: dict) -> str:
+    return f"{r['chunk_p50_ms']:.1f} / {r['chunk_p90_ms']:.1f}"
+
+
+def table(dirs: list[Path]) -> tuple[str, dict]:
+    """Markdown and JSON of the ablation directories ``dirs`` (each a ``trivla-min ablation``
+    --out): one block of rows per directory, the paper's rows after them."""
+    from trivla_min.policy import CHECKPOINT_KIND
+    from trivla_min.utils import load_checkpoint
+
+    blocks, lines, missing = [], [], []
+    lines += ["| data | variant | systems | success (95% CI; successes/episodes) | easy | middle | hard | "
+              "latency p50 / p90 ms (1 thread) | chunks/s | trainable params | frozen params | train min |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for d in dirs:
+        spec = read_json(d / "ablation.json", what="ablation record")
+        rows = []
+        for v in spec["variants"]:
+            run = d / v
+            f_res = eval_dir(run, spec["suite"], spec["episodes_per_task"], spec["seed"], spec["n_action_steps"])
+            if not (f_res / "results.json").is_file() or not (run / "latency.json").is_file():
+                missing.append(f"{spec['data_label']} {v}")
+                continue
+            res = read_json(f_res / "results.json", what="evaluation results")
+            lat = read_json(run / "latency.json", what="latency record")
+            _, _, extra = load_checkpoint(run, CHECKPOINT_KIND)
+            o, g = res["overall"], res["per_difficulty"]
+            row = {
+                "data": spec["data_label"], "variant": v, "systems": SYSTEMS[v],
+                "success": o["mean_over_tasks"], "ci95": o["ci95"],
+                "successes": o["successes"], "episodes": o["episodes"],
+                **{k: g[k]["success_rate"] for k in ("easy", "middle", "hard") if k in g},
+                "latency_p50_ms": lat["chunk_p50_ms"], "latency_p90_ms": lat["chunk_p90_ms"],
+                "chunk_rate_hz": lat["chunk_rate_hz"], "action_rate_hz": lat["action_rate_hz"],
+                "parts_p50_ms": lat["parts_p50_ms"], "load_average_1min": lat.get("load_average_1min"),
+                "trainable_params": extra["params"], "frozen_params": lat["frozen_params"],
+                "train_seconds": extra["train_seconds"], "episodes_trained": extra["episodes"],
+                "eval_seconds": res["meta"].get("wall_seconds"),
+            }  # fmt: skip
+            rows.append(row)
+            groups = " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in ("easy", "middle", "hard"))
+            lines.append(
+                f"| {row['data']} | {v} | {row['systems']} | **{row['success']:.3f}** "
+                f"({row['ci95'][0]:.2f}-{row['ci95'][1]:.2f}; {row['successes']}/{row['episodes']}) | {groups} | "
+                f"{_fmt_ms(lat)} | {lat['chunk_rate_hz']:.1f} | {row['trainable_params'] / 1e6:.2f}M | "
+                f"{row['frozen_params'] / 1e6:.2f}M | {row['train_seconds'] / 60:.0f} |"
+            )
+        blocks.append({"dir": str(d), "spec": spec, "rows": rows})
+    if missing:
+        lines.append(f"\nNot run yet (no evaluation or latency record): {', '.join(missing)}.")
+    lines += ["", "The paper's Table 4 (CALVIN ABC-D average length, one H100) for the same three rows:", "",
+              "| variant | systems | avg. length | latency | params |", "|---|---|---|---|---|"]  # fmt: skip
+    for v in ROWS:
+        p = PAPER[v]
+        lines.append(f"| {v} | {SYSTEMS[v]} | {p['avg_len']:.2f} | {p['latency_ms']:.2f} ms | {p['params']} |")
+    for b in blocks:
+        r = {row["variant"]: row for row in b["rows"]}
+        if "policy_only" in r and "s2s3" in r:
+            ratio = r["s2s3"]["latency_p50_ms"] / r["policy_only"]["latency_p50_ms"]
+            lines.append(f"\n{b['spec']['data_label']}: overhead of System 2 + 3 over the policy alone "
+                         f"{ratio:.1f}x (paper 142.69 / 29.29 = 4.9x).")  # fmt: skip
+        for a, bb in (("policy_only", "s3"), ("s3", "s2s3")):
+            if a in r and bb in r:
+                ds = r[bb]["success"] - r[a]["success"]
+                dt = r[bb]["latency_p50_ms"] - r[a]["latency_p50_ms"]
+                lines.append(f"- {b['spec']['data_label']}: {a} -> {bb}: success {ds:+.3f} for "
+                             f"{dt:+.1f} ms per chunk")  # fmt: skip
+    return "\n".join(lines) + "\n", {"blocks": blocks, "paper": PAPER}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="trivla-min ablation", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, type=Path, help="dataset directory (make-demos)")
+    p.add_argument("--video", required=True, type=Path, help="System 3 run (train-video)")
+    p.add_argument("--vlm", required=True, type=Path, help="System 2 run (train-vlm)")
+    p.add_argument("--out", required=True, type=Path, help="ablation directory (created or completed)")
+    p.add_argument("--variants", default=",".join(ROWS), help="comma-separated subset of " + ",".join(ROWS))
+    p.add_argument("--preset", default="cpu", help="policy / training preset (tiny, cpu, paper)")
+    p.add_argument("--fraction", type=float, help="fraction of each task's demonstrations to train on")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--seed", type=int, default=0, help="training and evaluation seed")
+    p.add_argument("--suite", default="mt10")
+    p.add_argument("--tasks", help="comma-separated tasks instead of --suite")
+    p.add_argument("--episodes-per-task", type=int, default=20)
+    p.add_argument("--n-action-steps", type=int, default=5, help="actions executed per chunk before re-planning")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--label", help="name of the data in the table (default: the dataset directory's name)")
+    p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
+    args = p.parse_args(argv)
+
+    import torch
+
+    from trivla_min.policy_train import train, train_config, train_with_sources
+    from trivla_min.tasks import resolve_tasks
+
+    torch.set_num_threads(1)
+    try:
+        variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+        bad = [v for v in variants if v not in ROWS]
+        if bad or not variants:
+            raise ValueError(f"--variants: unknown {bad}; choose from {list(ROWS)}")
+        tasks = resolve_tasks(None if args.tasks else args.suite, args.tasks)
+        if not (args.data / "index.json").is_file():
+            raise FileNotFoundError(f"--data {args.data}: not a dataset (index.json missing); make it with make-demos")
+    except (KeyError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    suite = args.suite if not args.tasks else ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
+    overrides = {k: v for k, v in dict(steps=args.steps, lr=args.lr, batch_size=args.batch_size).items() if v}
+    label = (args.label or args.data.name) + (f" x{args.fraction:g}" if args.fraction else "")
+    spec = {"data": str(args.data.resolve()), "data_label": label, "video": str(args.video.resolve()),
+            "vlm": str(args.vlm.resolve()), "variants": variants, "preset": args.preset, "fraction": args.fraction,
+            "train_overrides": overrides, "seed": args.seed, "suite": suite, "tasks": tasks,
+            "episodes_per_task": args.episodes_per_task, "n_action_steps": args.n_action_steps,
+            "max_steps": args.max_steps,
+            "command": "trivla-min ablation " + " ".join(argv if argv is not None else sys.argv[1:])}  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    if (args.out / "ablation.json").is_file():
+        old = read_json(args.out / "ablation.json", what="ablation record")
+        same = {k: old.get(k) for k in spec if k not in ("command", "variants", "data_label")}
+        if same != {k: spec[k] for k in same}:
+            print(f"error: {args.out} holds an ablation with other settings; choose a new --out", file=sys.stderr)
+            return 2
+        spec["variants"] = [v for v in ROWS if v in set(old["variants"]) | set(variants)]
+    atomic_write_json(args.out / "ablation.json", spec)
+    t_all = time.perf_counter()
+    try:
+        for v in variants:
+            run = args.out / v
+            cfg = train_config(args.preset, variant=v, fraction=args.fraction, seed=args.seed, **overrides)
+            print(f"\n== {v}: train (or load) {run}", flush=True)
+            if v == "policy_only":
+                train(args.data, run, cfg)
+            else:
+                train_with_sources(args.data, run, cfg, video=args.video, vlm=args.vlm if v == "s2s3" else None)
+            print(f"== {v}: evaluate on {suite}, {args.episodes_per_task} episodes per task", flush=True)
+            out = eval_dir(run, suite, args.episodes_per_task, args.seed, args.n_action_steps)
+            command = (f"trivla-min eval --ckpt {run} --{'tasks' if args.tasks else 'suite'} "
+                       f"{args.tasks or suite} --episodes-per-task {args.episodes_per_task} --seed {args.seed} "
+                       f"--n-action-steps {args.n_action_steps} --max-steps {args.max_steps} --out {out}")  # fmt: skip
+            res = eval_or_load(run, out, tasks, args.episodes_per_task, args.seed, args.n_action_steps,
+                               args.max_steps, args.workers, command)  # fmt: skip
+            o = res["overall"]
+            print(f"   {v}: success {o['mean_over_tasks']:.3f} ({o['ci95'][0]:.2f}-{o['ci95'][1]:.2f})", flush=True)
+            lat = latency_or_load(run, args.n_action_steps, retime=args.retime)
+            print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    md, js = table([args.out])
+    atomic_write_bytes(args.out / "table4.md", md.encode())
+    atomic_write_json(args.out / "table4.json", js)
+    print("\n" + md)
+    print(f"wrote {args.out / 'table4.md'} and table4.json ({time.perf_counter() - t_all:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.exit(main())
