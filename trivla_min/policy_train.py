@@ -141,7 +141,13 @@ def build_condition_cache(
                 policy.sources["vlm"](first["static"][None], first["wrist"][None], [text])[0].shape[1]
                 for text in sorted({e["instruction"] for e in windows.data.episodes} | {first["instruction"]})
             )
-    for start in progress(range(0, n, batch_size), desc="condition cache"):
+    bar = progress(range(0, n, batch_size), desc="condition cache")
+    t0, every = time.perf_counter(), max(1, n // batch_size // 10)
+    for b, start in enumerate(bar):
+        if getattr(bar, "disable", False) and b and b % every == 0:  # no live bar: a line per ~10%
+            done = time.perf_counter() - t0
+            print(f"  condition cache {start}/{n} windows, {done:.0f} s, ~{done * (n - start) / start:.0f} s left",
+                  flush=True)  # fmt: skip
         items = [windows[i] for i in range(start, min(n, start + batch_size))]
         static = torch.stack([it["static"] for it in items])
         wrist = torch.stack([it["wrist"] for it in items])
