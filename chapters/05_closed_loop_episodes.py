@@ -15,8 +15,10 @@
 #    both files.
 #
 # **Prerequisites.** Chapters 00 and 03. A trained policy run directory in `TRIVLA_POLICY`
-# (from `trivla-min train-policy` or chapter 04) gives meaningful rollouts; without it, the
-# chapter trains a small policy itself (quick mode: a few seconds, untrained in all but name).
+# (from `trivla-min train-policy` or chapter 04) gives meaningful rollouts; otherwise the full
+# system of `trivla-min ablation` (`runs/ablation_mt10_30n/s2s3`) is used if it exists, and
+# without either the chapter trains a small policy itself (quick mode: a few seconds, untrained
+# in all but name).
 #
 # **Runtime on a 2-core CPU.** About 1 minute in quick mode; about 10 minutes otherwise (a
 # small policy is trained on three tasks unless `TRIVLA_POLICY` is set).
@@ -61,6 +63,10 @@ from trivla_min.policy_train import train, train_config  # noqa: E402
 
 TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
 policy_dir = os.environ.get("TRIVLA_POLICY")
+full_system = OUT / "ablation_mt10_30n" / "s2s3"  # trivla-min ablation's full system, if it has been run
+if not policy_dir and not QUICK and (full_system / "model.json").is_file():
+    policy_dir = str(full_system)
+    TASKS = ["drawer-open", "button-press-topdown", "push"]
 if policy_dir and (Path(policy_dir) / "model.json").is_file():
     print("using the trained policy in", policy_dir)
 else:

@@ -52,15 +52,17 @@ class ReproPreset:
     eval_episodes_per_task: int = 20
     eval_max_steps: int = 500  # MetaWorld's episode limit
     n_action_steps: int = 5
+    variants: tuple[str, ...] = ("policy_only", "s3", "s2s3")  # rows of the ablation stage
 
 
 PRESETS = {
     # three MT10 tasks with short expert episodes; every system trained for a few minutes
     "quick": ReproPreset("quick", tasks="drawer-close,window-close,button-press-topdown", episodes_per_task=10,
-                         vlm_steps=100, video_ae_steps=150, video_unet_steps=200, policy_steps=600,
+                         vlm_steps=80, video_ae_steps=100, video_unet_steps=150, policy_steps=500,
                          eval_episodes_per_task=5),
-    # the MT10 protocol of docs/RESULTS.md
-    "cpu": ReproPreset("cpu", tasks="mt10", episodes_per_task=30),
+    # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
+    # two rows on the same data and runs: about another hour here)
+    "cpu": ReproPreset("cpu", tasks="mt10", episodes_per_task=30, variants=("s2s3",)),
     # seconds, meaningless numbers: checks the pipeline (tests, a first look at the outputs)
     "tiny": ReproPreset("tiny", tasks="reach,drawer-close", episodes_per_task=3, vlm_preset="tiny",
                         video_preset="tiny", policy_preset="tiny", vlm_steps=3, video_ae_steps=4, video_unet_steps=4,
@@ -158,7 +160,7 @@ def stage_ablation(p: ReproPreset, run: Path, workers: int) -> dict:
             "--out", str(run / "ablation"), "--steps", str(p.policy_steps), "--lr", str(p.policy_lr),
             "--episodes-per-task", str(p.eval_episodes_per_task), "--n-action-steps", str(p.n_action_steps),
             "--workers", str(workers), "--preset", p.policy_preset, "--max-steps", str(p.eval_max_steps),
-            "--label", f"{p.name} preset",
+            "--label", f"{p.name} preset", "--variants", ",".join(p.variants),
             *_task_args(p)]  # fmt: skip
     if ablation(argv) != 0:
         raise RuntimeError("the ablation stage failed")
@@ -214,11 +216,11 @@ def stage_report(p: ReproPreset, run: Path, workers: int, summary: dict | None =
                             f"one-step {mse['one_step']:.0f}, copy {mse['copy']:.0f}; R^2 k=16: {r2}")  # fmt: skip
     if "ablation" in st:
         row("ablation", "see the table below")
-    lines += ["", "## Ablation (the paper's Table 4, here on MetaWorld)", "",
+    lines += ["", "## System 1 closed loop (the rows of the paper's Table 4 this preset trains, on MetaWorld)", "",
               (run / "ablation" / "table4.md").read_text(), "",
               "## Figures", "", "- `figures/contact_sheet.png`: the demonstrations",
               "- `figures/video_one_step.png`: System 3, one step vs full denoising (the paper's Figure \"vp\")",
-              "- `figures/policy_eval.png`: success per task of the three variants", ""]  # fmt: skip
+              "- `figures/policy_eval.png`: success per task of each variant trained", ""]  # fmt: skip
     if p.name == "quick":
         lines += ["The quick preset trains every system for a few minutes on three tasks: it shows the whole",
                   "pipeline working and gives real but small-sample numbers (5 episodes per task: wide intervals).",
