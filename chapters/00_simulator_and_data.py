@@ -23,29 +23,16 @@
 # a contact sheet of the dataset, and a window with its 10-step action chunk.
 
 # %%
-import os
 import time
-from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; set before mujoco is imported
-
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-import torch
 
 from trivla_min import dataset as ds
 from trivla_min.env import CAMERAS, ROTATED_CAMERAS, MetaWorldEnv
-from trivla_min.utils import seed_everything
+from trivla_min.utils import chapter_setup
 
-QUICK = os.environ.get("TRIVLA_QUICK", "0") == "1"
-OUT = Path(os.environ.get("TRIVLA_OUT", "runs"))
-FIG = Path("figures/out")
-FIG.mkdir(parents=True, exist_ok=True)
-seed_everything(0)
-print(f"quick mode: {QUICK}; artefacts in {OUT}/, figures in {FIG}/; torch threads {torch.get_num_threads()}")
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 
 # %% [markdown]
 # ## 1. One task, one observation

@@ -31,11 +31,6 @@ import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
@@ -43,14 +38,9 @@ from torch import nn
 
 from trivla_min import flow
 from trivla_min.action_head import DiTActionHead, dit_config
-from trivla_min.utils import seed_everything
+from trivla_min.utils import chapter_setup
 
-QUICK = os.environ.get("TRIVLA_QUICK", "0") == "1"
-OUT = Path(os.environ.get("TRIVLA_OUT", "runs"))
-FIG = Path("figures/out")
-FIG.mkdir(parents=True, exist_ok=True)
-torch.set_num_threads(1)  # small matrices: one thread is fastest on a shared 2-core machine
-seed_everything(0)
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 TOY_STEPS = 600 if QUICK else 2000
 print(f"quick mode: {QUICK}; toy training steps {TOY_STEPS}; figures in {FIG}/")
 

@@ -32,24 +32,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-import torch
 
-from trivla_min.utils import seed_everything
+from trivla_min.utils import chapter_setup
 
-QUICK = os.environ.get("TRIVLA_QUICK", "0") == "1"
-OUT = Path(os.environ.get("TRIVLA_OUT", "runs"))
-FIG = Path("figures/out")
-FIG.mkdir(parents=True, exist_ok=True)
-seed_everything(0)
-torch.set_num_threads(1)
-print(f"quick mode: {QUICK}; artefacts in {OUT}/")
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 
 # %% [markdown]
 # ## 1. A policy: load one, or train a small one

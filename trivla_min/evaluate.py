@@ -262,6 +262,8 @@ def evaluate(
     else:
         with spawn_pool(min(workers, len(jobs))) as pool:  # also safe when called from a chapter script
             results = [report(r) for r in pool.imap(_worker, jobs)]
+            pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
+            pool.join()
     episodes = [e for r in results for e in r["episodes"]]
     timings: dict[str, list[float]] = {}
     for r in results:

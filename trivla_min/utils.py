@@ -170,6 +170,30 @@ def seed_everything(seed: int) -> None:
         pass
 
 
+def chapter_setup(seed: int = 0, threads: int | None = 1) -> tuple[bool, Path, Path]:
+    """The first cell of a chapter: returns (QUICK, OUT, FIG).
+
+    QUICK: ``TRIVLA_QUICK=1`` (the tests' mode: seconds, barely trained models). OUT:
+    ``$TRIVLA_OUT`` or ``runs/``, where artefacts go. FIG: ``figures/out/`` (created). Also sets
+    ``MUJOCO_GL=egl`` unless set (headless rendering; before mujoco is imported), matplotlib's
+    file-only Agg backend, the seeds, and torch's thread count (1: the fastest for these small
+    models on a shared 2-core CPU, and the setting every latency here is reported with)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import matplotlib
+    import torch
+
+    matplotlib.use("Agg")
+    quick = os.environ.get("TRIVLA_QUICK", "0") == "1"
+    out = Path(os.environ.get("TRIVLA_OUT", "runs"))
+    fig = Path("figures/out")
+    fig.mkdir(parents=True, exist_ok=True)
+    seed_everything(seed)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    print(f"quick mode: {quick}; artefacts in {out}/, figures in {fig}/; torch threads {torch.get_num_threads()}")
+    return quick, out, fig
+
+
 def derive_seed(*parts: int | str) -> int:
     """A stable 63-bit seed from a tuple of ints/strings (independent of PYTHONHASHSEED)."""
     import hashlib
