@@ -20,7 +20,7 @@ def tiny_repro(tmp_path_factory):
 @pytest.mark.slow
 def test_reproduce_runs_every_stage(tiny_repro):
     summary = json.loads((tiny_repro / "summary.json").read_text())
-    assert list(summary["stages"]) == ["demos", "inspect", "contact_sheet", "vlm", "video", "video_figure",
+    assert summary["order"] == ["demos", "inspect", "contact_sheet", "vlm", "video", "video_figure",
                                        "ablation", "report"]  # fmt: skip
     assert summary["stages"]["inspect"]["episodes"] == 6
     for fig in ("contact_sheet.png", "video_one_step.png", "policy_eval.png"):
@@ -68,3 +68,40 @@ def test_table_lists_missing_rows(tmp_path):
     md, js = table([tmp_path])
     assert "Not run yet" in md and "mt10_30n policy_only" in md
     assert js["blocks"][0]["rows"] == [] and js["paper"]["s2s3"]["latency_ms"] == 142.69
+
+
+@pytest.mark.slow
+def test_moved_run_is_loaded_not_retrained(tiny_repro, tmp_path, capsys):
+    """The condition cache's location is not part of what was trained: a moved run still loads."""
+    import shutil
+
+    from trivla_min.policy_train import train_config, train_with_sources
+
+    moved = tmp_path / "s3_moved"
+    shutil.copytree(tiny_repro / "ablation" / "s3", moved)
+    cfg = train_config("tiny", variant="s3", steps=4, lr=5e-4, seed=0)  # as reproduce --preset tiny ran it
+    train_with_sources(tiny_repro / "data", moved, cfg, video=tiny_repro / "video")
+    out = capsys.readouterr().out
+    assert "reusing the condition cache" in out and "loading it, no training" in out
+
+
+def test_policy_batches_both_views_through_system3(tiny_repro):
+    """At inference the policy runs System 3 once on both views; same F_p as one view at a time."""
+    import numpy as np
+    import torch
+
+    from trivla_min.policy import load_policy_with_sources
+
+    policy = load_policy_with_sources(tiny_repro / "ablation" / "s3")
+    video = policy.sources["video"]
+    rng = np.random.default_rng(0)
+    s, w = (torch.from_numpy(rng.integers(0, 256, (1, 3, 64, 64), dtype=np.uint8)) for _ in range(2))
+    with torch.no_grad():
+        both = video.features_views({"static": s, "wrist": w}, ["close the drawer"])
+        one = video.features(s, ["close the drawer"]), video.features(w, ["close the drawer"])
+    assert torch.allclose(both["static"], one[0], atol=1e-5) and torch.allclose(both["wrist"], one[1], atol=1e-5)
+    obs = {"static": s[0].permute(1, 2, 0).numpy(), "wrist": w[0].permute(1, 2, 0).numpy(),
+           "state": np.zeros(4, np.float32)}  # fmt: skip
+    policy.timer.enabled = True
+    assert policy.predict_action_chunk(obs, "close the drawer").shape == (10, 4)
+    assert len(policy.timer.samples["system3"]) == 1  # one batched System 3 call per chunk

@@ -264,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         first = prev.get("first_seconds", prev.get("seconds")) if prev else None
         # a stage that loaded its finished output keeps the time of the run that made it
         summary["stages"][name] = dict(result, seconds=sec, first_seconds=max(sec, first or 0))
+        summary["order"] = list(summary["stages"])  # JSON objects are written with sorted keys
         atomic_write_json(run / "summary.json", summary)
         if name == args.until:
             break
