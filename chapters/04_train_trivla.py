@@ -20,8 +20,8 @@
 # `TRIVLA_VIDEO`); otherwise this chapter trains small ones itself.
 #
 # **Runtime on a 2-core CPU.** Quick mode (`TRIVLA_QUICK=1`): about 1 minute, untrained models, checks
-# that everything runs. Otherwise about 10 minutes: 3 tasks x 10 demonstrations, 3 x 300 policy steps
-# (plus System 2/3 training if their runs are missing).
+# that everything runs. Otherwise about 10 minutes when chapters 01 and 02 left their runs: 3 tasks x
+# 10 demonstrations, 3 x 300 policy steps; without them add about 20 minutes to train small ones.
 #
 # **What you should see.** Cache errors at float16 precision, three loss curves (figures/out/04_losses.png),
 # equal weights after a resume, and a latency line per variant.
