@@ -213,9 +213,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if (args.out / "ablation.json").is_file():
         old = read_json(args.out / "ablation.json", what="ablation record")
-        same = {k: old.get(k) for k in spec if k not in ("command", "variants", "data_label")}
-        if same != {k: spec[k] for k in same}:
-            print(f"error: {args.out} holds an ablation with other settings; choose a new --out", file=sys.stderr)
+        differ = [k for k in spec if k not in ("command", "variants", "data_label") and old.get(k) != spec[k]]
+        if differ:
+            what = ", ".join(f"{k}: {old.get(k)!r} there, {spec[k]!r} now" for k in differ)
+            print(f"error: {args.out} holds an ablation with other settings ({what}); choose a new --out",
+                  file=sys.stderr)  # fmt: skip
             return 2
         spec["variants"] = [v for v in ROWS if v in set(old["variants"]) | set(variants)]
     atomic_write_json(args.out / "ablation.json", spec)
