@@ -222,8 +222,10 @@ for variant, run in runs.items():
 
 # %% [markdown]
 # The full MetaWorld ablation (MT10, 30 demonstrations per task, 2400 steps, 20 episodes per
-# task on held-out variations) is one command; it takes about an hour and a half here, so it is
-# not run by this chapter. If it has been run, its table is shown:
+# task on held-out variations) is one command; it took about 4 hours of wall time on this shared
+# 2-core machine (three trainings and three evaluations), so it is not run by this chapter. If it
+# has been run, its table is shown (docs/POLICY.md discusses it: the paper's ordering is not
+# reproduced here):
 #
 #     trivla-min ablation --data data/mt10_30n --video runs/video_cpu --vlm runs/vlm_cpu \
 #         --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --episodes-per-task 20

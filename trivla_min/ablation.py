@@ -40,7 +40,7 @@ from trivla_min.utils import atomic_write_bytes, atomic_write_json, read_json
 
 ROWS = ("policy_only", "s3", "s2s3")
 SYSTEMS = {"policy_only": "S1", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3"}
-# The paper's Table 4 (CALVIN ABC-D, average length of 5-instruction chains; one H100).
+# The paper's Table 4 (CALVIN, average length of 5-instruction chains; one H100).
 PAPER = {
     "policy_only": {"avg_len": 3.68, "latency_ms": 29.29, "params": "0.53B"},
     "s3": {"avg_len": 4.06, "latency_ms": 115.19, "params": "1.87B"},
@@ -141,7 +141,7 @@ def table(dirs: list[Path]) -> tuple[str, dict]:
         blocks.append({"dir": str(d), "spec": spec, "rows": rows})
     if missing:
         lines.append(f"\nNot run yet (no evaluation or latency record): {', '.join(missing)}.")
-    lines += ["", "The paper's Table 4 (CALVIN ABC-D average length, one H100) for the same three rows:", "",
+    lines += ["", "The paper's Table 4 (CALVIN average length, one H100) for the same three rows:", "",
               "| variant | systems | avg. length | latency | params |", "|---|---|---|---|---|"]  # fmt: skip
     for v in ROWS:
         p = PAPER[v]

@@ -58,7 +58,7 @@ class ReproPreset:
 PRESETS = {
     # three MT10 tasks with short expert episodes; every system trained for a few minutes
     "quick": ReproPreset("quick", tasks="drawer-close,window-close,button-press-topdown", episodes_per_task=10,
-                         vlm_steps=80, video_ae_steps=100, video_unet_steps=150, policy_steps=500,
+                         vlm_steps=60, video_ae_steps=100, video_unet_steps=150, policy_steps=300,
                          eval_episodes_per_task=5),
     # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
     # two rows on the same data and runs: about another hour here)
