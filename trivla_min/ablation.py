@@ -3,7 +3,7 @@
     trivla-min ablation --data data/mt10_30n --video runs/video_cpu --vlm runs/vlm_cpu \\
         --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --episodes-per-task 20
     trivla-min ablation ... --fraction 0.1 --out runs/ablation_mt10_30n_f10     # 10% of the demos
-    python -m figures.table4_ablation runs/ablation_mt10_30n runs/ablation_mt10_30n_f10  # table only
+    python figures/table4_ablation.py runs/ablation_mt10_30n runs/ablation_mt10_30n_f10  # table only
 
 The three rows of the paper's sub-system ablation (its Table 4, on CALVIN there):
 
@@ -46,6 +46,7 @@ PAPER = {
     "s3": {"avg_len": 4.06, "latency_ms": 115.19, "params": "1.87B"},
     "s2s3": {"avg_len": 4.37, "latency_ms": 142.69, "params": "3.39B"},
 }
+PAPER_OVERHEAD = PAPER["s2s3"]["latency_ms"] / PAPER["policy_only"]["latency_ms"]  # 142.69 / 29.29 = 4.9
 PROTOCOL_KEYS = ("tasks", "episodes_per_task", "seed", "max_steps", "n_action_steps", "instructions")
 
 
@@ -151,7 +152,7 @@ def table(dirs: list[Path]) -> tuple[str, dict]:
         if "policy_only" in r and "s2s3" in r:
             ratio = r["s2s3"]["latency_p50_ms"] / r["policy_only"]["latency_p50_ms"]
             lines.append(f"\n{b['spec']['data_label']}: overhead of System 2 + 3 over the policy alone "
-                         f"{ratio:.1f}x (paper 142.69 / 29.29 = 4.9x).")  # fmt: skip
+                         f"{ratio:.1f}x (paper 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x).")  # fmt: skip
         for a, bb in (("policy_only", "s3"), ("s3", "s2s3")):
             if a in r and bb in r:
                 ds = r[bb]["success"] - r[a]["success"]

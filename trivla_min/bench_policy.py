@@ -21,12 +21,12 @@ import sys
 import numpy as np
 import torch
 
+from trivla_min.ablation import PAPER_OVERHEAD
 from trivla_min.dataset import Normalizer
 from trivla_min.policy import TriVLAPolicy, policy_config
 from trivla_min.utils import percentiles_ms, print_json_line, torch_threads
 
 TARGET_MS = 28.0  # full system per chunk, one thread (the project's latency goal)
-PAPER_RATIO = 142.69 / 29.29  # TriVLA's Table 4: full system over the policy alone
 
 
 def _sources(variant: str) -> tuple[dict, dict, str | None]:
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if full and base:
         ratio = full[0]["chunk_p50_ms"] / base[0]["chunk_p50_ms"]
         print(f"overhead of System 2 + 3 over the policy alone (one thread, p50): {ratio:.1f}x "
-              f"(paper: 142.69 / 29.29 = {PAPER_RATIO:.1f}x on an H100)")  # fmt: skip
+              f"(paper: 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x on an H100)")  # fmt: skip
     print_json_line(
         {"bench": "policy", "preset": args.preset, "n": args.n, "machine": machine_info(), "results": results}
     )

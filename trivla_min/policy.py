@@ -237,6 +237,15 @@ class RandomVLM(nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
+def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[str]):
+    """(F_p^static, F_p^wrist) from a System 3 source: one batched UNet pass over both views
+    when the source has ``features_views`` (trivla_min.video.VideoModel), else one call per view."""
+    if hasattr(src, "features_views"):
+        f = src.features_views({"static": static, "wrist": wrist}, texts)
+        return f["static"], f["wrist"]
+    return src.features(static, texts), src.features(wrist, texts)
+
+
 class Timer:
     """Collects wall-clock durations (s) per named section while ``enabled``."""
 
@@ -329,12 +338,7 @@ class TriVLAPolicy(nn.Module):
             else:
                 src = self._source("video")
                 with tm.section("system3"), torch.no_grad():
-                    texts = list(batch["instruction"])
-                    if hasattr(src, "features_views"):  # both views in one batched UNet pass
-                        f = src.features_views({"static": static, "wrist": wrist}, texts)
-                        f_static, f_wrist = f["static"], f["wrist"]
-                    else:
-                        f_static, f_wrist = src.features(static, texts), src.features(wrist, texts)
+                    f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
             with tm.section("video_former"):
                 tokens.append(self.video_former(f_static, f_wrist))
                 masks.append(None)

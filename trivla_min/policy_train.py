@@ -44,7 +44,14 @@ import numpy as np
 import torch
 
 from trivla_min.dataset import DemoDataset, DemoWindows, WindowConfig
-from trivla_min.policy import CHECKPOINT_KIND, VARIANTS, TriVLAPolicy, policy_config, policy_from_checkpoint
+from trivla_min.policy import (
+    CHECKPOINT_KIND,
+    VARIANTS,
+    TriVLAPolicy,
+    policy_config,
+    policy_from_checkpoint,
+    video_features,
+)
 from trivla_min.utils import (
     JsonlLogger,
     atomic_write_json,
@@ -155,8 +162,7 @@ def build_condition_cache(
         outs = {}
         with torch.no_grad():
             if "video" in policy.sources:
-                outs["F_p_static"] = policy.sources["video"].features(static, texts)
-                outs["F_p_wrist"] = policy.sources["video"].features(wrist, texts)
+                outs["F_p_static"], outs["F_p_wrist"] = video_features(policy.sources["video"], static, wrist, texts)
             if "vlm" in policy.sources:
                 q_vl = policy.sources["vlm"](static, wrist, texts)
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)

@@ -61,7 +61,7 @@ PRESETS = {
                          vlm_steps=60, video_ae_steps=100, video_unet_steps=150, policy_steps=300,
                          eval_episodes_per_task=5),
     # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
-    # two rows on the same data and runs: about another hour here)
+    # two rows on the same data and runs: two more trainings and evaluations)
     "cpu": ReproPreset("cpu", tasks="mt10", episodes_per_task=30, variants=("s2s3",)),
     # seconds, meaningless numbers: checks the pipeline (tests, a first look at the outputs)
     "tiny": ReproPreset("tiny", tasks="reach,drawer-close", episodes_per_task=3, vlm_preset="tiny",

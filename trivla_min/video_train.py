@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import math
 import os
@@ -38,6 +39,7 @@ import torch.nn.functional as F
 from trivla_min.dataset import VIEWS, DemoDataset
 from trivla_min.utils import (
     JsonlLogger,
+    atomic_write_bytes,
     atomic_write_json,
     config_to_dict,
     derive_seed,
@@ -445,9 +447,9 @@ def log_figure_inputs(
     info = {"windows": ex.pop("windows"), "instructions": ex.pop("instructions"), "eval": ev, "timing": flat,
             "probe": probe, "sample_steps": model.cfg.sample_steps, "video_stride": model.cfg.video_stride,
             "quick": quick, "train_seconds": train_seconds}  # fmt: skip
-    tmp = run / "fig_video_one_step.tmp.npz"
-    np.savez_compressed(tmp, **ex)
-    os.replace(tmp, run / "fig_video_one_step.npz")
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **ex)
+    atomic_write_bytes(run / "fig_video_one_step.npz", buf.getvalue())
     atomic_write_json(run / "fig_video_one_step.json", info)
     return info
 
