@@ -132,6 +132,29 @@ for f in C.CLAUSE_FACTS:
     print(f"  {f:>8}: {ret['fact_' + f]:.3f}  (chance {ret['chance_' + f]:.3f})")
 
 # %% [markdown]
+# Eagle-2 arrives pretrained on internet image-text; the tower above learned from this chapter's
+# few demonstrations. `checkpoints/system2` is the simulator-scale analogue (docs/PRETRAINING.md):
+# the `fast` preset (ViT 96 x 2, MiniLM cut at layer 2) pretrained by `trivla-min pretrain` on the
+# captions of a 47-task corpus. It ships with the repository (hashes checked on load). The same
+# held-out frames, scored by both:
+
+# %%
+from trivla_min import checkpoints as ck
+from trivla_min.vlm_train import load_vlm, retrieval
+
+SHIPPED = ck.default_dir() / "system2"
+if (SHIPPED / "model.json").is_file():
+    pre_vlm, pre_head, _ = load_vlm(SHIPPED)
+    sub = held_f.subset(np.arange(0, len(held_f), 4 if QUICK else 1))
+    pre_ret = retrieval(pre_vlm, pre_head, sub)
+    print(f"corpus-pretrained System 2 on {pre_ret['frames']} held-out frames: top-1 {pre_ret['top1']:.3f} "
+          f"(this chapter's: {ret['top1']:.3f} on all {ret['frames']})")  # fmt: skip
+    for f in C.CLAUSE_FACTS:
+        print(f"  {f:>8}: {pre_ret['fact_' + f]:.3f}  (this chapter's {ret['fact_' + f]:.3f})")
+else:
+    print(f"no shipped checkpoint at {SHIPPED}: trivla-min pretrain --corpus DIR --ship makes one")
+
+# %% [markdown]
 # ## 3. The prompt and its token layout
 #
 # The sequence is chat-like: `[CLS]`, then per view a marker token and the view's image tokens,

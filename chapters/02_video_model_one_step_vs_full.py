@@ -182,6 +182,39 @@ for r in probe["results"]:
         print(f"  k={r['k']:2d}  {r['features']:>12}: R^2 {r['r2']:6.3f}  RMSE {100 * r['rmse_m']:.2f} cm")
 
 # %% [markdown]
+# ## 8. A prior: System 3 pretrained on the 47-task corpus
+#
+# SVD knows how the world moves because it was trained on far more video than any robot
+# dataset; the model above learned from a few MT10 demonstrations. `checkpoints/system3` is the
+# simulator-scale analogue of the real thing (docs/PRETRAINING.md): the `fast` preset (8x8 latents,
+# sized for the policy's latency budget) trained by `trivla-min pretrain` on a corpus of 47
+# MetaWorld tasks with varied behaviour (noisy, perturbed and failed experts, undirected motion).
+# It ships with the repository, so it loads in a second (every file checked against
+# `checkpoints/MANIFEST.json` first). Same probe, same held-out episodes as section 7.
+#
+# **Question:** the pretrained model never saw these episodes and predicts at a coarser 8x8
+# latent grid. Should its F_p predict the hand better or worse than the chapter's own model?
+
+# %%
+from trivla_min import checkpoints as ck
+from trivla_min.probes_video import run_probes
+from trivla_min.video_train import load_video_model
+
+SHIPPED = ck.default_dir() / "system3"
+if (SHIPPED / "model.json").is_file():
+    pre = load_video_model(SHIPPED)
+    same_split = {k: getattr(cfg, k) for k in ("heldout_slots", "data_tasks", "data_episodes_per_task")}
+    pre_data = VideoData(DATA, dataclasses.replace(pre.cfg, **same_split))
+    pre_probe = run_probes(pre, pre_data, ks=(8, 16), every=6 if QUICK else 3)
+    ours = {(r["features"], r["k"]): r["r2"] for r in probe["results"] if r["target"] == "displacement"}
+    for r in pre_probe["results"]:
+        if r["target"] == "displacement" and r["features"] != "both":
+            print(f"  k={r['k']:2d}  {r['features']:>12}: pretrained R^2 {r['r2']:6.3f}   "
+                  f"this chapter's model {ours.get((r['features'], r['k']), float('nan')):6.3f}")  # fmt: skip
+else:
+    print(f"no shipped checkpoint at {SHIPPED}: trivla-min pretrain --corpus DIR --ship makes one")
+
+# %% [markdown]
 # ## Summary
 #
 # - System 3 here is an SVD-shaped latent video diffusion model: image autoencoder, spatiotemporal

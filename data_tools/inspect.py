@@ -2,8 +2,11 @@
 
     python -m data_tools.inspect DIR [--no-checksums] [--json]
 
-Exits 0 on a complete, intact dataset; non-zero with a message naming the problem on a
-missing, foreign, incomplete (generation interrupted), truncated or corrupt one.
+Exits 0 on a complete, intact dataset; 1 with one line naming the problem on a missing,
+foreign, incomplete (generation interrupted), truncated, corrupt or inconsistent one (the same
+checks every reader runs, see docs/INTEGRITY.md); 2 on a bad command line. By default the
+sha256 of every array is checked ("full"); ``--no-checksums`` runs the readers' "fast" check
+(structure, sizes, statistics recomputed from the data, sha256 of state/action/success only).
 """
 
 from __future__ import annotations
@@ -17,6 +20,18 @@ from pathlib import Path
 import numpy as np
 
 from trivla_min import dataset as ds
+
+
+def _behaviours(index: dict) -> dict:
+    """Episodes and success rate per behaviour (corpus episodes record one; demonstrations are 'expert')."""
+    out: dict = {}
+    for e in index["episodes"]:
+        r = out.setdefault(e.get("behaviour", "expert"), {"episodes": 0, "succeeded": 0.0})
+        r["episodes"] += 1
+        r["succeeded"] += bool(e.get("succeeded", True))
+    for r in out.values():
+        r["succeeded"] /= r["episodes"]
+    return dict(sorted(out.items()))
 
 
 def summarize(root: Path, checksums: bool = True) -> dict:
@@ -42,6 +57,7 @@ def summarize(root: Path, checksums: bool = True) -> dict:
         "num_steps": index["num_steps"],
         "expert_success": index["expert_success"],
         "distinct_instructions": len(instructions),
+        "behaviours": _behaviours(index),
         "stats": index["stats"],
         "checksums_verified": checksums,
     }
@@ -61,13 +77,22 @@ def print_summary(s: dict) -> None:
               f"{r['mean_length']:>10.1f}{r['min_length']:>5}{r['max_length']:>5}")  # fmt: skip
     print(f"\ntotal     {s['num_episodes']} episodes, {s['num_steps']} steps, "
           f"{s['distinct_instructions']} distinct instructions")  # fmt: skip
-    print(f"expert success over the episodes tried: {s['expert_success']:.1%}")
+    if spec.get("kind") == "corpus":  # every corpus episode is kept: report success per behaviour instead
+        rows = [f"{b} {r['episodes']} ({r['succeeded']:.0%} reached success)" for b, r in s["behaviours"].items()]
+        print("corpus behaviours (data_tools.make_corpus): " + ", ".join(rows))
+    else:
+        print(f"expert success over the episodes tried: {s['expert_success']:.1%}")
     st = s["stats"]
     print("state  min " + " ".join(f"{v:+.3f}" for v in st["state"]["min"])
           + "  max " + " ".join(f"{v:+.3f}" for v in st["state"]["max"]))  # fmt: skip
     print("action min " + " ".join(f"{v:+.3f}" for v in st["action"]["min"])
           + "  max " + " ".join(f"{v:+.3f}" for v in st["action"]["max"]))  # fmt: skip
-    print("integrity: OK" + (" (sha256 of every array verified)" if s["checksums_verified"] else " (shapes only)"))
+    what = (
+        "sha256 of every array verified"
+        if s["checksums_verified"]
+        else ("fast check: structure, sizes, statistics and the sha256 of state/action/success; images not hashed")
+    )
+    print(f"integrity: OK ({what})")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,8 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         s = summarize(args.root, checksums=not args.no_checksums)
-    except (ds.DatasetError, FileNotFoundError, ValueError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (ds.DatasetError, OSError, ValueError, KeyError) as e:
+        print(f"error: {' '.join(str(e.args[0] if isinstance(e, KeyError) and e.args else e).split())}",
+              file=sys.stderr)  # fmt: skip
         return 1
     if args.json:
         print(json.dumps(s, indent=2))
@@ -89,4 +115,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

@@ -9,13 +9,17 @@ permutation drawn from ``--seed`` and episode seed ``derive_seed(seed, task, j +
 attempts (no success within ``--max-steps``) are dropped and recorded in the episode that
 follows, so the dataset states how many episodes were tried. Everything is a function of the
 command line: kill the run at any moment, rerun the same command, and it skips the episodes
-that are complete, discards half-written ones and produces exactly the same dataset.
+that are complete, discards half-written ones and produces exactly the same dataset. A rerun
+checks every complete episode in full first (sha256 of each array) and regenerates a damaged
+one, naming it; one make_demos at a time writes a dataset (``DIR/.lock``; a second refuses,
+naming the first's pid).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -23,16 +27,25 @@ from pathlib import Path
 import numpy as np
 
 from trivla_min import dataset as ds
-from trivla_min.utils import atomic_write_json, derive_seed, progress, read_json, spawn_pool
+from trivla_min.utils import (
+    LOCK_NAME,
+    DirLock,
+    atomic_write_json,
+    derive_seed,
+    progress,
+    read_json_object,
+    spawn_pool,
+)
 
 DEFAULTS = {"max_steps": 300, "post_success_steps": 5, "max_attempts": 8}
 
 
 def plan_attempt(spec: dict, task: str, slot: int, attempt: int) -> tuple[int, int]:
     """(variation, episode seed) of attempt ``attempt`` of ``slot``; pure function of the spec."""
-    from trivla_min.env import TRAIN_VARIATIONS
+    from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS
 
-    perm = np.random.default_rng(derive_seed(spec["seed"], task, "variations")).permutation(TRAIN_VARIATIONS)
+    pool = EVAL_VARIATIONS if spec.get("evaluation_only") else TRAIN_VARIATIONS
+    perm = np.random.default_rng(derive_seed(spec["seed"], task, "variations")).permutation(pool)
     i = slot + attempt * spec["episodes_per_task"]
     return int(perm[i % len(perm)]), derive_seed(spec["seed"], task, i)
 
@@ -143,7 +156,7 @@ def make_spec(args: argparse.Namespace, tasks: list[str]) -> dict:
     from trivla_min.env import EnvConfig
 
     cfg = EnvConfig(image_size=args.image_size, max_steps=args.max_steps)  # validates
-    return {
+    spec = {
         "format": ds.FORMAT,
         "version": ds.VERSION,
         "family": "metaworld",
@@ -160,6 +173,11 @@ def make_spec(args: argparse.Namespace, tasks: list[str]) -> dict:
         "max_attempts": args.max_attempts,
         "variation_split": "train (0-39); 40-49 are held out for evaluation",
     }
+    if getattr(args, "probe_set", False):
+        # held-out scenes for probes (System 2/3 prior tests): NEVER a training set; the trainers refuse it
+        spec["evaluation_only"] = True
+        spec["variation_split"] = "held-out variations 40-49 only: an evaluation/probe set, never train on it"
+    return spec
 
 
 # Settings that may differ between a run and its resume without changing the data.
@@ -168,8 +186,12 @@ _RESUME_NEUTRAL = {"workers"}
 
 def prepare_root(root: Path, spec: dict) -> None:
     """Create ``root`` with its dataset.json, or check that an existing one asks the same."""
+    check_out(root)
     if (root / "dataset.json").exists():
-        old = read_json(root / "dataset.json", what="dataset.json")
+        try:
+            old = read_json_object(root / "dataset.json", what="dataset.json")
+        except ValueError as e:
+            raise SystemExit(f"error: {e}; choose another --out") from None
         if old.get("format") != ds.FORMAT:
             raise SystemExit(f"error: {root} holds something that is not a {ds.FORMAT} dataset; choose another --out")
         diff = {k: (old.get(k), v) for k, v in spec.items() if old.get(k) != v and k not in _RESUME_NEUTRAL}
@@ -177,24 +199,72 @@ def prepare_root(root: Path, spec: dict) -> None:
             lines = ", ".join(f"{k}: on disk {a!r}, asked {b!r}" for k, (a, b) in diff.items())
             raise SystemExit(f"error: {root} was generated with other settings ({lines}); use a new --out")
         return
-    if root.exists() and any(root.iterdir()):
-        raise SystemExit(f"error: {root} exists, is not empty and is not a trivla-min dataset; choose another --out")
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_json(root / "dataset.json", spec)
 
 
-def generate(root: Path, spec: dict, workers: int = 2, log=print, quiet: bool = False) -> dict:
-    """Complete the dataset at ``root`` (resuming), then write and return its index."""
+def check_out(root: Path) -> None:
+    """Refuse an ``--out`` that is a file, or a non-empty directory that is not a dataset."""
+    if root.exists() and not root.is_dir():
+        raise SystemExit(f"error: --out {root} is a file, not a directory; choose another --out")
+    if root.is_dir() and not (root / "dataset.json").exists() and any(p.name != LOCK_NAME for p in root.iterdir()):
+        raise SystemExit(f"error: {root} exists, is not empty and is not a trivla-min dataset; choose another --out")
+
+
+def repair_damaged(root: Path, spec: dict, log=print) -> list[str]:
+    """Check every committed episode in full (sha256 of every array, finite state/action);
+    move each damaged one out of the dataset, naming it, so that it is generated again (every
+    episode is a pure function of the spec) and never reaches the index's statistics."""
+    damaged = []
+    for task in spec["tasks"]:
+        for slot in range(spec["episodes_per_task"]):
+            d = root / ds.episode_dirname(task, slot)
+            if not d.exists():
+                continue
+            try:
+                ds.check_episode(root, task, slot, spec, checksums=True)
+            except ds.DatasetError as e:
+                log(f"damaged episode {d}: {str(e).split(': ', 1)[-1].split(';')[0]}; regenerating it")
+                trash = root / ".staging" / f"damaged-{task}-{slot:04d}-{os.getpid()}"
+                trash.parent.mkdir(exist_ok=True)
+                os.rename(d, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+                damaged.append(str(d))
+    return damaged
+
+
+def generate(
+    root: Path, spec: dict, workers: int = 2, log=print, quiet: bool = False, worker=None, block: int = 0
+) -> dict:
+    """Complete the dataset at ``root`` (resuming), then write and return its index.
+
+    ``worker(job) -> row`` produces and commits one (task, slot) episode; default
+    :func:`make_episode` (data_tools.make_corpus passes its own). ``block`` > 0 orders the work
+    in blocks of that many slots per task, so an interrupted run has covered every task."""
+    worker = worker or make_episode
+    root = Path(root)
+    check_out(root)  # before the lock file lands in someone else's directory
+    lock = DirLock(root, "make_demos")  # one writer per dataset: a second one refuses, naming this pid
+    try:
+        return _generate_locked(root, spec, workers, log, quiet, worker, block)
+    finally:
+        lock.release()
+
+
+def _generate_locked(root: Path, spec: dict, workers: int, log, quiet: bool, worker, block: int = 0) -> dict:
     prepare_root(root, spec)
     removed = ds.clean_staging(root)
     if removed:
         log(f"discarded {removed} half-written episode(s) from an interrupted run")
+    repair_damaged(root, spec, log)
     todo = [
         (str(root), spec, task, slot)
         for task in spec["tasks"]
         for slot in range(spec["episodes_per_task"])
         if not (root / ds.episode_dirname(task, slot) / "episode.json").exists()
     ]
+    if block:  # slots in blocks of ``block`` per task, task by task: any prefix covers every task
+        todo.sort(key=lambda job: (job[3] // block, spec["tasks"].index(job[2]), job[3]))
     total = len(spec["tasks"]) * spec["episodes_per_task"]
     log(f"{total - len(todo)}/{total} episodes already complete; generating {len(todo)} with {workers} worker(s)")
     t0 = time.perf_counter()
@@ -204,11 +274,11 @@ def generate(root: Path, spec: dict, workers: int = 2, log=print, quiet: bool = 
         report_every = max(1, len(todo) // 10)  # plain progress lines when there is no terminal
         if workers <= 1:
             _worker_init()
-            results = map(make_episode, todo)
+            results = map(worker, todo)
             pool = None
         else:
             pool = spawn_pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
-            results = pool.imap_unordered(make_episode, todo, chunksize=1)
+            results = pool.imap_unordered(worker, todo, chunksize=1)
         try:
             for row in results:
                 steps += row["steps"]
@@ -248,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=DEFAULTS["max_steps"])
     p.add_argument("--post-success-steps", type=int, default=DEFAULTS["post_success_steps"])
     p.add_argument("--max-attempts", type=int, default=DEFAULTS["max_attempts"])
+    p.add_argument(
+        "--probe-set", action="store_true", help="held-out variations 40-49 only: a probe set trainers refuse"
+    )
     return p
 
 
@@ -260,14 +333,15 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyError, ValueError) as e:
         print(f"error: {e.args[0]}", file=sys.stderr)
         return 2
-    if args.episodes_per_task < 1:
-        print("error: --episodes-per-task must be at least 1", file=sys.stderr)
-        return 2
-    if args.workers < 1:
-        print("error: --workers must be at least 1", file=sys.stderr)
-        return 2
+    least = {"--episodes-per-task": (args.episodes_per_task, 1), "--workers": (args.workers, 1),
+             "--max-steps": (args.max_steps, 1), "--post-success-steps": (args.post_success_steps, 0),
+             "--max-attempts": (args.max_attempts, 1)}  # fmt: skip
+    for flag, (value, low) in least.items():
+        if value < low:
+            print(f"error: {flag} must be at least {low}, got {value}", file=sys.stderr)
+            return 2
     if not 0 <= args.action_noise <= 1:
-        print("error: --action-noise must be in [0, 1]", file=sys.stderr)
+        print(f"error: --action-noise must be in [0, 1], got {args.action_noise}", file=sys.stderr)
         return 2
     try:
         spec = make_spec(args, tasks)
@@ -277,7 +351,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes_per_task > 40 and args.action_noise == 0:
         print("warning: more episodes per task than the 40 training variations with --action-noise 0: "
               "some episodes will repeat exactly", file=sys.stderr)  # fmt: skip
-    index = generate(args.out, spec, workers=args.workers)
+    try:
+        index = generate(args.out, spec, workers=args.workers)
+    except (ValueError, RuntimeError) as e:  # a damaged dataset (DatasetError), a held lock, an unusable --out
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # stdout closed (`| head`): cli.run_command ends quietly
+        raise
+    except OSError as e:
+        print(f"error: --out {args.out}: cannot write the dataset there ({e.strerror or e}: {e.filename})",
+              file=sys.stderr)  # fmt: skip
+        return 2
     print(
         f"dataset {args.out}: {index['num_episodes']} episodes, {index['num_steps']} steps, "
         f"expert success {index['expert_success']:.1%} over the episodes tried"
@@ -286,4 +370,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

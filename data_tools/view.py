@@ -41,14 +41,18 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         data = DemoDataset(args.root, tasks=[args.task] if args.task else None)
-    except (DatasetError, ValueError) as e:
+    except (DatasetError, ValueError, TypeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not 0 <= args.episode < len(data):
         scope = f"task {args.task!r}" if args.task else str(args.root)
         print(f"error: --episode {args.episode} is out of range: {scope} has {len(data)} episodes", file=sys.stderr)
         return 2
-    log = EpisodeLog.from_dataset(data, args.episode)
+    try:
+        log = EpisodeLog.from_dataset(data, args.episode)  # checks the episode's sha256 as it reads it
+    except DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(f"{log!r}: '{log.instruction}', variation {log.variation}")
     if args.rrd:
         from trivla_min.viz_rerun import record_rrd
@@ -66,4 +70,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

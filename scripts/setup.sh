@@ -46,4 +46,10 @@ fi
 
 echo "[setup] installing trivla-min and its extras"
 .venv/bin/pip install -q -e ".[all]" 2>&1 | grep -v -E "^WARNING: Location|^\s*$" || true
+# The standalone LeRobot v3 reader the LeRobot tests check our export with (docs/LEROBOT.md). It pins
+# huggingface-hub < 0.36, which transformers no longer accepts: installed without its dependencies
+# (what it reads with, datasets + pandas + pyarrow, comes with the extras above).
+if ! .venv/bin/python -c "import ledataset" 2>/dev/null; then
+  .venv/bin/pip install -q --no-deps "lerobot-dataset==0.4.4" 2>&1 | grep -v "^WARNING: Location" || true
+fi
 .venv/bin/python -c "import torch, mujoco, metaworld, trivla_min; print('[setup] ok: torch', torch.__version__, '| mujoco', mujoco.__version__, '| cuda', torch.cuda.is_available())"

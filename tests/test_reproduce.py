@@ -105,3 +105,30 @@ def test_policy_batches_both_views_through_system3(tiny_repro):
     policy.timer.enabled = True
     assert policy.predict_action_chunk(obs, "close the drawer").shape == (10, 4)
     assert len(policy.timer.samples["system3"]) == 1  # one batched System 3 call per chunk
+
+
+@pytest.mark.slow
+def test_reproduce_uses_the_shipped_systems(tmp_path, monkeypatch):
+    """With shipped checkpoints, the main job takes System 2/3 from checkpoints/ (hashes checked),
+    trains no System 2/3 and never writes into a shipped folder."""
+    import dataclasses
+
+    from trivla_min import checkpoints as ck
+    from trivla_min import reproduce
+
+    root = ck.default_dir()
+    if not all((root / n / "model.json").is_file() for n in ("system2", "system3")):
+        pytest.skip("no shipped System 2/3 in this checkout")
+    before = {n: dict(e["files"]) for n, e in ck.read_manifest(root)["checkpoints"].items()}
+    preset = dataclasses.replace(reproduce.PRESETS["tiny"], pretrained=True, variants=("full",))
+    monkeypatch.setitem(reproduce.PRESETS, "tiny", preset)
+    run = tmp_path / "repro"
+    assert reproduce.main(["--preset", "tiny", "--out", str(run), "--workers", "1"]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stages"]["video"]["pretrained"] and summary["stages"]["vlm"]["pretrained"]
+    assert not (run / "video").exists() and not (run / "vlm").exists()
+    assert (run / "video_figure" / "fig_video_one_step.json").is_file()
+    rows = json.loads((run / "ablation" / "table4.json").read_text())["blocks"][0]["rows"]
+    assert [r["variant"] for r in rows] == ["full"]
+    assert {n: dict(e["files"]) for n, e in ck.read_manifest(root)["checkpoints"].items()} == before
+    ck.verify_all(root)

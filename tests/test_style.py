@@ -32,7 +32,18 @@ def test_no_notebooks_or_generated_artefacts_tracked():
     if r.returncode != 0:
         pytest.skip("not a git checkout")
     files = r.stdout.split()
+    # the one exception: checkpoints/, every file of which its MANIFEST.json lists (checked below)
+    shipped = [f for f in files if f.startswith("checkpoints/")]
+    files = [f for f in files if not f.startswith("checkpoints/")]
     bad = [f for f in files if f.endswith((".ipynb", ".rrd", ".safetensors", ".npy", ".mp4", ".viser"))]
     assert not bad, f"generated files are tracked: {bad}"
     big = [f for f in files if (ROOT / f).is_file() and (ROOT / f).stat().st_size > 300_000]
     assert not big, f"files over 300 kB are tracked: {big}"
+    if shipped:
+        import json
+
+        manifest = json.loads((ROOT / "checkpoints" / "MANIFEST.json").read_text())
+        listed = {f"checkpoints/{n}/{f}" for n, e in manifest["checkpoints"].items() for f in e["files"]}
+        assert set(shipped) - {"checkpoints/MANIFEST.json"} <= listed, "tracked files the manifest does not list"
+        total = sum((ROOT / f).stat().st_size for f in shipped)
+        assert total <= 40 * 2**20, f"checkpoints/ holds {total / 2**20:.1f} MiB, over 40 MiB"

@@ -299,25 +299,65 @@ def test_diffusers_adapter_tiny_config(tmp_path):
     from trivla_min.video_diffusers import DiffusersVideoFeatures
 
     unet, vae = _tiny_svd()
-    fx = DiffusersVideoFeatures(unet, vae, feature_blocks=(0, 1))
+    fx = DiffusersVideoFeatures(unet, vae, feature_blocks=(0, 1), condition="none")
     ctx = torch.randn(2, 1, 32)
     img = images(2)[:, :, :16, :16]
-    f = fx.features(img, ctx)
+    f = fx.features(img, encoder_hidden_states=ctx)
     # 16 px / 2 = 8x8 latents; up block 0 (64 ch) ends with an up-sampler to 8x8, up block 1 (32 ch) at 8x8
     assert f.shape == (2, 3, 64 + 32, 8, 8)
-    assert torch.equal(f, fx.features(img, ctx))  # deterministic default noise
-    one = fx.features(img, ctx, blocks=(1,))
+    assert torch.equal(f, fx.features(img, encoder_hidden_states=ctx))  # deterministic default noise
+    one = fx.features(img, encoder_hidden_states=ctx, blocks=(1,))
     torch.testing.assert_close(f[:, :, 64:], one)
-    small = DiffusersVideoFeatures(unet, vae, feature_blocks=(0, 1), feature_size=4).features(img, ctx)
-    assert small.shape[-2:] == (4, 4)
+    small = DiffusersVideoFeatures(unet, vae, feature_blocks=(0, 1), feature_size=4, condition="none")
+    assert small.features(img, ["a", "b"]).shape[-2:] == (4, 4)
     unet.save_pretrained(tmp_path / "svd" / "unet")
     vae.save_pretrained(tmp_path / "svd" / "vae")
     loaded = DiffusersVideoFeatures.from_pretrained(tmp_path / "svd", feature_blocks=(0, 1))
-    torch.testing.assert_close(loaded.features(img, ctx), f)
+    assert loaded.condition == "none"  # no image_encoder/ in the directory
+    torch.testing.assert_close(loaded.features(img, encoder_hidden_states=ctx), f)
     with pytest.raises(ValueError, match="up-block indices"):
         DiffusersVideoFeatures(unet, vae, feature_blocks=(2,))
+    with pytest.raises(ValueError, match="needs the CLIP image_encoder"):
+        DiffusersVideoFeatures(unet, vae)  # condition="image" by default
     with pytest.raises(FileNotFoundError):
         DiffusersVideoFeatures.from_pretrained(tmp_path / "missing")
+
+
+def test_svd_conditioning_is_the_clip_image_token(tmp_path):
+    """What the SVD UNet's cross-attention gets: SVD's own conditioning, the CLIP image embedding
+    of s_0 as ONE token (B, 1, cross_attention_dim); the instruction is not fed to an SVD UNet.
+    condition="text" feeds a text encoder's tokens instead; "none" one zero token."""
+    from trivla_min.video_diffusers import DiffusersVideoFeatures, save_tiny_random
+
+    path = save_tiny_random(tmp_path / "svd")
+    fx = DiffusersVideoFeatures.from_pretrained(path)
+    assert fx.condition == "image"
+    seen = []
+    fx.unet.register_forward_pre_hook(lambda m, args: seen.append(args[2]))  # encoder_hidden_states
+    img = images(2)[:, :, :16, :16]
+    f = fx.features(img, ["open the drawer", "close the drawer"])
+    ctx = seen[-1]
+    assert ctx.shape == (2, 1, 32)  # one token of the UNet's cross_attention_dim (SVD: 1024)
+    x = (img.float() / 255 - fx.image_mean) / fx.image_std
+    x = torch.nn.functional.interpolate(x, size=(32, 32), mode="bilinear", align_corners=False, antialias=True)
+    torch.testing.assert_close(ctx, fx.image_encoder(pixel_values=x).image_embeds[:, None])  # CLIP(s_0)
+    assert torch.equal(f, fx.features(img, ["anything", "else"]))  # the instruction does not reach SVD
+    none = DiffusersVideoFeatures.from_pretrained(path, condition="none")
+    none.unet.register_forward_pre_hook(lambda m, args: seen.append(args[2]))
+    none.features(img, ["a", "b"])
+    assert torch.equal(seen[-1], torch.zeros(2, 1, 32))
+    calls = []
+
+    def text_encoder(texts):
+        calls.append(list(texts))
+        return torch.stack([torch.full((2, 32), float(len(t))) for t in texts])  # (B, 2 tokens, 32)
+
+    tx = DiffusersVideoFeatures.from_pretrained(path, condition="text", text_encoder=text_encoder)
+    a, b = tx.features(img, ["open", "open"]), tx.features(img, ["open the drawer", "open"])
+    assert calls[0] == ["open", "open"]
+    assert not torch.allclose(a[0], b[0]) and torch.allclose(a[1], b[1])  # language now reaches the UNet
+    both = fx.features_views({"static": img, "wrist": img.flip(-1)}, ["x", "y"])
+    torch.testing.assert_close(both["static"], f)
 
 
 # --- the linear probe ------------------------------------------------------------------------------------------

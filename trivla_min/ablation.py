@@ -38,8 +38,10 @@ from pathlib import Path
 
 from trivla_min.utils import atomic_write_bytes, atomic_write_json, read_json
 
-ROWS = ("policy_only", "s3", "s2s3")
-SYSTEMS = {"policy_only": "S1", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3"}
+ROWS = ("policy_only", "s3", "s2s3", "full")
+# s2s3 adds System 2 and 3 to the policy's own CNN and sentence token (additive rows); full is the
+# paper's own System 1, conditioned on Q_s, Q_vl and Q_p only (the paper's "+ EMP + EDP" row)
+SYSTEMS = {"policy_only": "S1", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3", "full": "S2 + S3 -> S1 (no CNN)"}
 # The paper's Table 4 (CALVIN, average length of 5-instruction chains; one H100).
 PAPER = {
     "policy_only": {"avg_len": 3.68, "latency_ms": 29.29, "params": "0.53B"},
@@ -144,7 +146,7 @@ def table(dirs: list[Path]) -> tuple[str, dict]:
         lines.append(f"\nNot run yet (no evaluation or latency record): {', '.join(missing)}.")
     lines += ["", "The paper's Table 4 (CALVIN average length, one H100) for the same three rows:", "",
               "| variant | systems | avg. length | latency | params |", "|---|---|---|---|---|"]  # fmt: skip
-    for v in ROWS:
+    for v in PAPER:
         p = PAPER[v]
         lines.append(f"| {v} | {SYSTEMS[v]} | {p['avg_len']:.2f} | {p['latency_ms']:.2f} ms | {p['params']} |")
     for b in blocks:
@@ -231,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
             if v == "policy_only":
                 train(args.data, run, cfg)
             else:
-                train_with_sources(args.data, run, cfg, video=args.video, vlm=args.vlm if v == "s2s3" else None)
+                vlm = args.vlm if v in ("s2s3", "full") else None
+                train_with_sources(args.data, run, cfg, video=args.video, vlm=vlm)
             print(f"== {v}: evaluate on {suite}, {args.episodes_per_task} episodes per task", flush=True)
             out = eval_dir(run, suite, args.episodes_per_task, args.seed, args.n_action_steps)
             command = (f"trivla-min eval --ckpt {run} --{'tasks' if args.tasks else 'suite'} "

@@ -224,14 +224,23 @@ class DiTActionHead(nn.Module):
         action_mask: torch.Tensor | None = None,
         embodiment: str = "sawyer",
         generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+        tau: torch.Tensor | None = None,
+        denominator: float | torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Flow-matching loss on normalised chunks a (B, H, D_a) (see :mod:`trivla_min.flow`)."""
-        b = actions.shape[0]
-        eps = torch.randn(actions.shape, generator=generator, device=actions.device)
-        tau = flow.sample_tau(b, generator=generator, device=actions.device)
+        """Flow-matching loss on normalised chunks a (B, H, D_a) (see :mod:`trivla_min.flow`).
+
+        eps and tau are drawn from ``generator`` (on its device, then moved to the actions'
+        device) unless given as ``noise`` (B, H, D_a) and ``tau`` (B,): data-parallel training
+        draws them for the global batch and hands each rank its slice. ``denominator``: see
+        :func:`trivla_min.flow.flow_matching_loss`."""
+        b, dev = actions.shape[0], actions.device
+        eps = noise if noise is not None else _randn(actions.shape, generator, dev)
+        tau = tau if tau is not None else flow.sample_tau(b, generator=generator, device=dev)
+        eps, tau = eps.to(dev), tau.to(dev)
         x = flow.interpolate(actions, eps, tau)
         v = self.velocity(x, tau, q_s, self.condition(cond, cond_mask), embodiment)
-        return flow.flow_matching_loss(v, actions, eps, action_mask)
+        return flow.flow_matching_loss(v, actions, eps, action_mask, denominator)
 
     @torch.no_grad()
     def sample(
@@ -248,10 +257,11 @@ class DiTActionHead(nn.Module):
         io = self._io(embodiment)
         b = cond.shape[0]
         if noise is None:
-            noise = torch.randn((b, self.cfg.chunk, io.action_dim), generator=generator, device=cond.device)
+            noise = _randn((b, self.cfg.chunk, io.action_dim), generator, cond.device)
+        noise = noise.to(cond.device)
         k = steps or self.cfg.euler_steps
         cache = self.condition(cond, cond_mask)  # keys/values computed once for all K steps
-        grid = flow.euler_times(k)[:-1]  # tau of each step: 0, 1/K, ..., (K-1)/K
+        grid = flow.euler_times(k, device=cond.device)[:-1]  # tau of each step: 0, 1/K, ..., (K-1)/K
         mods = self.modulation(grid.repeat_interleave(b)).view(k, b, -1, self.cfg.width)  # one matmul
         step = iter(range(k))
 
@@ -259,6 +269,13 @@ class DiTActionHead(nn.Module):
             return self.velocity(x, tau, q_s, cache, embodiment, mod=mods[next(step)])
 
         return flow.euler_integrate(v, noise, k)
+
+
+def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
+    """N(0, I) drawn on the generator's device (the policy's is a CPU generator, so one seed gives
+    the same noise on every device), then moved to ``device``; a few hundred numbers per chunk."""
+    gen_device = generator.device if generator is not None else device
+    return torch.randn(shape, generator=generator, device=gen_device).to(device)
 
 
 def count_params(module: nn.Module) -> int:

@@ -9,6 +9,7 @@ scripts. Latencies are p50/p90 over repeated calls after warm-up, never a single
     system2   VLM token extraction latency by select_layer          (trivla_min.bench_system2)
     system3   one-step features against full N-step sampling        (trivla_min.bench_system3)
     policy    full-system latency per chunk, chunk and action rates (trivla_min.bench_policy)
+    presets   the System 2/3 sizes considered for the 28 ms budget   (trivla_min.bench_presets)
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ BENCHES = {
     "system2": "trivla_min.bench_system2",
     "system3": "trivla_min.bench_system3",
     "policy": "trivla_min.bench_policy",
+    "presets": "trivla_min.bench_presets",
 }
 
 

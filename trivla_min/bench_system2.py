@@ -1,13 +1,17 @@
 """Benchmark System 2: Q_vl latency for both views plus the instruction, by select_layer.
 
     python -m trivla_min.bench system2 [--threads 1] [--presets cpu,cpu64] [--layers 1,2,3,4,5,6]
+                                       [--device auto|cpu|cuda|mps] [--dtype float32|bfloat16]
 
 One call = ViT + pixel shuffle + connector on both views, the sequence build (instruction word
 pieces cached by string, as a policy would per episode) and the LM cut at select_layer, batch 1.
 Weights do not change the cost, so a randomly initialised vision tower is timed with the real
 frozen MiniLM. Wall time and the calling thread's CPU time are both reported: on this shared
 machine wall time includes waiting for a core. Rows: fp32, and the whole model cast to bf16
-(``vlm.to(torch.bfloat16)``; bf16 autocast was slower here, casting the weights on every call).
+(``vlm.to(torch.bfloat16)``; bf16 autocast was slower here, casting the weights on every call),
+as a frozen System 2 is loaded with ``--dtype bfloat16`` (trivla_min.sources). ``--dtype`` keeps
+one of the two rows (default: both); on CUDA every timed call ends with a synchronisation, so
+the times are kernel times (the CPU-time columns then mean little).
 """
 
 from __future__ import annotations
@@ -43,23 +47,42 @@ def time_wall_and_cpu(fn, n: int, warmup: int) -> dict:
     return {**percentiles_ms(wall), "cpu_p50_ms": c["p50_ms"], "cpu_p90_ms": c["p90_ms"]}
 
 
-def measure(vlm: VLM, layers, n: int = 30, warmup: int = 5, dtype=torch.float32) -> list[dict]:
-    """p50/p90 of one forward (batch 1) per select_layer, plus the vision side alone (layer None)."""
-    vlm = vlm.to(dtype).eval()
+def _synced(fn, device: torch.device):
+    """``fn``, then wait for the device to finish (CUDA kernels run asynchronously)."""
+    if device.type != "cuda":
+        return fn
+
+    def call():
+        out = fn()
+        torch.cuda.synchronize(device)
+        return out
+
+    return call
+
+
+def measure(vlm: VLM, layers, n: int = 30, warmup: int = 5, dtype=torch.float32, device=None) -> list[dict]:
+    """p50/p90 of one forward (batch 1) per select_layer, plus the vision side alone (layer None),
+    on ``device`` (default: where the VLM is) with the weights cast to ``dtype``."""
+    from trivla_min.distributed import module_device
+
+    device = module_device(vlm) if device is None else torch.device(device)
+    vlm = vlm.to(device=device, dtype=dtype).eval()
     g = torch.Generator().manual_seed(0)
     s = torch.randint(0, 256, (1, 3, vlm.cfg.image_size, vlm.cfg.image_size), generator=g, dtype=torch.uint8)
     w = torch.randint(0, 256, s.shape, generator=g, dtype=torch.uint8)
+    s, w = s.to(device), w.to(device)
     ins = [INSTRUCTION]
     rows = []
     with torch.inference_mode():
         n_tokens = vlm(s, w, ins, select_layer=0)[0].shape[1]
-        r = time_wall_and_cpu(lambda: vlm.encode_images(s, w), n=n, warmup=warmup)
+        r = time_wall_and_cpu(_synced(lambda: vlm.encode_images(s, w), device), n=n, warmup=warmup)
         rows.append({"part": "vision+connector", "select_layer": None, "tokens": n_tokens, **r})
         for k in layers:
-            r = time_wall_and_cpu(lambda k=k: vlm(s, w, ins, select_layer=k), n=n, warmup=warmup)
+            r = time_wall_and_cpu(_synced(lambda k=k: vlm(s, w, ins, select_layer=k), device), n=n, warmup=warmup)
             rows.append({"part": "system2", "select_layer": k, "tokens": n_tokens, **r})
     for row in rows:
         row["dtype"] = str(dtype).removeprefix("torch.")
+        row["device"] = str(device)
     vlm.to(torch.float32)
     return rows
 
@@ -71,7 +94,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layers", default="1,2,3,4,5,6", help="select_layer values to time")
     ap.add_argument("--n", type=int, default=30, help="timed calls per setting (after warm-up)")
     ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 rows")
+    ap.add_argument("--device", default="auto", help="auto (cuda, else mps, else cpu), cpu, cuda, cuda:N, mps")
+    ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
+                    help="time only this format (weights cast to it); default: float32 and bfloat16")  # fmt: skip
     a = ap.parse_args(argv)
+    from trivla_min.distributed import DTYPES, resolve_device
+
+    try:
+        device = resolve_device(a.device)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    dtypes = [DTYPES[a.dtype]] if a.dtype else [torch.float32] + ([] if a.no_bf16 else [torch.bfloat16])
     layers = [int(x) for x in a.layers.split(",")]
     results = []
     with torch_threads(a.threads) as threads:
@@ -79,9 +112,9 @@ def main(argv: list[str] | None = None) -> int:
             vlm = VLM(VLMConfig.preset(preset, select_layer=max(layers)))
             cfg = vlm.cfg
             print(f"\n{preset}: {cfg.image_size} px, patch {cfg.patch_size}, {cfg.tokens_per_view} tokens per view, "
-                  f"ViT {cfg.vit_layers}x{cfg.vit_width}, LM {cfg.lm}; threads={threads}")  # fmt: skip
-            for dtype in [torch.float32] + ([] if a.no_bf16 else [torch.bfloat16]):
-                for row in measure(vlm, layers, n=a.n, dtype=dtype):
+                  f"ViT {cfg.vit_layers}x{cfg.vit_width}, LM {cfg.lm}; threads={threads}; {device}")  # fmt: skip
+            for dtype in dtypes:
+                for row in measure(vlm, layers, n=a.n, dtype=dtype, device=device):
                     row["preset"] = preset
                     results.append(row)
                     k = "vision" if row["select_layer"] is None else f"layer {row['select_layer']}"
@@ -91,5 +124,5 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()[0]  # the machine is shared: a high load inflates every number above
     print(f"\n1-minute load average during the run: {load:.1f} on {os.cpu_count()} cores")
     print_json_line({"bench": "system2", "threads": threads, "machine": machine_info(), "load_average": load,
-                     "rows": results})  # fmt: skip
+                     "device": str(device), "rows": results})  # fmt: skip
     return 0

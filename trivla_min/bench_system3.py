@@ -1,6 +1,7 @@
 """Benchmark System 3: one-step feature extraction against full N-step sampling.
 
     python -m trivla_min.bench system3 [--preset cpu] [--run runs/video_cpu] [--threads 1] [--n 30]
+                                       [--device auto|cpu|cuda|mps] [--dtype float32|bfloat16]
 
 Timed, per control step (batch 1 per view, p50/p90 over ``--n`` calls after warm-up):
 
@@ -12,7 +13,9 @@ Timed, per control step (batch 1 per view, p50/p90 over ``--n`` calls after warm
 
 and ratio = full / features (same views). Language embeddings are cached per instruction (the
 first MiniLM call is timed separately). Weights do not change the cost: without ``--run`` a
-randomly initialised model of the preset is timed.
+randomly initialised model of the preset is timed. ``--dtype bfloat16`` times the calls under
+bf16 autocast (trivla_min.distributed); on CUDA every timed call ends with a synchronisation, so
+the times are kernel times, not launch times.
 """
 
 from __future__ import annotations
@@ -29,23 +32,42 @@ from trivla_min.utils import print_json_line, time_fn
 from trivla_min.video import VideoModel, count_parameters, preset
 
 
-def measure(model: VideoModel, n: int = 30, steps: int | None = None, text: str = "open the drawer") -> dict:
-    """p50/p90 of the four timings of the module docstring (plus the language cache)."""
+def _timed(fn, device: torch.device, dtype: str):
+    """``fn`` under the compute precision, waiting for the device to finish (CUDA is asynchronous)."""
+    from trivla_min.distributed import autocast
+
+    def call():
+        with autocast(device, dtype):
+            out = fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return out
+
+    return call
+
+
+def measure(
+    model: VideoModel, n: int = 30, steps: int | None = None, text: str = "open the drawer", dtype: str = "float32"
+) -> dict:
+    """p50/p90 of the four timings of the module docstring (plus the language cache), on the
+    model's device, in ``dtype`` (bfloat16 = autocast)."""
     steps = steps or model.cfg.sample_steps
+    dev = model.feature_noise.device
     t0 = time.perf_counter()
     model.language([text])
     first_text_ms = (time.perf_counter() - t0) * 1e3
     cached_text = time_fn(lambda: model.language([text]), n=n)
     g = torch.Generator().manual_seed(0)
     s = model.cfg.autoencoder.image_size
-    img = {v: torch.randint(0, 256, (1, 3, s, s), generator=g, dtype=torch.uint8) for v in ("static", "wrist")}
+    img = {v: torch.randint(0, 256, (1, 3, s, s), generator=g, dtype=torch.uint8).to(dev) for v in ("static", "wrist")}
     both = torch.cat([img["static"], img["wrist"]])
     nf = max(5, n // 4)
     return {
-        "features_2views": time_fn(lambda: model.features_views(img, [text]), n=n),
-        "features_1view": time_fn(lambda: model.features(img["static"], [text]), n=n),
-        "full_1view": time_fn(lambda: model.predict(img["static"], [text], steps=steps), n=nf, warmup=1),
-        "full_2views": time_fn(lambda: model.predict(both, [text], steps=steps), n=nf, warmup=1),
+        "features_2views": time_fn(_timed(lambda: model.features_views(img, [text]), dev, dtype), n=n),
+        "features_1view": time_fn(_timed(lambda: model.features(img["static"], [text]), dev, dtype), n=n),
+        "full_1view": time_fn(_timed(lambda: model.predict(img["static"], [text], steps=steps), dev, dtype), n=nf,
+                              warmup=1),
+        "full_2views": time_fn(_timed(lambda: model.predict(both, [text], steps=steps), dev, dtype), n=nf, warmup=1),
         "text_first_ms": first_text_ms, "text_cached": cached_text, "_text": text, "_images": img,
     }  # fmt: skip
 
@@ -57,7 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--n", type=int, default=30, help="timed calls per measurement")
     p.add_argument("--steps", type=int, default=None, help="N for full sampling (default: the preset's)")
+    from trivla_min.distributed import add_runtime_args, resolve_device
+
+    add_runtime_args(p)
     a = p.parse_args(argv)
+    try:
+        device = resolve_device(a.device)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     torch.set_num_threads(a.threads)
     run = Path(a.run or f"runs/video_{a.preset}")
     if (run / "model.json").is_file():
@@ -67,13 +96,16 @@ def main(argv: list[str] | None = None) -> int:
     else:
         torch.manual_seed(0)
         model, source = VideoModel(preset(a.preset)).eval(), "random init (timing only)"
+    model = model.to(device)
     cfg = model.cfg
     steps = a.steps or cfg.sample_steps
-    res = measure(model, n=a.n, steps=steps)
+    res = measure(model, n=a.n, steps=steps, dtype=a.dtype)
     text, img = res.pop("_text"), res.pop("_images")
     first_text_ms, cached_text = res.pop("text_first_ms"), res.pop("text_cached")
-    f = model.features_views(img, [text])["static"]
-    print(f"System 3 ({a.preset} preset, {source}), torch threads = {torch.get_num_threads()}, N = {steps}")
+    with torch.no_grad():
+        f = model.features_views(img, [text])["static"]
+    print(f"System 3 ({a.preset} preset, {source}) on {device} in {a.dtype}, torch threads = "
+          f"{torch.get_num_threads()}, N = {steps}")  # fmt: skip
     print(f"  UNet {count_parameters(model.unet) / 1e6:.2f}M params, autoencoder "
           f"{count_parameters(model.autoencoder) / 1e6:.2f}M; F_p per view {tuple(f.shape)}")  # fmt: skip
     for k, v in res.items():
@@ -88,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  machine load average (1 min) {load[0]:.1f} on {os.cpu_count()} cores: shared machines inflate p90")
     print_json_line({
         "bench": "system3", "preset": a.preset, "weights": source, "threads": torch.get_num_threads(),
+        "device": str(device), "dtype": a.dtype,
         "sample_steps": steps, "feature_shape": list(f.shape), "unet_params": count_parameters(model.unet),
         **{f"{k}_p50_ms": v["p50_ms"] for k, v in res.items()}, **{f"{k}_p90_ms": v["p90_ms"] for k, v in res.items()},
         "ratio_1view": r1, "ratio_2views": r2, "ratio_target": target, "ratio_met": min(r1, r2) >= target,

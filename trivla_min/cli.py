@@ -7,17 +7,22 @@ file only maps names to modules, so ``trivla-min --help`` stays fast (nothing he
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # subcommand -> (module, one-line help). A module is imported only when its command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
     "make-demos": ("data_tools.make_demos", "generate scripted-expert demonstrations"),
+    "make-corpus": ("data_tools.make_corpus", "generate the 47-task pretraining corpus for System 2 and 3"),
     "inspect": ("data_tools.inspect", "print and verify a demonstration dataset"),
     "contact-sheet": ("data_tools.contact_sheet", "draw both views across tasks and time"),
     "train-video": ("trivla_min.video_train", "train System 3, the video diffusion model"),
     "train-vlm": ("trivla_min.vlm_train", "pretrain System 2's vision tower on simulator captions"),
+    "pretrain": ("trivla_min.pretrain", "pretrain System 2 and 3 on the 47-task corpus; ship checkpoints"),
+    "checkpoints": ("trivla_min.checkpoints", "verify the shipped checkpoints, or ship a trained policy"),
     "train-policy": ("trivla_min.policy_train", "train System 1 on frozen System 2 + 3 features"),
     "eval": ("trivla_min.evaluate", "closed-loop MetaWorld evaluation of a trained policy"),
+    "eval-chains": ("trivla_min.chain_eval", "5-subtask chains in one scene: CALVIN's average length"),
     "ablation": ("trivla_min.ablation", "the paper's Table 4: train, evaluate and time the three variants"),
     "reproduce": ("trivla_min.reproduce", "the end-to-end mini reproduction (README's main job)"),
     "bench": ("trivla_min.bench", "benchmarks: render, system2, system3, policy"),
@@ -30,6 +35,46 @@ def _usage() -> str:
         lines.append(f"  {name:<14} {doc}")
     lines.append("\nrun 'trivla-min COMMAND --help' for a command's options")
     return "\n".join(lines)
+
+
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, KeyError) and e.args:
+        msg = str(e.args[0])
+    elif isinstance(e, OSError) and e.strerror and e.filename:
+        msg = f"{e.filename}: {e.strerror}"
+    else:
+        msg = str(e) or type(e).__name__
+    return " ".join(msg.split())
+
+
+def run_command(main, argv: list[str] | None = None) -> int:
+    """Run a command's ``main(argv)`` as a process does: bad input reported by the code below it
+    (a ValueError, KeyError or OSError, or a ``SystemExit("error: ...")``) becomes one line on
+    stderr and exit code 2, never a traceback (set TRIVLA_TRACEBACK=1 to see one); a closed
+    output pipe (``... | head``) ends the command quietly with 141, the shell's code for SIGPIPE."""
+    try:
+        rc = int(main(argv) or 0)
+        sys.stdout.flush()  # a pipe closed early fails here, inside the handler, not at exit
+        return rc
+    except BrokenPipeError:
+        # stdout is gone: point it at /dev/null so that the interpreter's final flush is silent too
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            msg = " ".join(e.code.split())
+            print(msg if msg.startswith("error:") else f"error: {msg}", file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, KeyError, OSError) as e:
+        if os.environ.get("TRIVLA_TRACEBACK") == "1":
+            raise
+        print(f"error: {_one_line(e)}", file=sys.stderr)
+        return 2
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)  # fmt: skip
             return 2
         raise
-    return int(module.main(rest) or 0)
+    return run_command(module.main, rest)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -19,6 +19,9 @@ Format ``trivla-min-demos`` version 1 (full schema in docs/DATASET.md)::
       index.json                    written last: the episode list, counts, expert success and
                                     normalisation statistics. Its presence means "complete".
       .staging/                     episodes being written (discarded on resume)
+      .lock                         advisory lock of the writer (make_demos); holds its pid
+
+Readers check what they read (fast mode by default, full on request; docs/INTEGRITY.md).
 
 Plain ``.npy`` files are memory-mapped (``np.load(mmap_mode="r")``): a training window reads only
 the frames it needs, with no decompression cost on a 2-core CPU.
@@ -26,7 +29,6 @@ the frames it needs, with no decompression cost on a 2-core CPU.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 from dataclasses import dataclass
@@ -34,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min.utils import atomic_write_json, fsync_dir, read_json
+from trivla_min.utils import atomic_write_json, fsync_dir, inside, read_json_object, sha256_file
 
 FORMAT = "trivla-min-demos"
 VERSION = 1
@@ -56,12 +58,7 @@ class DatasetError(ValueError):
     """A dataset on disk is missing, incomplete, foreign or corrupt; the message says which."""
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+_sha256 = sha256_file  # the digest every episode.json records
 
 
 def episode_dirname(task: str, slot: int) -> str:
@@ -147,7 +144,10 @@ def compute_stats(arrays: list[np.ndarray]) -> dict:
 
 
 def build_index(root: str | os.PathLike) -> dict:
-    """Scan the complete episodes, check them against dataset.json, write index.json."""
+    """Scan the complete episodes, check them against dataset.json, write index.json.
+
+    The arrays the statistics come from (state, action) must match their sha256 and be finite:
+    a damaged episode is refused by name, never folded into the statistics."""
     root = Path(root)
     spec = read_spec(root)
     episodes, states, actions = [], [], []
@@ -156,10 +156,12 @@ def build_index(root: str | os.PathLike) -> dict:
         tried = dropped = 0
         for slot in range(spec["episodes_per_task"]):
             d = root / episode_dirname(task, slot)
-            meta = read_json(d / "episode.json", what="episode record")
-            _check_episode_files(d, meta, spec, checksums=False)
-            tried += 1 + len(meta["failed_attempts"])
-            dropped += len(meta["failed_attempts"])
+            meta, maps = check_episode(root, task, slot, spec, checksums=SMALL_ARRAYS)
+            failed = meta.get("failed_attempts", [])
+            if not isinstance(failed, list):
+                raise DatasetError(f"episode record {d / 'episode.json'}: 'failed_attempts' must be a list")
+            tried += 1 + len(failed)
+            dropped += len(failed)
             episodes.append(
                 {
                     "path": episode_dirname(task, slot),
@@ -169,10 +171,14 @@ def build_index(root: str | os.PathLike) -> dict:
                     "variation": meta["variation"],
                     "seed": meta["seed"],
                     "instruction": meta["instruction"],
+                    # corpus episodes (data_tools.make_corpus) say how they were made and whether
+                    # they reached success; demonstrations are all successful expert episodes
+                    "behaviour": meta.get("behaviour", "expert"),
+                    "succeeded": bool(meta.get("succeeded", True)),
                 }
             )
-            states.append(np.load(d / "state.npy"))
-            actions.append(np.load(d / "action.npy"))
+            states.append(np.asarray(maps["state"]))
+            actions.append(np.asarray(maps["action"]))
         per_task[task] = {
             "episodes": spec["episodes_per_task"],
             "tried": tried,
@@ -198,6 +204,50 @@ def build_index(root: str | os.PathLike) -> dict:
 # Reading and validation
 # ---------------------------------------------------------------------------------------------
 
+# What a reader checks before it uses a dataset (docs/INTEGRITY.md has the measured cost):
+#   fast (default): dataset.json, index.json and every episode.json are well-formed and agree
+#       (episode list, counts, lengths, statistics recomputed from state/action); every array's
+#       header, dtype, shape and exact file size; the sha256 of the small arrays (state, action,
+#       success) at once, and of each large array (images, privileged, sim_state) lazily, the
+#       first time this process reads it (DemoDataset.array).
+#   full: the sha256 of every array up front (inspect's default).
+VERIFY_MODES = ("fast", "full")
+SMALL_ARRAYS = ("state", "action", "success")
+_EPISODE_KEYS = {"length": int, "sha256": dict, "variation": int, "seed": int, "instruction": str}
+_INDEX_KEYS = {"episodes": list, "per_task": dict, "num_episodes": int, "num_steps": int, "stats": dict}
+_STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99")
+_STAT_DIMS = {"state": 4, "action": 4}
+
+# sha256 of files this process has already hashed: (path, inode, size, mtime_ns) -> digest
+_HASHED: dict[tuple, str] = {}
+
+
+def default_verify_mode() -> str:
+    """``$TRIVLA_VERIFY`` (fast or full) or fast: how every dataset reader checks what it reads."""
+    mode = os.environ.get("TRIVLA_VERIFY", "fast").strip().lower() or "fast"
+    if mode not in VERIFY_MODES:
+        raise ValueError(f"TRIVLA_VERIFY must be one of {VERIFY_MODES}, got {mode!r}")
+    return mode
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, computed once per process (unless the file changed since)."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _HASHED:
+        _HASHED[key] = _sha256(path)
+    return _HASHED[key]
+
+
+def _wrap(fn, *args, **kwargs):
+    """Call a reader, turning its ValueError / FileNotFoundError into a DatasetError."""
+    try:
+        return fn(*args, **kwargs)
+    except DatasetError:
+        raise
+    except (ValueError, FileNotFoundError) as e:
+        raise DatasetError(str(e)) from e
+
 
 def read_spec(root: str | os.PathLike) -> dict:
     root = Path(root)
@@ -205,22 +255,45 @@ def read_spec(root: str | os.PathLike) -> dict:
         raise DatasetError(f"no dataset at {root}: the directory does not exist")
     if not (root / "dataset.json").is_file():
         raise DatasetError(f"{root} is not a trivla-min dataset: dataset.json is missing")
-    try:
-        spec = read_json(root / "dataset.json", what="dataset.json")
-    except ValueError as e:
-        raise DatasetError(str(e)) from e
-    if not isinstance(spec, dict) or spec.get("format") != FORMAT:
+    spec = _wrap(read_json_object, root / "dataset.json", what="dataset.json")
+    if spec.get("format") != FORMAT:
         raise DatasetError(f"{root}/dataset.json is not a {FORMAT} file (format={spec.get('format')!r})")
     if spec.get("version") != VERSION:
         raise DatasetError(f"{root}: dataset version {spec.get('version')} is not supported (need {VERSION})")
+    spec = _wrap(
+        read_json_object, root / "dataset.json", what="dataset.json",
+        required={"tasks": list, "episodes_per_task": int, "image_size": int},
+    )  # fmt: skip
+    tasks = spec["tasks"]
+    if not tasks or not all(isinstance(t, str) and t and "/" not in t and t not in (".", "..") for t in tasks):
+        raise DatasetError(f"{root}/dataset.json: 'tasks' must be a non-empty list of task names, got {tasks!r}")
+    if len(set(tasks)) != len(tasks):
+        raise DatasetError(f"{root}/dataset.json: 'tasks' lists a task twice ({tasks})")
+    if spec["episodes_per_task"] < 1 or spec["image_size"] < 1:
+        raise DatasetError(f"{root}/dataset.json: 'episodes_per_task' and 'image_size' must be positive")
     return spec
 
 
-def _check_episode_files(d: Path, meta: dict, spec: dict, checksums: bool) -> None:
+def read_episode_meta(d: Path) -> dict:
+    """An episode's ``episode.json``, checked for the keys and types readers rely on."""
+    meta = _wrap(read_json_object, d / "episode.json", what="episode record", required=_EPISODE_KEYS)
+    missing = [n for n in ARRAYS if not isinstance(meta["sha256"].get(n), str)]
+    if missing:
+        raise DatasetError(f"episode record {d / 'episode.json'}: no sha256 for {missing}")
+    if meta["length"] < 1:
+        raise DatasetError(f"episode record {d / 'episode.json'}: length {meta['length']} is not positive")
+    return meta
+
+
+def _check_episode_files(d: Path, meta: dict, spec: dict, checksums) -> dict[str, np.ndarray]:
+    """Check every array's header, dtype, shape and exact file size; with ``checksums`` (True,
+    or a collection of array names) their sha256 too. Returns the memory maps."""
     s = spec["image_size"]
     expected_tail = {"static": [s, s, 3], "wrist": [s, s, 3], "state": [4], "action": [4], "success": []}
     expected_tail["privileged"] = [39]
     length = meta.get("length")
+    hash_names = set(ARRAYS) if checksums is True else set(checksums or ())
+    maps = {}
     for name, dtype in ARRAYS.items():
         p = d / f"{name}.npy"
         if not p.is_file():
@@ -229,46 +302,177 @@ def _check_episode_files(d: Path, meta: dict, spec: dict, checksums: bool) -> No
             a = np.load(p, mmap_mode="r")
         except Exception as e:
             raise DatasetError(f"episode {d}: {name}.npy cannot be read ({e}); truncated or corrupt") from e
+        if not isinstance(a, np.memmap):
+            raise DatasetError(f"episode {d}: {name}.npy is not a plain array file")
         if str(a.dtype) != dtype:
             raise DatasetError(f"episode {d}: {name}.npy has dtype {a.dtype}, expected {dtype}")
-        if a.shape[0] != length:
-            raise DatasetError(f"episode {d}: {name}.npy has {a.shape[0]} steps, episode.json says {length}")
+        if a.ndim == 0 or a.shape[0] != length:
+            raise DatasetError(f"episode {d}: {name}.npy has {a.shape[:1]} steps, episode.json says {length}")
         if name in expected_tail and list(a.shape[1:]) != expected_tail[name]:
             raise DatasetError(f"episode {d}: {name}.npy has shape {a.shape}, expected (L, {expected_tail[name]})")
-        if checksums and _sha256(p) != meta["sha256"][name]:
-            raise DatasetError(f"episode {d}: {name}.npy does not match its sha256: the file is corrupt")
+        size = p.stat().st_size
+        if a.offset + a.nbytes != size:
+            raise DatasetError(f"episode {d}: {name}.npy is {size} bytes, its header says {a.offset + a.nbytes}")
+        if name in hash_names and file_sha256(p) != meta["sha256"][name]:
+            raise DatasetError(corrupt_message(d, name))
+        maps[name] = a
+    return maps
 
 
-def verify(root: str | os.PathLike, checksums: bool = True) -> dict:
-    """Check a dataset end to end; returns its index or raises :class:`DatasetError`."""
-    root = Path(root)
+def check_episode(root: Path, task: str, slot: int, spec: dict, checksums=True) -> tuple[dict, dict]:
+    """Check one committed episode: its record, its arrays (all sha256 with ``checksums=True``)
+    and finite state/action. Returns (episode record, memory maps); raises DatasetError."""
+    d = Path(root) / episode_dirname(task, slot)
+    if not (d / "episode.json").is_file():
+        raise DatasetError(f"episode {d}: episode.json is missing")
+    meta = read_episode_meta(d)
+    if meta.get("task", task) != task or meta.get("slot", slot) != slot:
+        raise DatasetError(f"episode {d}: episode.json says {meta.get('task')}/{meta.get('slot')}")
+    maps = _check_episode_files(d, meta, spec, checksums=checksums)
+    for name in ("state", "action"):
+        if not np.all(np.isfinite(maps[name])):
+            raise DatasetError(f"episode {d}: {name}.npy holds NaN or infinite values")
+    return meta, maps
+
+
+def corrupt_message(d: Path, name: str) -> str:
+    return (
+        f"episode {d}: {name}.npy does not match its sha256: the file is corrupt; delete {d} and rerun the "
+        "make_demos command that made the dataset to regenerate it"
+    )
+
+
+def _expected_episodes(spec: dict) -> list[tuple[str, int]]:
+    return [(t, k) for t in spec["tasks"] for k in range(spec["episodes_per_task"])]
+
+
+def _check_index_shape(root: Path, spec: dict, index: dict) -> None:
+    """index.json's episode list and counts against dataset.json (no episode file read yet)."""
+    where = f"{root}/index.json"
+    if index.get("format") != FORMAT or index.get("version") != VERSION:
+        raise DatasetError(f"{where} is not a {FORMAT} v{VERSION} index")
+    expected = _expected_episodes(spec)
+    seen: dict[tuple, int] = {}
+    for i, ep in enumerate(index["episodes"]):
+        if not isinstance(ep, dict) or not isinstance(ep.get("task"), str) or not isinstance(ep.get("slot"), int):
+            raise DatasetError(f"{where}: episode entry {i} must be an object with a task name and an integer slot")
+        for key, types in (("path", str), ("length", int), ("instruction", str)):
+            if not isinstance(ep.get(key), types) or isinstance(ep.get(key), bool):
+                raise DatasetError(f"{where}: episode entry {i} has no valid {key!r}")
+        key = (ep["task"], ep["slot"])
+        if key in seen:
+            raise DatasetError(f"{where} lists episode {key[0]}/{key[1]} twice (entries {seen[key]} and {i})")
+        seen[key] = i
+        _wrap(inside, root, ep["path"], f"{where}: episode entry {i} path")
+        if ep["path"] != episode_dirname(*key):
+            raise DatasetError(f"{where}: episode entry {i} ({key[0]}/{key[1]}) has path {ep['path']!r}, "
+                               f"expected {episode_dirname(*key)!r}")  # fmt: skip
+    missing = [f"{t}/{k}" for t, k in expected if (t, k) not in seen]
+    extra = [f"{t}/{k}" for t, k in seen if (t, k) not in set(expected)]
+    if missing or extra:
+        more = "..." if len(missing) > 5 else ""
+        raise DatasetError(f"{where} does not list the episodes dataset.json asks for "
+                           f"(missing {missing[:5]}{more}, not asked for {extra[:5]})")  # fmt: skip
+    if [(e["task"], e["slot"]) for e in index["episodes"]] != expected:
+        raise DatasetError(f"{where}: episodes are not in dataset order (tasks as in dataset.json, slots ascending)")
+    if index["num_episodes"] != len(expected):
+        raise DatasetError(
+            f"{root}: index lists {index['num_episodes']} episodes, dataset.json asks for {len(expected)}"
+        )
+    steps = sum(e["length"] for e in index["episodes"])
+    if index["num_steps"] != steps:
+        raise DatasetError(f"{where}: num_steps is {index['num_steps']}, its episodes hold {steps}")
+    if set(index["per_task"]) != set(spec["tasks"]):
+        raise DatasetError(f"{where}: per_task covers {sorted(index['per_task'])}, dataset.json has {spec['tasks']}")
+    for task, row in index["per_task"].items():
+        ok = isinstance(row, dict) and all(isinstance(row.get(k), int) for k in ("episodes", "tried", "dropped"))
+        if not ok or not isinstance(row.get("expert_success"), (int, float)):
+            raise DatasetError(
+                f"{where}: per_task.{task} must hold integer episodes, tried, dropped and expert_success"
+            )
+    if not isinstance(index.get("expert_success"), (int, float)) or not np.isfinite(index["expert_success"]):
+        raise DatasetError(f"{where}: expert_success must be a finite number, got {index.get('expert_success')!r}")
+
+
+def _check_stats(root: Path, index: dict, recomputed: dict) -> None:
+    where = f"{root}/index.json"
+    for key, dims in _STAT_DIMS.items():
+        st = index["stats"].get(key)
+        if not isinstance(st, dict):
+            raise DatasetError(f"{where}: stats.{key} is missing")
+        for name in _STAT_KEYS:
+            v = st.get(name)
+            ok = isinstance(v, list) and len(v) == dims and all(isinstance(x, (int, float)) for x in v)
+            if not ok or not np.all(np.isfinite(np.asarray(v, np.float64))):
+                raise DatasetError(f"{where}: stats.{key}.{name} must be {dims} finite numbers, got {v!r}")
+        if st.get("count") != index["num_steps"]:
+            raise DatasetError(
+                f"{where}: stats.{key}.count is {st.get('count')!r}, the index has {index['num_steps']} steps"
+            )
+        for name in _STAT_KEYS:
+            if not np.allclose(st[name], recomputed[key][name], rtol=1e-6, atol=1e-9):
+                raise DatasetError(
+                    f"{where}: stats.{key}.{name} does not match the episodes' {key}.npy "
+                    f"(index {np.round(st[name], 4).tolist()}, data {np.round(recomputed[key][name], 4).tolist()}); "
+                    "rerun the make_demos command to rebuild the index"
+                )
+
+
+def _verify(root: Path, mode: str) -> tuple[dict, dict, list[dict]]:
+    """(spec, index, episode records in index order) of a dataset checked in ``mode``."""
+    if mode not in VERIFY_MODES:
+        raise ValueError(f"verify mode must be one of {VERIFY_MODES}, got {mode!r}")
     spec = read_spec(root)
     if not (root / "index.json").is_file():
         raise DatasetError(
             f"{root} is incomplete: index.json is missing (generation did not finish); "
             "rerun the same make_demos command to complete it"
         )
-    try:
-        index = read_json(root / "index.json", what="index.json")
-    except ValueError as e:
-        raise DatasetError(str(e)) from e
+    index = _wrap(read_json_object, root / "index.json", what="index.json")
     if index.get("format") != FORMAT or index.get("version") != VERSION:
         raise DatasetError(f"{root}/index.json is not a {FORMAT} v{VERSION} index")
-    expected = len(spec["tasks"]) * spec["episodes_per_task"]
-    if index["num_episodes"] != expected:
-        raise DatasetError(f"{root}: index lists {index['num_episodes']} episodes, dataset.json asks for {expected}")
+    index = _wrap(read_json_object, root / "index.json", what="index.json", required=_INDEX_KEYS)
+    _check_index_shape(root, spec, index)
+    metas, states, actions = [], [], []
     for ep in index["episodes"]:
         d = root / ep["path"]
         if not (d / "episode.json").is_file():
             raise DatasetError(f"episode {d} is missing")
-        try:
-            meta = read_json(d / "episode.json", what="episode record")
-        except ValueError as e:
-            raise DatasetError(str(e)) from e
-        if meta.get("length") != ep["length"]:
-            raise DatasetError(f"episode {d}: length {meta.get('length')} differs from the index ({ep['length']})")
-        _check_episode_files(d, meta, spec, checksums=checksums)
-    return index
+        meta = read_episode_meta(d)
+        for key in ("length", "variation", "seed", "instruction"):
+            if meta.get(key) != ep.get(key):
+                raise DatasetError(f"episode {d}: {key} {meta.get(key)!r} differs from the index ({ep.get(key)!r})")
+        if meta.get("task", ep["task"]) != ep["task"] or meta.get("slot", ep["slot"]) != ep["slot"]:
+            raise DatasetError(f"episode {d}: episode.json says {meta.get('task')}/{meta.get('slot')}")
+        for key, default in (("behaviour", "expert"), ("succeeded", True)):
+            if key in ep and meta.get(key, default) != ep[key]:
+                raise DatasetError(
+                    f"episode {d}: {key} {meta.get(key, default)!r} differs from the index ({ep[key]!r})"
+                )
+        maps = _check_episode_files(d, meta, spec, checksums=True if mode == "full" else SMALL_ARRAYS)
+        states.append(np.asarray(maps["state"]))
+        actions.append(np.asarray(maps["action"]))
+        metas.append(meta)
+    recomputed = {"state": compute_stats(states), "action": compute_stats(actions)}
+    _check_stats(root, index, recomputed)
+    return spec, index, metas
+
+
+def verify(root: str | os.PathLike, checksums: bool = True) -> dict:
+    """Check a dataset end to end; returns its index or raises :class:`DatasetError`.
+
+    ``checksums=True``: full mode (the sha256 of every array); False: fast mode (see VERIFY_MODES)."""
+    return _verify(Path(root), "full" if checksums else "fast")[1]
+
+
+def check_trainable(spec: dict, root) -> None:
+    """Refuse to train on a probe set (``make_demos --probe-set``: the held-out variations 40-49),
+    which would leak the scenes every evaluation and probe is scored on."""
+    if spec.get("evaluation_only"):
+        raise DatasetError(
+            f"{root} is an evaluation/probe set (held-out variations 40-49): training on it would leak "
+            "the held-out scenes; train on a dataset made without --probe-set"
+        )
 
 
 class DemoDataset:
@@ -276,6 +480,10 @@ class DemoDataset:
 
     ``episodes_per_task`` keeps the first K episodes of each task (``fraction`` the first
     ceil(f * N)): the same subset for every run, for data-efficiency experiments.
+
+    ``verify``: "fast" (default, or ``$TRIVLA_VERIFY``) checks the whole dataset's structure
+    and statistics up front and each large array's sha256 the first time it is read; "full"
+    hashes every array up front. ``verify_checksums=True`` is the older spelling of "full".
     """
 
     def __init__(
@@ -285,10 +493,13 @@ class DemoDataset:
         episodes_per_task: int | None = None,
         fraction: float | None = None,
         verify_checksums: bool = False,
+        verify: str | None = None,
     ):
+        from trivla_min.tasks import normalize_task_name
+
         self.root = Path(root)
-        self.spec = read_spec(self.root)
-        self.index = verify(self.root, checksums=verify_checksums)
+        self.verify_mode = "full" if verify_checksums else (verify or default_verify_mode())
+        self.spec, self.index, metas = _verify(self.root, self.verify_mode)
         self.stats = self.index["stats"]
         self.image_size = self.spec["image_size"]
         if fraction is not None:
@@ -296,27 +507,35 @@ class DemoDataset:
                 raise ValueError(f"fraction must be in (0, 1], got {fraction}")
             episodes_per_task = max(1, int(np.ceil(fraction * self.spec["episodes_per_task"])))
         if tasks is not None:
+            tasks = [normalize_task_name(t) for t in tasks]
             unknown = set(tasks) - set(self.spec["tasks"])
             if unknown:
                 raise ValueError(f"tasks {sorted(unknown)} are not in dataset {self.root} ({self.spec['tasks']})")
         self.tasks = list(tasks) if tasks is not None else list(self.spec["tasks"])
-        self.episodes = [
-            e
-            for e in self.index["episodes"]
+        keep = [
+            i
+            for i, e in enumerate(self.index["episodes"])
             if e["task"] in self.tasks and (episodes_per_task is None or e["slot"] < episodes_per_task)
         ]
+        self.episodes = [self.index["episodes"][i] for i in keep]
+        self._sha256 = [metas[i]["sha256"] for i in keep]
         self._cache: dict[tuple[int, str], np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.episodes)
 
     def array(self, episode: int, name: str) -> np.ndarray:
-        """Memory-mapped array ``name`` of episode ``episode`` (index into ``self.episodes``)."""
+        """Memory-mapped array ``name`` of episode ``episode`` (index into ``self.episodes``); its
+        sha256 is checked the first time this process reads the file."""
         key = (episode, name)
         if key not in self._cache:
             if name not in ARRAYS:
                 raise KeyError(f"unknown array {name!r}; arrays: {list(ARRAYS)}")
-            self._cache[key] = np.load(self.root / self.episodes[episode]["path"] / f"{name}.npy", mmap_mode="r")
+            d = self.root / self.episodes[episode]["path"]
+            p = d / f"{name}.npy"
+            if file_sha256(p) != self._sha256[episode][name]:
+                raise DatasetError(corrupt_message(d, name))
+            self._cache[key] = np.load(p, mmap_mode="r")
         return self._cache[key]
 
     def episode(self, episode: int) -> dict:

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min.tasks import DIFFICULTY, resolve_tasks
+from trivla_min.tasks import DIFFICULTY, canonical_task_name, resolve_tasks
 from trivla_min.utils import atomic_write_bytes, atomic_write_json, derive_seed, percentiles_ms, read_json, spawn_pool
 
 
@@ -77,14 +77,19 @@ def plan_episodes(task: str, episodes: int, seed: int, phrasings: list[str] | No
 _POLICY = {}
 
 
-def _load_policy(ckpt: str, n_action_steps: int | None, video: str | None = None, vlm: str | None = None):
-    """The checkpoint's policy with its frozen System 2/3 re-attached (recorded runs, or overrides)."""
+def _load_policy(
+    ckpt: str, n_action_steps: int | None, video: str | None = None, vlm: str | None = None, device: str = "cpu",
+    dtype: str = "float32",
+):  # fmt: skip
+    """The checkpoint's policy with its frozen System 2/3 re-attached (recorded runs, or overrides),
+    on ``device``, computing in ``dtype`` (bfloat16 = autocast; trivla_min.distributed)."""
     from trivla_min.policy import load_policy_with_sources
 
-    key = (ckpt, n_action_steps, video, vlm)
+    key = (ckpt, n_action_steps, video, vlm, device, dtype)
     if key not in _POLICY:
         _POLICY.clear()
-        policy = load_policy_with_sources(ckpt, video=video, vlm=vlm)
+        policy = load_policy_with_sources(ckpt, video=video, vlm=vlm, device=device, dtype=dtype)
+        policy.compute_dtype = dtype
         if n_action_steps is not None:
             if not 1 <= n_action_steps <= policy.config.head["chunk"]:
                 raise ValueError(f"--n-action-steps must be in 1..{policy.config.head['chunk']}, got {n_action_steps}")
@@ -126,7 +131,8 @@ def _worker(job: dict) -> dict:
     torch.set_num_threads(1)
     from trivla_min.env import MetaWorldEnv
 
-    policy = _load_policy(job["ckpt"], job["n_action_steps"], job.get("video"), job.get("vlm"))
+    policy = _load_policy(job["ckpt"], job["n_action_steps"], job.get("video"), job.get("vlm"),
+                          job.get("device", "cpu"), job.get("dtype", "float32"))  # fmt: skip
     if "instruction" in policy.config.encoders:  # load MiniLM and embed before timing
         policy.instructions(sorted({p["instruction"] for p in job["plans"]}))
     policy.timer.clear()
@@ -229,6 +235,8 @@ def evaluate(
     record_first: bool = False,
     video: str | Path | None = None,
     vlm: str | Path | None = None,
+    device: str = "cpu",
+    dtype: str = "float32",
 ) -> tuple[dict, list[dict], object]:
     """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None).
 
@@ -243,13 +251,14 @@ def evaluate(
         raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing): train it with train-policy")
     video, vlm = (str(Path(v).resolve()) if v is not None else None for v in (video, vlm))
     _POLICY.clear()  # load afresh: fail here, clearly, if a recorded System 2/3 run is missing now
-    _load_policy(ckpt, n_action_steps, video, vlm)
+    _load_policy(ckpt, n_action_steps, video, vlm, device, dtype)
     jobs = []
     for j, task in enumerate(tasks):
         phr = (instructions or {}).get(task)
         plans = plan_episodes(task, episodes_per_task, seed, phr)
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
-                     "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm})  # fmt: skip
+                     "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm,
+                     "device": device, "dtype": dtype})  # fmt: skip
     t0 = time.perf_counter()
 
     def report(r: dict) -> dict:
@@ -302,11 +311,15 @@ def _load_instructions(path: Path, tasks: list[str]) -> dict:
     if not isinstance(table, dict):
         raise ValueError(f"{path}: expected a JSON object {{task: [phrasing, ...]}}")
     out = {}
-    for task, phr in table.items():
-        if isinstance(phr, str):
-            phr = [phr]
+    for key, phr in table.items():
+        try:
+            task = canonical_task_name(key)  # 'reach-v3' (MetaWorld's own name) is 'reach'
+        except KeyError as e:
+            raise ValueError(f"{path}: {e.args[0]}") from None
+        if task in out:
+            raise ValueError(f"{path}: task {task!r} is listed twice")
         if not isinstance(phr, list) or not phr or not all(isinstance(p, str) and p.strip() for p in phr):
-            raise ValueError(f"{path}: entry {task!r} must be a non-empty list of non-empty strings")
+            raise ValueError(f"{path}: entry {key!r} must be a non-empty list of non-empty strings, got {phr!r}")
         out[task] = phr
     unknown = sorted(set(out) - set(tasks))
     if unknown:
@@ -351,15 +364,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record-rrd", type=Path, help="record the first episode as a rerun .rrd")
     p.add_argument("--record-html", type=Path, help="record the first episode as a viser HTML page")
     p.add_argument("--out", type=Path, help="results directory (default: CKPT/eval_<tasks>_s<seed>)")
-    p.add_argument("--video", type=Path, help="System 3 run overriding the one recorded in an s3/s2s3 checkpoint")
-    p.add_argument("--vlm", type=Path, help="System 2 run overriding the one recorded in an s2s3 checkpoint")
+    p.add_argument("--video", type=Path,
+                   help="System 3 (run or diffusers SVD dir) overriding the checkpoint's own")  # fmt: skip
+    p.add_argument("--vlm", type=Path,
+                   help="System 2 (run or SmolVLM/Idefics3 dir) overriding the checkpoint's own")  # fmt: skip
+    from trivla_min.distributed import add_runtime_args, resolve_device
+
+    add_runtime_args(p)
     args = p.parse_args(argv)
     try:
+        for flag, value in (("--workers", args.workers), ("--episodes-per-task", args.episodes_per_task),
+                            ("--max-steps", args.max_steps), ("--n-action-steps", args.n_action_steps)):  # fmt: skip
+            if value is not None and value < 1:
+                raise ValueError(f"{flag} must be at least 1, got {value}")
+        device = str(resolve_device(args.device))  # spawned workers get the resolved name
         tasks = resolve_tasks(args.suite, args.tasks)
         instructions = _load_instructions(args.instructions, tasks) if args.instructions else None
         recorders = _viewers() if (args.record_rrd or args.record_html) else None
-    except (KeyError, ValueError, RuntimeError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (KeyError, ValueError, RuntimeError, OSError) as e:
+        print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
         return 2
     name = args.suite or ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
     out = args.out or args.ckpt / f"eval_{name}_s{args.seed}"
@@ -367,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
                                           args.max_steps, args.workers, args.n_action_steps, recorders is not None,
-                                          video=args.video, vlm=args.vlm)  # fmt: skip
+                                          video=args.video, vlm=args.vlm, device=device, dtype=args.dtype)  # fmt: skip
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -396,4 +419,6 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     os.environ.setdefault("MUJOCO_GL", "egl")
-    sys.exit(main())
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

@@ -35,9 +35,13 @@ def _expand(tau: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 def sample_tau(n: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
-    """(n,) flow times tau = (s - u) / s with u ~ Beta(1.5, 1), clamped to [0, 1]."""
+    """(n,) flow times tau = (s - u) / s with u ~ Beta(1.5, 1), clamped to [0, 1].
+
+    Drawn on the generator's device (the policy keeps a CPU generator, so a seed gives the same
+    draws on every device), then moved to ``device``."""
     # Beta(a, 1) by inversion: u = U^(1/a) for U ~ Uniform(0, 1) (its CDF is u^a).
-    uniform = torch.rand(n, generator=generator, device=device)
+    uniform = torch.rand(n, generator=generator, device=generator.device if generator is not None else None)
+    uniform = uniform.to(device) if device is not None else uniform
     u = uniform ** (1.0 / BETA_ALPHA)
     return ((NOISE_S - u) / NOISE_S).clamp(0.0, 1.0)
 
@@ -56,26 +60,34 @@ def target_velocity(a: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
 
 
 def flow_matching_loss(
-    v_pred: torch.Tensor, a: torch.Tensor, eps: torch.Tensor, mask: torch.Tensor | None = None
+    v_pred: torch.Tensor,
+    a: torch.Tensor,
+    eps: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    denominator: float | torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Mean squared error between v_pred and a - eps over (B, H, D_a).
 
     ``mask`` (B, H) bool drops padded chunk steps (past the end of an episode) from the mean.
+    ``denominator``: divide the (masked) sum by this instead of its own element count. Data
+    parallel training passes (elements of the global batch) / world size, so that the average of
+    the ranks' gradients is exactly the gradient of the global batch's mean
+    (:mod:`trivla_min.distributed`).
     """
     err = (v_pred - target_velocity(a, eps)) ** 2  # (B, H, D_a)
     if mask is None:
-        return err.mean()
+        return err.mean() if denominator is None else err.sum() / denominator
     if mask.shape != err.shape[:2]:
         raise ValueError(f"mask must have shape {tuple(err.shape[:2])}, got {tuple(mask.shape)}")
     m = mask.to(err.dtype).unsqueeze(-1).expand_as(err)
-    return (err * m).sum() / m.sum().clamp_min(1.0)
+    return (err * m).sum() / (m.sum().clamp_min(1.0) if denominator is None else denominator)
 
 
-def euler_times(steps: int) -> torch.Tensor:
-    """The K + 1 grid points 0, 1/K, ..., 1 of the Euler integrator."""
+def euler_times(steps: int, device=None) -> torch.Tensor:
+    """The K + 1 grid points 0, 1/K, ..., 1 of the Euler integrator (on ``device``)."""
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"the number of Euler steps K must be a positive int, got {steps!r}")
-    return torch.linspace(0.0, 1.0, steps + 1)
+    return torch.linspace(0.0, 1.0, steps + 1, device=device)
 
 
 def euler_integrate(
@@ -86,9 +98,9 @@ def euler_integrate(
     ``velocity(x, tau)`` takes x (B, ...) and tau (B,) and returns (B, ...). Exact for a
     velocity field that is constant in x and tau (tested).
     """
-    grid = euler_times(steps)
+    grid = [k / steps for k in range(steps + 1)]  # Python floats: no device sync per step
     x = x0
     for k in range(steps):
-        tau = torch.full((x.shape[0],), float(grid[k]), dtype=x.dtype, device=x.device)
-        x = x + float(grid[k + 1] - grid[k]) * velocity(x, tau)
+        tau = torch.full((x.shape[0],), grid[k], dtype=x.dtype, device=x.device)
+        x = x + (grid[k + 1] - grid[k]) * velocity(x, tau)
     return x

@@ -5,11 +5,13 @@ One class, three ablations of the paper's Table 4 as configs (``variant``)::
     policy_only   cond = [CNN(s^static) ; CNN(s^wrist) ; W l_emb]          trained end to end
     s3            cond = policy_only + Q_p,  Q_p = VideoFormer(F_p^static, F_p^wrist)   (System 3)
     s2s3          cond = s3 + W Q_vl                                        (System 2 too)
+    full          cond = [W Q_vl ; Q_p]: the paper's figure, no CNN and no sentence token
     a_{t..t+H-1} = DiT(Q_s, cond)  with K Euler steps of the flow head (trivla_min.action_head)
 
 Every conditioning token has width D (``width``). ``encoders`` lists which encoders build cond;
 the variant sets the default (additive, so each system's gain is measured on top of the last);
-the paper's full system, which has no separate image CNN, is ``encoders=("video", "vlm")``.
+the paper's full system, which has no separate image CNN, is the variant ``full``
+(``encoders=("video", "vlm")``).
 System 2 and 3 are frozen and live outside this module: they are attached with
 :meth:`TriVLAPolicy.attach_sources` and never saved in the policy's checkpoint. Their outputs
 may also come precomputed in the batch (keys ``F_p_static``, ``F_p_wrist``, ``Q_vl``): that is the
@@ -48,6 +50,9 @@ VARIANTS = {
     "policy_only": ("images", "instruction"),
     "s3": ("images", "instruction", "video"),
     "s2s3": ("images", "instruction", "video", "vlm"),
+    # the paper's own System 1: Q_s, Q_vl and Q_p only (no image CNN, no extra sentence token;
+    # the instruction reaches the policy through System 2's tokens and System 3's conditioning)
+    "full": ("video", "vlm"),
 }
 ENCODERS = ("images", "instruction", "video", "vlm")
 VIEWS = ("static", "wrist")
@@ -58,7 +63,7 @@ class PolicyConfig:
     """Everything that defines a policy; saved with every checkpoint."""
 
     preset: str = "cpu"  # tiny (tests) | cpu (trained here) | paper (published sizes, construct only)
-    variant: str = "policy_only"  # policy_only | s3 | s2s3 (Table 4 of the paper)
+    variant: str = "policy_only"  # policy_only | s3 | s2s3 (Table 4 of the paper) | full (the paper's figure)
     encoders: tuple[str, ...] = ()  # () = the variant's default; see VARIANTS
     embodiment: str = "sawyer"  # chooses the head's state/action encoder and decoder
     image_size: int = 64  # side of both views (the dataset's image_size)
@@ -138,15 +143,21 @@ def images_to_float(x: torch.Tensor) -> torch.Tensor:
     return x.float() / 127.5 - 1
 
 
-def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Shift each image (B, C, H, W) by a random integer offset in [-pad, pad] (edge padding)."""
+def random_shift(
+    x: torch.Tensor, pad: int, generator: torch.Generator | None = None, offsets: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Shift each image (B, C, H, W) by a random integer offset in [-pad, pad] (edge padding).
+
+    ``offsets`` (B, 2) in [0, 2 pad]: given instead of drawn (data-parallel ranks take their
+    slice of the global batch's draws); drawn on the CPU generator, then moved to x's device."""
     if pad == 0:
         return x
     b, _, h, w = x.shape
     padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
-    off = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
-    rows = (off[:, 0:1] + torch.arange(h)).view(b, 1, h, 1).expand(b, x.shape[1], h, w + 2 * pad)
-    cols = (off[:, 1:2] + torch.arange(w)).view(b, 1, 1, w).expand(b, x.shape[1], h, w)
+    off = offsets if offsets is not None else torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
+    off = off.to(x.device)
+    rows = (off[:, 0:1] + torch.arange(h, device=x.device)).view(b, 1, h, 1).expand(b, x.shape[1], h, w + 2 * pad)
+    cols = (off[:, 1:2] + torch.arange(w, device=x.device)).view(b, 1, 1, w).expand(b, x.shape[1], h, w)
     return padded.gather(2, rows).gather(3, cols)
 
 
@@ -229,7 +240,7 @@ class RandomVLM(nn.Module):
     def forward(self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str]) -> torch.Tensor:
         x = torch.cat([F.adaptive_avg_pool2d(images_to_float(v), 4).flatten(1) for v in (static, wrist)], 1)
         q_vl = (x @ self.weight).view(static.shape[0], self.tokens, self.width)
-        return q_vl, torch.ones(q_vl.shape[:2], dtype=torch.bool)
+        return q_vl, torch.ones(q_vl.shape[:2], dtype=torch.bool, device=q_vl.device)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -237,13 +248,21 @@ class RandomVLM(nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[str]):
+def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[str], noise=None):
     """(F_p^static, F_p^wrist) from a System 3 source: one batched UNet pass over both views
-    when the source has ``features_views`` (trivla_min.video.VideoModel), else one call per view."""
+    when the source has ``features_views`` (trivla_min.video.VideoModel), else one call per view.
+    ``noise``: None (the source's frozen x_{t'}, as at inference) or a torch.Generator for a fresh
+    draw (the condition cache's augmented draws)."""
+    kw = {} if noise is None else {"noise": noise}
     if hasattr(src, "features_views"):
-        f = src.features_views({"static": static, "wrist": wrist}, texts)
+        f = src.features_views({"static": static, "wrist": wrist}, texts, **kw)
         return f["static"], f["wrist"]
-    return src.features(static, texts), src.features(wrist, texts)
+    return src.features(static, texts, **kw), src.features(wrist, texts, **kw)
+
+
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
 
 
 class Timer:
@@ -258,8 +277,10 @@ class Timer:
         if not self.enabled:
             yield
             return
+        _sync()
         t0 = time.perf_counter()
         yield
+        _sync()  # CUDA runs asynchronously: wait for the section's kernels before reading the clock
         self.samples[name].append(time.perf_counter() - t0)
 
     def clear(self) -> None:
@@ -293,7 +314,8 @@ class TriVLAPolicy(nn.Module):
         self.state_norm = None  # dataset.Normalizer for q_t and actions, set by training / loading
         self.action_norm = None
         self.timer = Timer()
-        self.generator = torch.Generator().manual_seed(0)
+        self.generator = torch.Generator().manual_seed(0)  # on the CPU by design: same noise on any device
+        self.compute_dtype = "float32"  # inference precision; "bfloat16" = autocast (trivla_min.distributed)
         self._queue: deque = deque()
 
     # -- wiring ----------------------------------------------------------------------------
@@ -307,6 +329,11 @@ class TriVLAPolicy(nn.Module):
                 self.sources[name] = src
         return self
 
+    @property
+    def device(self) -> torch.device:
+        """Where the policy's weights are (inputs are moved there; results come back to the CPU)."""
+        return self.head.pos.device
+
     def set_normalizers(self, state_norm, action_norm) -> None:
         self.state_norm, self.action_norm = state_norm, action_norm
 
@@ -319,17 +346,19 @@ class TriVLAPolicy(nn.Module):
         cfg, tm = self.config, self.timer
         tokens, masks = [], []  # masks[i]: None or (B, N_i) bool, for variable-length Q_vl
         static, wrist = batch["static"], batch["wrist"]
+        dev = static.device
         if "images" in cfg.encoders:
             with tm.section("image_encoder"):
                 s, w = images_to_float(static), images_to_float(wrist)
                 if train and cfg.shift_augment:
-                    s = random_shift(s, cfg.shift_augment, self.generator)
-                    w = random_shift(w, cfg.shift_augment, self.generator)
+                    shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
+                    s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])
+                    w = random_shift(w, cfg.shift_augment, self.generator, None if shift is None else shift[:, 1])
                 tokens.append(self.image_encoder(s, w))
                 masks.append(None)
         if "instruction" in cfg.encoders:
             with tm.section("instruction"):
-                emb = self.instructions(list(batch["instruction"]))
+                emb = self.instructions(list(batch["instruction"])).to(dev)  # MiniLM runs on the CPU
                 tokens.append(self.instruction_proj(emb).unsqueeze(1))
                 masks.append(None)
         if "video" in cfg.encoders:
@@ -350,14 +379,15 @@ class TriVLAPolicy(nn.Module):
                 with tm.section("system2"), torch.no_grad():
                     q_vl = src(static, wrist, list(batch["instruction"]))
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
-            tokens.append(self.vl_proj(q_vl.float()))
-            masks.append(vl_mask)
+            tokens.append(self.vl_proj(q_vl.to(dev).float()))
+            masks.append(None if vl_mask is None else vl_mask.to(dev))
         with tm.section("state_encoder"):
             q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
         cond = torch.cat(tokens, dim=1)
         if not any(m is not None for m in masks):
             return q_s, cond, None
-        full = [torch.ones(t.shape[:2], dtype=torch.bool) if m is None else m.bool() for t, m in zip(tokens, masks)]
+        full = [torch.ones(t.shape[:2], dtype=torch.bool, device=dev) if m is None else m.bool()
+                for t, m in zip(tokens, masks)]  # fmt: skip
         return q_s, cond, torch.cat(full, dim=1)
 
     def _source(self, name: str):
@@ -376,7 +406,8 @@ class TriVLAPolicy(nn.Module):
         q_s, cond, cond_mask = self.encode(batch, train=self.training)
         return self.head.loss(
             batch["actions"].float(), q_s, cond, cond_mask, action_mask=batch.get("action_mask"),
-            embodiment=self.config.embodiment, generator=self.generator,
+            embodiment=self.config.embodiment, generator=self.generator, noise=batch.get("noise"),
+            tau=batch.get("tau"), denominator=batch.get("loss_denominator"),
         )  # fmt: skip
 
     # -- inference ---------------------------------------------------------------------------
@@ -415,19 +446,22 @@ class TriVLAPolicy(nn.Module):
             raise RuntimeError("policy has no normalisation statistics: train it or load a checkpoint")
         was_training = self.training
         self.eval()
-        state = torch.as_tensor(self.state_norm.normalize(obs["state"]), dtype=torch.float32)[None]
+        dev = self.device
+        state = torch.as_tensor(self.state_norm.normalize(obs["state"]), dtype=torch.float32)[None].to(dev)
         batch = {
-            "static": torch.from_numpy(np.ascontiguousarray(obs["static"].transpose(2, 0, 1)))[None],
-            "wrist": torch.from_numpy(np.ascontiguousarray(obs["wrist"].transpose(2, 0, 1)))[None],
+            "static": torch.from_numpy(np.ascontiguousarray(obs["static"].transpose(2, 0, 1)))[None].to(dev),
+            "wrist": torch.from_numpy(np.ascontiguousarray(obs["wrist"].transpose(2, 0, 1)))[None].to(dev),
             "state": state,
             "instruction": [instruction],
         }
-        with self.timer.section("chunk"):
+        from trivla_min.distributed import autocast
+
+        with self.timer.section("chunk"), autocast(dev, self.compute_dtype):
             q_s, cond, cond_mask = self.encode(batch)
             with self.timer.section("head"):
                 a = self.head.sample(q_s, cond, cond_mask, self.config.embodiment, generator=self.generator)
         self.train(was_training)
-        a = self.action_norm.unnormalize(a[0].numpy())
+        a = self.action_norm.unnormalize(a[0].float().cpu().numpy())  # to the CPU before NumPy
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def select_action(self, obs: dict, instruction: str | None = None) -> np.ndarray:
@@ -447,9 +481,11 @@ CHECKPOINT_KIND = "trivla-policy"
 
 def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
     """Rebuild a policy (weights, config, normalisers) saved by :mod:`trivla_min.policy_train`."""
+    from trivla_min.checkpoints import verify_if_shipped
     from trivla_min.dataset import Normalizer
     from trivla_min.utils import config_from_dict, load_checkpoint
 
+    verify_if_shipped(directory)  # a folder of checkpoints/: every file against MANIFEST.json
     state, cfg_dict, extra = load_checkpoint(directory, CHECKPOINT_KIND, name=name)
     cfg = config_from_dict(PolicyConfig, cfg_dict)
     policy = TriVLAPolicy(cfg)
@@ -461,68 +497,49 @@ def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
 
 
 # ---------------------------------------------------------------------------------------------
-# Frozen System 2 / 3 sources from their run directories
+# Frozen System 2 / 3 sources: run directories of ours or Hugging Face model directories
+# (trivla_min.sources; the names stay importable from here)
 # ---------------------------------------------------------------------------------------------
 
 SOURCE_KINDS = {"video": "System 3 (trivla-min train-video)", "vlm": "System 2 (trivla-min train-vlm)"}
 
 
-def source_identity(kind: str, run_dir) -> dict:
-    """{kind, path (resolved), config_sha256} of a finished System 2/3 run: what a policy
-    checkpoint records so that evaluation re-attaches the same frozen module."""
-    import hashlib
-    import json
-    from pathlib import Path
+def source_identity(kind: str, run_dir, options: dict | None = None) -> dict:
+    """{kind, path (resolved), config_sha256[, format, options]} of a System 2/3 source: what a
+    policy checkpoint records so that evaluation re-attaches the same frozen module."""
+    from trivla_min.sources import source_identity as identity
 
-    if kind not in SOURCE_KINDS:
-        raise ValueError(f"source kind must be one of {sorted(SOURCE_KINDS)}, got {kind!r}")
-    path = Path(run_dir).resolve()
-    meta_file = path / "model.json"
-    if not meta_file.is_file():
-        raise FileNotFoundError(f"{SOURCE_KINDS[kind]} run {path} has no finished model (model.json missing)")
-    config = json.loads(meta_file.read_text()).get("config")
-    sha = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
-    return {"kind": kind, "path": str(path), "config_sha256": sha}
+    return identity(kind, run_dir, options)
 
 
-def load_source(kind: str, run_dir):
-    """The frozen module of a finished run: System 3 VideoModel or System 2 VLM (eval mode)."""
-    source_identity(kind, run_dir)  # clear error if the run is missing or unfinished
-    if kind == "video":
-        from trivla_min.video_train import load_video_model
+def load_source(kind: str, run_dir, device="cpu", dtype="float32", options: dict | None = None):
+    """The frozen module of a source directory (trivla_min.sources.load_source), eval mode."""
+    from trivla_min.sources import load_source as load
 
-        model = load_video_model(run_dir)
-    else:
-        from trivla_min.vlm_train import load_vlm
-
-        model = load_vlm(run_dir)[0].freeze()
-    for p in model.parameters():
-        p.requires_grad_(False)
-    return model.eval()
+    return load(kind, run_dir, device=device, dtype=dtype, options=options)
 
 
-def source_overrides(video=None, vlm=None) -> dict:
+def source_overrides(video=None, vlm=None, image_size: int = 64) -> dict:
     """PolicyConfig fields that must match the loaded sources: the Video Former's frames T,
     feature_channels C and feature_size H_p of F_p (System 3), and vl_dim D_vl of Q_vl (System 2)."""
-    out: dict = {}
-    if video is not None:
-        u = video.cfg.unet
-        out["video_former"] = {"frames": u.frames, "feature_channels": u.feature_channels,
-                               "feature_size": u.feature_size}  # fmt: skip
-    if vlm is not None:
-        out["vl_dim"] = vlm.cfg.lm_width
-    return out
+    from trivla_min.sources import source_overrides as overrides
+
+    return overrides(video, vlm, image_size)
 
 
-def load_policy_with_sources(run, video=None, vlm=None, name: str = "model") -> TriVLAPolicy:
+def load_policy_with_sources(
+    run, video=None, vlm=None, name: str = "model", device="cpu", dtype="float32"
+) -> TriVLAPolicy:
     """:func:`policy_from_checkpoint` plus the frozen System 2/3 recorded in its checkpoint
-    (``extra["sources"]``), re-attached. ``video`` / ``vlm``: run directories that override the
-    recorded ones (their F_p / Q_vl shapes must match the policy's config)."""
+    (``extra["sources"]``), re-attached, all on ``device``. ``video`` / ``vlm``: run or Hugging
+    Face directories that override the recorded ones (their F_p / Q_vl shapes must match the
+    policy's config); ``dtype`` bfloat16 loads Hugging Face sources in bf16."""
     from pathlib import Path
 
+    from trivla_min.distributed import resolve_device
     from trivla_min.utils import load_checkpoint
 
-    policy = policy_from_checkpoint(run, name=name)
+    policy = policy_from_checkpoint(run, name=name).to(resolve_device(device))
     _, _, extra = load_checkpoint(run, CHECKPOINT_KIND, name=name)
     recorded = extra.get("sources") or {}
     given = {"video": video, "vlm": vlm}
@@ -530,16 +547,22 @@ def load_policy_with_sources(run, video=None, vlm=None, name: str = "model") -> 
     for kind in ("video", "vlm"):
         if kind not in policy.config.encoders:
             continue
+        options = None
         if given[kind] is not None:
             path = Path(given[kind])
+            if kind in recorded and recorded[kind]["path"] == str(path.resolve()):
+                options = recorded[kind].get("options")
         elif kind in recorded:
-            path = Path(recorded[kind]["path"])
-            if not (path / "model.json").is_file():
+            path, options = Path(recorded[kind]["path"]), recorded[kind].get("options")
+            if not path.is_absolute():  # a shipped policy records its sources relative to itself
+                path = (Path(run) / path).resolve()
+            try:
+                now = source_identity(kind, path, options)["config_sha256"]
+            except FileNotFoundError:
                 raise FileNotFoundError(
                     f"policy {run} was trained on {SOURCE_KINDS[kind]} from {path}, which is missing now "
-                    f"(no model.json there): restore it or pass --{kind} RUN"
-                )
-            now = source_identity(kind, path)["config_sha256"]
+                    f"(no model.json or model config there): restore it or pass --{kind} RUN"
+                ) from None
             if now != recorded[kind]["config_sha256"]:
                 raise ValueError(
                     f"{SOURCE_KINDS[kind]} run {path} has changed since policy {run} was trained (config "
@@ -550,8 +573,8 @@ def load_policy_with_sources(run, video=None, vlm=None, name: str = "model") -> 
                 f"policy {run} (variant {policy.config.variant!r}) records no {SOURCE_KINDS[kind]} run: "
                 f"pass --{kind} RUN"
             )
-        loaded[kind] = load_source(kind, path)
-    want = source_overrides(**loaded)
+        loaded[kind] = load_source(kind, path, device=policy.device, dtype=dtype, options=options)
+    want = source_overrides(**loaded, image_size=policy.config.image_size)
     vf = policy.config.video_former
     for key, v in want.get("video_former", {}).items():
         if vf[key] != v:

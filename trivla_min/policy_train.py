@@ -43,18 +43,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trivla_min.dataset import DemoDataset, DemoWindows, WindowConfig
+from trivla_min import distributed
+from trivla_min.dataset import DemoDataset, DemoWindows, WindowConfig, check_trainable
+from trivla_min.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.policy import (
     CHECKPOINT_KIND,
     VARIANTS,
     TriVLAPolicy,
     policy_config,
     policy_from_checkpoint,
+    random_shift,
     video_features,
 )
 from trivla_min.utils import (
+    DirLock,
     JsonlLogger,
     atomic_write_json,
+    check_finite,
     config_to_dict,
     derive_seed,
     load_checkpoint,
@@ -85,6 +90,7 @@ class TrainConfig:
     fraction: float | None = None  # keep the first ceil(f N) episodes per task (data efficiency)
     episodes_per_task: int | None = None
     condition_cache: str | None = None  # directory from build_condition_cache (System 2/3 variants)
+    cache_draws: int = 1  # versions of every window in the cache: 1 clean + (D-1) shifted, fresh-noise draws
 
     def __post_init__(self):
         if self.preset not in TRAIN_PRESETS:
@@ -101,6 +107,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.fraction is not None and not 0 < self.fraction <= 1:
             raise ValueError(f"TrainConfig.fraction must be in (0, 1], got {self.fraction}")
+        if not isinstance(self.cache_draws, int) or self.cache_draws < 1:
+            raise ValueError(f"TrainConfig.cache_draws must be a positive int, got {self.cache_draws!r}")
 
 
 TRAIN_PRESETS = {
@@ -130,25 +138,59 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 
 def build_condition_cache(
-    windows: DemoWindows, policy: TriVLAPolicy, out: str | Path, batch_size: int = 32, meta: dict | None = None
+    windows: DemoWindows,
+    policy: TriVLAPolicy,
+    out: str | Path,
+    batch_size: int = 32,
+    meta: dict | None = None,
+    draws: int = 1,
+    shift: int = 4,
+    seed: int = 0,
 ) -> Path:
     """Run the attached System 2/3 sources once over every window; write float16 arrays
     ``out/{F_p_static,F_p_wrist,Q_vl}.npy`` (N, ...), the bool ``Q_vl_mask.npy`` and
     ``out/cache.json`` (written last, so its presence means complete; ``meta`` is stored in it,
-    e.g. the sources' identities, so that :func:`cache_matches` can tell a reusable cache)."""
+    e.g. the sources' identities, so that :func:`cache_matches` can tell a reusable cache).
+
+    ``draws`` > 1 stores D versions of every window, arrays (N, D, ...), so that a policy trained
+    on the cache cannot memorise one fixed feature per frame: draw 0 is what inference computes
+    (the clean views, System 3's frozen noise x_{t'}), draws d >= 1 shift both views by a random
+    integer offset in [-shift, shift] (as the policy's own augmentation) and give System 3 fresh
+    noise, seeded by (seed, d, window batch)."""
+    from trivla_min.sources import sources_device
+
     out = Path(out)
     (out / "cache.json").unlink(missing_ok=True)  # incomplete until rewritten
     out.mkdir(parents=True, exist_ok=True)
     n, arrays = len(windows), {}
+    dev = sources_device(policy.sources)  # inputs go to the sources' device, outputs come back to the CPU
     n_vl = None  # Q_vl length varies with the instruction's word pieces: pad to the longest, mask False
     if "vlm" in policy.sources and n:
         first = windows[0]
         with torch.no_grad():
             n_vl = max(
-                policy.sources["vlm"](first["static"][None], first["wrist"][None], [text])[0].shape[1]
+                policy.sources["vlm"](first["static"][None].to(dev), first["wrist"][None].to(dev), [text])[0].shape[1]
                 for text in sorted({e["instruction"] for e in windows.data.episodes} | {first["instruction"]})
             )
-    bar = progress(range(0, n, batch_size), desc="condition cache")
+    if not isinstance(draws, int) or draws < 1:
+        raise ValueError(f"draws must be a positive int, got {draws!r}")
+    for d in range(draws):
+        _cache_pass(windows, policy, out, batch_size, n_vl, arrays, d, draws, shift, seed, dev)
+    for a in arrays.values():
+        a.flush()
+    info = {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root), "meta": meta or {}}
+    if draws > 1:
+        info.update(draws=draws, shift=shift, seed=seed)
+    atomic_write_json(out / "cache.json", read_json_roundtrip(info))
+    return out
+
+
+def _cache_pass(windows, policy, out: Path, batch_size: int, n_vl, arrays: dict, d: int, draws: int, shift: int,
+                seed: int, dev) -> None:  # fmt: skip
+    """Draw ``d`` of every window into ``arrays`` (created on first use)."""
+    n = len(windows)
+    desc = "condition cache" if draws == 1 else f"condition cache, draw {d + 1}/{draws}"
+    bar = progress(range(0, n, batch_size), desc=desc)
     t0, every = time.perf_counter(), max(1, n // batch_size // 10)
     for b, start in enumerate(bar):
         if getattr(bar, "disable", False) and b and b % every == 0:  # no live bar: a line per ~10%
@@ -159,10 +201,18 @@ def build_condition_cache(
         static = torch.stack([it["static"] for it in items])
         wrist = torch.stack([it["wrist"] for it in items])
         texts = [it["instruction"] for it in items]
+        noise = None
+        if d > 0:  # an augmented draw: shifted views, fresh System 3 noise
+            gen = torch.Generator().manual_seed(derive_seed(seed, "cache-draw", d, start))
+            static, wrist = (_shift_uint8(x, shift, gen) for x in (static, wrist))
+            noise = gen
+        static, wrist = static.to(dev), wrist.to(dev)
         outs = {}
         with torch.no_grad():
             if "video" in policy.sources:
-                outs["F_p_static"], outs["F_p_wrist"] = video_features(policy.sources["video"], static, wrist, texts)
+                outs["F_p_static"], outs["F_p_wrist"] = video_features(
+                    policy.sources["video"], static, wrist, texts, noise=noise
+                )
             if "vlm" in policy.sources:
                 q_vl = policy.sources["vlm"](static, wrist, texts)
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)
@@ -176,13 +226,18 @@ def build_condition_cache(
                 continue
             dtype = np.bool_ if v.dtype == torch.bool else np.float16
             if k not in arrays:
-                arrays[k] = np.lib.format.open_memmap(out / f"{k}.npy", "w+", dtype, (n, *v.shape[1:]))
-            arrays[k][start : start + len(items)] = v.numpy().astype(dtype)
-    for a in arrays.values():
-        a.flush()
-    info = {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root), "meta": meta or {}}
-    atomic_write_json(out / "cache.json", read_json_roundtrip(info))
-    return out
+                shape = (n, *v.shape[1:]) if draws == 1 else (n, draws, *v.shape[1:])
+                arrays[k] = np.lib.format.open_memmap(out / f"{k}.npy", "w+", dtype, shape)
+            vals = v.detach().cpu().float().numpy().astype(dtype)
+            if draws == 1:
+                arrays[k][start : start + len(items)] = vals
+            else:
+                arrays[k][start : start + len(items), d] = vals
+
+
+def _shift_uint8(x: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """random_shift on uint8 images (B, 3, H, W): integer offsets, so the result is exact uint8."""
+    return random_shift(x.float(), pad, gen).round().clamp(0, 255).to(torch.uint8)
 
 
 def cache_matches(cache_dir: str | Path, windows: DemoWindows, meta: dict) -> bool:
@@ -195,28 +250,69 @@ def cache_matches(cache_dir: str | Path, windows: DemoWindows, meta: dict) -> bo
 
 
 class CachedWindows:
-    """DemoWindows plus the cached System 2/3 outputs of each window (keys F_p_*, Q_vl)."""
+    """DemoWindows plus the cached System 2/3 outputs of each window (keys F_p_*, Q_vl), in
+    ``draws`` versions per window (see :func:`build_condition_cache`)."""
 
     def __init__(self, windows: DemoWindows, cache_dir: str | Path):
         meta = read_json(Path(cache_dir) / "cache.json", what="condition cache")
         if meta["windows"] != len(windows):
             raise ValueError(f"condition cache {cache_dir} has {meta['windows']} windows, the data has {len(windows)}")
         self.windows = windows
+        self.draws = int(meta.get("draws", 1))
         self.arrays = {k: np.load(Path(cache_dir) / f"{k}.npy", mmap_mode="r") for k in meta["keys"]}
+        for k, a in self.arrays.items():
+            want = (len(windows),) if self.draws == 1 else (len(windows), self.draws)
+            if a.shape[: len(want)] != want:
+                raise ValueError(f"condition cache {cache_dir}/{k}.npy has shape {a.shape}, expected {want} + (...)")
 
     def __len__(self) -> int:
         return len(self.windows)
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, i: int, draw: int = 0) -> dict:
         item = self.windows[i]
         for k, a in self.arrays.items():
-            item[k] = torch.from_numpy(np.array(a[i], dtype=bool if a.dtype == np.bool_ else np.float32))
+            v = a[i] if self.draws == 1 else a[i, draw]
+            item[k] = torch.from_numpy(np.array(v, dtype=bool if a.dtype == np.bool_ else np.float32))
         return item
+
+    def batch(self, indices: np.ndarray, draws: np.ndarray | None = None) -> dict:
+        """A collated batch: the windows' items, and each cached array read in ONE sorted pass over
+        its memory map (a step reads a batch, not B separate windows). ``draws`` (B,) picks the
+        version of each window (default 0)."""
+        indices = np.asarray(indices, dtype=np.int64)
+        out = _collate([self.windows[int(i)] for i in indices])
+        order = np.argsort(indices, kind="stable")
+        inverse = np.argsort(order, kind="stable")
+        for k, a in self.arrays.items():
+            if self.draws == 1:
+                vals = a[indices[order]]
+            else:
+                d = np.zeros(len(indices), np.int64) if draws is None else np.asarray(draws, np.int64)
+                vals = a[indices[order], d[order]]
+            out[k] = torch.from_numpy(np.asarray(vals[inverse], dtype=bool if a.dtype == np.bool_ else np.float32))
+        return out
 
 
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
+
+
+def step_draws(pcfg, n: int, seed: int) -> dict:
+    """The randomness of one training step for a global batch of ``n``, from one CPU generator:
+    shift offsets (n, 2 views, 2) when the image encoder augments, flow noise eps (n, H, D_a)
+    and flow times tau (n,). Drawn for the whole batch so that each data-parallel rank takes its
+    rows and W processes see the noise one process sees."""
+    from trivla_min.action_head import EMBODIMENT_DIMS
+    from trivla_min.flow import sample_tau
+
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    if "images" in pcfg.encoders and pcfg.shift_augment:
+        out["shift"] = torch.randint(0, 2 * pcfg.shift_augment + 1, (n, 2, 2), generator=g)
+    out["noise"] = torch.randn((n, pcfg.head["chunk"], EMBODIMENT_DIMS[pcfg.embodiment][1]), generator=g)
+    out["tau"] = sample_tau(n, generator=g)
+    return out
 
 
 def _collate(items: list[dict]) -> dict:
@@ -272,17 +368,28 @@ def train(
     quiet: bool = False,
     stop_at: int | None = None,
     source_info: dict | None = None,
+    device: str | torch.device = "cpu",
+    dtype: str = "float32",
 ) -> TriVLAPolicy | None:
     """Train (or load, or resume) a policy in ``out``; returns the EMA policy in eval mode.
+
+    ``device`` / ``dtype``: see :mod:`trivla_min.distributed` (bfloat16 = autocast; weights and
+    checkpoints stay float32). Under torchrun each process trains on its shard of every global
+    batch with DistributedDataParallel and rank 0 alone writes the run directory.
 
     ``stop_at``: stop after that step without finishing (as a kill would; returns None).
     ``source_info``: {kind: source_identity(...)} of the frozen System 2/3 runs, saved in the
     checkpoint's ``extra["sources"]`` (see :func:`train_with_sources`)."""
     out = Path(out)
     pcfg = policy_config(cfg.preset, variant=cfg.variant, **(policy_overrides or {}))
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    dev = distributed.resolve_device(device)
+    distributed.resolve_dtype(dtype)
+    world = distributed.init(dev)
+    rows = world.shard(cfg.batch_size)  # this rank's rows of each global batch (all rows for one process)
+    say = (lambda *a: None) if quiet or not world.is_main else (lambda *a: print(*a, flush=True))
     configs = {"policy": config_to_dict(pcfg), "train": config_to_dict(cfg), "data": str(Path(data).resolve())}
     configs = read_json_roundtrip(configs)
+    configs["threads"] = torch.get_num_threads()  # intra-op threads change the trained weights' last bits
     recorded_sources = read_json_roundtrip(source_info or {})
 
     if (out / "model.json").is_file():
@@ -294,19 +401,21 @@ def train(
                 raise ValueError(f"{out} holds a finished policy trained on other System 2/3 runs "
                                  f"({extra.get('sources')}); choose a new --out")  # fmt: skip
             say(f"{out} holds a finished policy with this config: loading it, no training")
-            policy = policy_from_checkpoint(out)
+            policy = policy_from_checkpoint(out).to(dev)
             policy.config.n_action_steps = pcfg.n_action_steps  # inference-only: the caller's value
             return _attach(policy, sources)
         raise ValueError(f"{out} holds a finished policy trained with a different config; choose a new --out")
 
+    _lock = DirLock(out, "train-policy") if world.is_main else None  # one writer per run directory
     dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
+    check_trainable(dataset.spec, data)
     windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
     if dataset.image_size != pcfg.image_size:
         raise ValueError(f"dataset {data} has {dataset.image_size} px images, the policy expects {pcfg.image_size}")
     source = CachedWindows(windows, cfg.condition_cache) if cfg.condition_cache else windows
 
     torch.manual_seed(cfg.seed)
-    policy = TriVLAPolicy(pcfg)
+    policy = TriVLAPolicy(pcfg).to(dev)
     _attach(policy, sources)
     policy.set_normalizers(windows.state_norm, windows.action_norm)
     ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}
@@ -322,40 +431,61 @@ def train(
         if source_info is not None and extra.get("sources", {}) != recorded_sources:
             raise ValueError(f"{out} holds a partial run on other System 2/3 runs; choose a new --out")
         policy.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("raw.")})
-        ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        ema = {k[4:]: v.to(dev) for k, v in tensors.items() if k.startswith("ema.")}
         _load_optimizer_tensors(opt, {k: v for k, v in tensors.items() if k.startswith("opt.")})
         start, elapsed = int(extra["step"]), float(extra["seconds"])
         say(f"resuming {out} at step {start}")
-    atomic_write_json(out / "config.json", configs)
+    world.barrier()  # every rank has read the run directory before rank 0 writes to it
+    if world.is_main:
+        atomic_write_json(out / "config.json", configs)
     norm = {"state": windows.state_norm.to_dict(), "action": windows.action_norm.to_dict()}
     n_params = sum(p.numel() for p in params)
     say(f"training {cfg.variant} ({n_params / 1e6:.2f}M parameters) on {len(windows)} windows of "
         f"{len(dataset)} episodes for {cfg.steps} steps, batch {cfg.batch_size}")  # fmt: skip
 
     def save_state(step: int) -> None:
-        tensors = {f"raw.{k}": v for k, v in policy.state_dict().items()}
-        tensors.update({f"ema.{k}": v for k, v in ema.items()})
-        tensors.update(_optimizer_tensors(opt))
-        save_checkpoint(out, tensors, pcfg, STATE_KIND, name="train_state",
-                        extra={"train_config": configs["train"], "step": step, "seconds": elapsed,
-                               "sources": recorded_sources})  # fmt: skip
+        if world.is_main:  # the ranks hold identical weights; one writes them
+            tensors = {f"raw.{k}": v for k, v in policy.state_dict().items()}
+            tensors.update({f"ema.{k}": v for k, v in ema.items()})
+            tensors.update(_optimizer_tensors(opt))
+            save_checkpoint(out, tensors, pcfg, STATE_KIND, name="train_state",
+                            extra={"train_config": configs["train"], "step": step, "seconds": elapsed,
+                                   "sources": recorded_sources, "processes": world.size})  # fmt: skip
+        world.barrier()
 
-    policy.instructions(sorted({e["instruction"] for e in dataset.episodes}))  # load MiniLM once, up front
+    if "instruction" in pcfg.encoders:  # load MiniLM once, up front
+        policy.instructions(sorted({e["instruction"] for e in dataset.episodes}))
     policy.train()
-    log = JsonlLogger(out / "metrics.jsonl")
+    model = distributed.wrap_ddp(policy, dev, world)
+    log = JsonlLogger(out / "metrics.jsonl") if world.is_main else None
     losses, t_log = [], time.perf_counter()
-    bar = progress(range(start, cfg.steps), total=cfg.steps - start, desc="train-policy")
+    bar = progress(range(start, cfg.steps), total=cfg.steps - start, desc="train-policy",
+                   disable=None if world.is_main else True)  # fmt: skip
     for step in bar:
         t0 = time.perf_counter()
         rng = np.random.default_rng(derive_seed(cfg.seed, "batch", step))
-        batch = _collate([source[int(i)] for i in rng.integers(0, len(source), cfg.batch_size)])
-        policy.generator.manual_seed(derive_seed(cfg.seed, "noise", step))
+        indices = rng.integers(0, len(source), cfg.batch_size)[rows]  # the global batch, this rank's rows
+        if isinstance(source, CachedWindows):  # one read per array, a random cached draw per window
+            picks = rng.integers(0, source.draws, cfg.batch_size)[rows] if source.draws > 1 else None  # global
+            batch = source.batch(indices, picks)
+        else:
+            batch = _collate([source[int(i)] for i in indices])
+        draws = step_draws(pcfg, cfg.batch_size, derive_seed(cfg.seed, "noise", step))
+        batch.update({k: v[rows] for k, v in draws.items()})
+        if world.size > 1:  # DDP averages gradients: divide by the global count / W (distributed.py)
+            m = batch.get("action_mask")
+            local = batch["actions"][..., 0].numel() if m is None else m.sum()
+            count = world.all_sum(torch.as_tensor(local, dtype=torch.float64)) * batch["actions"].shape[-1]
+            batch["loss_denominator"] = float(count.clamp_min(1.0)) / world.size
+        batch = distributed.to_device(batch, dev)
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
-        loss = policy(batch)
+        with distributed.autocast(dev, dtype):
+            loss = model(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        check_finite(step + 1, loss, grad_norm, "train-policy")  # before the update; last checkpoint kept
         opt.step()
         decay = min(cfg.ema_decay, (1 + step) / (10 + step))
         with torch.no_grad():
@@ -365,8 +495,8 @@ def train(
                 else:
                     ema[k].copy_(v)
         elapsed += time.perf_counter() - t0
-        losses.append(loss.item())
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+        losses.append(world.all_sum(loss.detach().float()).item() / world.size)  # the global batch's loss
+        if world.is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
             rate = len(losses) / max(1e-9, time.perf_counter() - t_log)
             row = dict(
                 step=step + 1, loss=float(np.mean(losses)), lr=lr_at(step, cfg), seconds=elapsed, steps_per_s=rate
@@ -380,17 +510,23 @@ def train(
         if (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
             save_state(step + 1)
         if stop_at is not None and step + 1 >= stop_at:
-            log.close()
+            if log is not None:
+                log.close()
+            world.barrier()
             return None
-    log.close()
+    if log is not None:
+        log.close()
 
-    final = TriVLAPolicy(pcfg)
+    final = TriVLAPolicy(pcfg).to(dev)
     final.load_state_dict(ema)
     final.set_normalizers(windows.state_norm, windows.action_norm)
     extra = {"normalization": norm, "train_config": configs["train"], "data": configs["data"], "steps": cfg.steps,
              "train_seconds": elapsed, "weights": "ema", "windows": len(windows), "episodes": len(dataset),
-             "params": n_params, "sources": recorded_sources}  # fmt: skip
-    save_checkpoint(out, final.state_dict(), pcfg, CHECKPOINT_KIND, extra=extra)
+             "params": n_params, "sources": recorded_sources, "processes": world.size}  # fmt: skip
+    extra["threads"] = configs["threads"]
+    if world.is_main:
+        save_checkpoint(out, final.state_dict(), pcfg, CHECKPOINT_KIND, extra=extra)
+    world.barrier()
     say(f"saved {out / 'model.json'} after {elapsed:.0f} s of training")
     return _attach(final.eval(), sources)
 
@@ -404,8 +540,13 @@ def train_with_sources(
     policy_overrides: dict | None = None,
     quiet: bool = False,
     stop_at: int | None = None,
+    device: str | torch.device = "cpu",
+    dtype: str = "float32",
+    source_options: dict | None = None,
 ) -> TriVLAPolicy | None:
-    """Train an s3 / s2s3 policy on frozen System 3 (``video`` run dir) and System 2 (``vlm``).
+    """Train an s3 / s2s3 policy on frozen System 3 (``video``) and System 2 (``vlm``), each a run
+    directory of ours or a Hugging Face model directory (trivla_min.sources; ``source_options``
+    {kind: options} e.g. {"vlm": {"select_layer": 12}}). Under torchrun, rank 0 builds the cache.
 
     1. load the frozen modules (:func:`trivla_min.policy.load_source`);
     2. set the Video Former's T, C, H_p and vl_dim from them (:func:`source_overrides`);
@@ -426,32 +567,45 @@ def train_with_sources(
     extra_runs = [k for k in ("video", "vlm") if given[k] is not None and k not in need]
     if extra_runs:
         raise ValueError(f"variant {cfg.variant!r} does not use {extra_runs}; drop --{' --'.join(extra_runs)}")
-    info = {k: source_identity(k, given[k]) for k in need}
-    sources = {k: load_source(k, given[k]) for k in need}
+    dev = distributed.resolve_device(device)
+    world = distributed.init(dev)
+    opts = source_options or {}
+    info = {k: source_identity(k, given[k], opts.get(k)) for k in need}
+    sources = {k: load_source(k, given[k], device=dev, dtype=dtype, options=opts.get(k)) for k in need}
     overrides = {**(policy_overrides or {})}
-    inferred = source_overrides(**sources)
+    image_size = policy_config(cfg.preset, variant=cfg.variant, **overrides).image_size
+    inferred = source_overrides(**sources, image_size=image_size)
     if "video_former" in inferred:
         overrides["video_former"] = {**overrides.get("video_former", {}), **inferred["video_former"]}
     if "vl_dim" in inferred:
         overrides["vl_dim"] = inferred["vl_dim"]
     pcfg = policy_config(cfg.preset, variant=cfg.variant, **overrides)
     dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
+    check_trainable(dataset.spec, data)
     windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
     cache = Path(out) / "condition_cache"
     meta = {"sources": info, "data": str(Path(data).resolve()), "chunk": pcfg.head["chunk"],
             "episodes_per_task": cfg.episodes_per_task, "fraction": cfg.fraction}  # fmt: skip
+    if cfg.cache_draws > 1:  # (kept out of meta at 1, so caches built before draws existed stay valid)
+        meta.update(draws=cfg.cache_draws, seed=cfg.seed)
+    quiet = quiet or not world.is_main
+    _lock = DirLock(out, "train-policy") if world.is_main else None  # held through the cache and train()
     if cache_matches(cache, windows, meta):
         if not quiet:
             print(f"reusing the condition cache {cache}", flush=True)
-    else:
+    elif world.is_main:  # one process builds it, the others wait (distributed.init's long timeout)
         if not quiet:
             print(f"building the condition cache {cache} ({len(windows)} windows, {', '.join(need)})", flush=True)
         t0 = time.perf_counter()
-        build_condition_cache(windows, SimpleNamespace(sources=sources), cache, meta=meta)
+        with distributed.autocast(dev, dtype):
+            build_condition_cache(windows, SimpleNamespace(sources=sources), cache, meta=meta,
+                                  draws=cfg.cache_draws, seed=cfg.seed)  # fmt: skip
         if not quiet:
             print(f"condition cache built in {time.perf_counter() - t0:.0f} s", flush=True)
+    world.barrier()
     cfg = TrainConfig(**{**config_to_dict(cfg), "condition_cache": str(cache)})
-    return train(data, out, cfg, overrides, sources=sources, quiet=quiet, stop_at=stop_at, source_info=info)
+    return train(data, out, cfg, overrides, sources=sources, quiet=quiet, stop_at=stop_at, source_info=info,
+                 device=dev, dtype=dtype)  # fmt: skip
 
 
 def read_json_roundtrip(obj):
@@ -459,6 +613,25 @@ def read_json_roundtrip(obj):
     import json
 
     return json.loads(json.dumps(obj))
+
+
+def parse_source_options(items: list[str]) -> dict:
+    """``["vlm.select_layer=12", "video.feature_blocks=[0,1]"]`` -> {kind: {key: value}}; a value is
+    read as JSON when it parses (numbers, lists, null), else kept as a string."""
+    import json
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        kind, dot, name = key.partition(".")
+        if not sep or not dot or kind not in ("video", "vlm") or not name:
+            raise ValueError(f"--source-option {item!r}: expected video.KEY=VALUE or vlm.KEY=VALUE")
+        try:
+            value = json.loads(value)
+        except ValueError:
+            pass
+        out.setdefault(kind, {})[name] = value
+    return out
 
 
 def _attach(policy: TriVLAPolicy, sources: dict | None) -> TriVLAPolicy:
@@ -477,27 +650,44 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
+    p.add_argument("--cache-draws", type=int, help="versions per window in the System 2/3 cache (default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a busy 2-core)")
-    p.add_argument("--video", type=Path, help="System 3 run directory (train-video), for variants s3 and s2s3")
-    p.add_argument("--vlm", type=Path, help="System 2 run directory (train-vlm), for variant s2s3")
+    p.add_argument("--video", type=Path,
+                   help="System 3 for variants s3, s2s3: a train-video run or a diffusers SVD directory")  # fmt: skip
+    p.add_argument("--vlm", type=Path,
+                   help="System 2 for variant s2s3: a train-vlm run or a SmolVLM/Idefics3 directory")  # fmt: skip
+    p.add_argument("--source-option", action="append", default=[], metavar="KIND.KEY=VALUE",
+                   help="option of a Hugging Face source (JSON value), e.g. vlm.select_layer=12, "
+                        "video.feature_blocks=[0,1], video.feature_size=16, video.condition=image")  # fmt: skip
+    distributed.add_runtime_args(p)
     args = p.parse_args(argv)
+    args.data = resolve_lerobot(args.data)  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
+    if args.threads < 1:
+        print(f"error: --threads must be at least 1, got {args.threads}", file=sys.stderr)
+        return 2
     torch.set_num_threads(args.threads)
-    given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr, cache_draws=args.cache_draws)
     overrides = {k: v for k, v in given.items() if v is not None}
-    cfg = train_config(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed, **overrides)
     try:
+        cfg = train_config(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed, **overrides)
+        run = dict(device=distributed.resolve_device(args.device), dtype=args.dtype)
         if cfg.variant == "policy_only":
             if args.video or args.vlm:
                 raise ValueError("variant 'policy_only' uses no System 2/3: drop --video / --vlm")
-            train(args.data, args.out, cfg)
+            train(args.data, args.out, cfg, **run)
         else:
-            train_with_sources(args.data, args.out, cfg, video=args.video, vlm=args.vlm)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+            opts = parse_source_options(args.source_option)
+            train_with_sources(args.data, args.out, cfg, video=args.video, vlm=args.vlm, source_options=opts, **run)
+    except BrokenPipeError:  # stdout closed (`| head`): cli.run_command ends quietly
+        raise
+    except (ValueError, KeyError, OSError) as e:  # bad input, a damaged file, a locked or unusable --out
+        print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
         return 2
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

@@ -53,6 +53,7 @@ class ReproPreset:
     eval_max_steps: int = 500  # MetaWorld's episode limit
     n_action_steps: int = 5
     variants: tuple[str, ...] = ("policy_only", "s3", "s2s3")  # rows of the ablation stage
+    pretrained: bool = True  # System 2/3 from checkpoints/ (corpus-pretrained) when shipped; else trained here
 
 
 PRESETS = {
@@ -66,7 +67,7 @@ PRESETS = {
     # seconds, meaningless numbers: checks the pipeline (tests, a first look at the outputs)
     "tiny": ReproPreset("tiny", tasks="reach,drawer-close", episodes_per_task=3, vlm_preset="tiny",
                         video_preset="tiny", policy_preset="tiny", vlm_steps=3, video_ae_steps=4, video_unet_steps=4,
-                        policy_steps=4, eval_episodes_per_task=1, eval_max_steps=10),
+                        policy_steps=4, eval_episodes_per_task=1, eval_max_steps=10, pretrained=False),
 }  # fmt: skip
 
 
@@ -104,8 +105,34 @@ def stage_contact_sheet(p: ReproPreset, run: Path, workers: int) -> dict:
     return {"figure": str(out)}
 
 
+def system_dir(p: ReproPreset, run: Path, kind: str) -> Path:
+    """Where System 2 (``vlm``) / System 3 (``video``) come from: the shipped, corpus-pretrained
+    ``checkpoints/system2|3`` when the preset uses them, they exist and
+    ``TRIVLA_RETRAIN_SYSTEMS`` is not set; else RUN/vlm, RUN/video, trained on the demonstrations."""
+    from trivla_min import checkpoints as ck
+
+    shipped = ck.default_dir() / {"vlm": "system2", "video": "system3"}[kind]
+    if p.pretrained and os.environ.get("TRIVLA_RETRAIN_SYSTEMS") != "1" and (shipped / "model.json").is_file():
+        return shipped
+    return run / kind
+
+
+def _shipped(path: Path) -> bool:
+    from trivla_min import checkpoints as ck
+
+    return ck.verify_if_shipped(path) is not None
+
+
 def stage_vlm(p: ReproPreset, run: Path, workers: int) -> dict:
-    from trivla_min.vlm_train import train_or_load_vlm
+    from trivla_min.vlm_train import load_vlm, train_or_load_vlm
+
+    src = system_dir(p, run, "vlm")
+    if _shipped(src):  # hashes checked; nothing to train
+        _, _, extra = load_vlm(src)
+        m = extra.get("heldout") or {}
+        print(f"System 2: the shipped corpus-pretrained {src} (TRIVLA_RETRAIN_SYSTEMS=1 trains one here)")
+        return {"run": str(src), "pretrained": True, "retrieval_top1": m.get("top1"),
+                "chance_top1": m.get("chance_top1"), "candidates": m.get("candidates")}  # fmt: skip
 
     overrides = {"steps": p.vlm_steps} if p.vlm_steps else {}
     _, extra = train_or_load_vlm(str(run / "data"), p.vlm_preset, run / "vlm", **overrides)
@@ -123,8 +150,13 @@ def _video_config(p: ReproPreset):
 
 
 def stage_video(p: ReproPreset, run: Path, workers: int) -> dict:
-    from trivla_min.video_train import train_or_load_video
+    from trivla_min.video_train import load_video_model, train_or_load_video
 
+    src = system_dir(p, run, "video")
+    if _shipped(src):
+        m = load_video_model(src)
+        print(f"System 3: the shipped corpus-pretrained {src} (TRIVLA_RETRAIN_SYSTEMS=1 trains one here)")
+        return {"run": str(src), "pretrained": True, "ae_steps": m.cfg.ae_steps, "unet_steps": m.cfg.unet_steps}
     cfg = _video_config(p)
     train_or_load_video(run / "data", cfg, run / "video")
     return {"run": str(run / "video"), "ae_steps": cfg.ae_steps, "unet_steps": cfg.unet_steps}
@@ -135,9 +167,11 @@ def stage_video_figure(p: ReproPreset, run: Path, workers: int) -> dict:
 
     from trivla_min.video_train import VideoData, load_video_model, log_figure_inputs
 
-    vrun = run / "video"
+    src = system_dir(p, run, "video")
+    vrun = run / "video_figure" if _shipped(src) else src  # a shipped folder stays as its manifest lists it
     if not (vrun / "fig_video_one_step.json").is_file():
-        model = load_video_model(vrun)
+        vrun.mkdir(parents=True, exist_ok=True)
+        model = load_video_model(src)
         log_figure_inputs(model, VideoData(run / "data", model.cfg), vrun, quick=p.name != "cpu")
     info = read_json(vrun / "fig_video_one_step.json", what="System 3 figure record")
     out = run / "figures" / "video_one_step.png"
@@ -156,7 +190,8 @@ def stage_video_figure(p: ReproPreset, run: Path, workers: int) -> dict:
 def stage_ablation(p: ReproPreset, run: Path, workers: int) -> dict:
     from trivla_min.ablation import main as ablation
 
-    argv = ["--data", str(run / "data"), "--video", str(run / "video"), "--vlm", str(run / "vlm"),
+    argv = ["--data", str(run / "data"), "--video", str(system_dir(p, run, "video")),
+            "--vlm", str(system_dir(p, run, "vlm")),
             "--out", str(run / "ablation"), "--steps", str(p.policy_steps), "--lr", str(p.policy_lr),
             "--episodes-per-task", str(p.eval_episodes_per_task), "--n-action-steps", str(p.n_action_steps),
             "--workers", str(workers), "--preset", p.policy_preset, "--max-steps", str(p.eval_max_steps),
@@ -206,7 +241,8 @@ def stage_report(p: ReproPreset, run: Path, workers: int, summary: dict | None =
         row("vlm", f"System 2 held-out caption retrieval top-1 {v['retrieval_top1']:.3f} among "
                    f"{v['candidates']} (chance {v['chance_top1']:.4f})")  # fmt: skip
     if "video" in st:
-        row("video", f"System 3 trained {st['video']['ae_steps']} autoencoder + {st['video']['unet_steps']} UNet steps")
+        how = "the shipped corpus-pretrained checkpoint," if st["video"].get("pretrained") else "trained here:"
+        row("video", f"System 3 {how} {st['video']['ae_steps']} autoencoder + {st['video']['unet_steps']} UNet steps")
     if "video_figure" in st:
         v = st["video_figure"]
         mse = v["mse_moving"]

@@ -56,13 +56,18 @@ FAMILIES: dict[str, tuple[str, ...]] = {"metaworld": MT50}
 assert len(MT50) == 50 and len(set(MT50)) == 50, "difficulty groups must partition the 50 tasks"
 
 
-def canonical_task_name(name: str) -> str:
-    """``'drawer-open-v3'`` or ``'drawer-open'`` -> ``'drawer-open'``; unknown names raise."""
+def normalize_task_name(name: str) -> str:
+    """The one spelling rule of every entry point: ``' Drawer-Open-v3'`` -> ``'drawer-open'``
+    (whitespace and case ignored, MetaWorld's ``-v3`` suffix dropped). Does not check the name."""
     if not isinstance(name, str):
         raise TypeError(f"task name must be a string, got {type(name).__name__}")
-    base = name.strip()
-    if base.endswith("-v3"):
-        base = base[: -len("-v3")]
+    base = name.strip().lower()
+    return base[: -len("-v3")] if base.endswith("-v3") else base
+
+
+def canonical_task_name(name: str) -> str:
+    """``'drawer-open-v3'`` or ``'drawer-open'`` -> ``'drawer-open'``; unknown names raise."""
+    base = normalize_task_name(name)
     if base not in DIFFICULTY:
         close = difflib.get_close_matches(base, MT50, n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see trivla_min.tasks.MT50"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import os
 import random
@@ -31,6 +32,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp makes 0600; follow the umask like open()
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -42,8 +44,38 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
+def current_umask() -> int:
+    """The process umask, read without changing it where Linux allows (/proc), else set and restored."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, +-inf) replaced by None: JSON has no NaN, and
+    files with ``NaN`` in them are refused by other tools (jq, browsers, pandas' strict mode)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
+    return obj
+
+
+def json_dumps(obj: Any, **kwargs) -> str:
+    """``json.dumps`` that writes valid JSON only: non-finite floats become null (:func:`json_safe`)."""
+    return json.dumps(json_safe(obj), allow_nan=False, **kwargs)
+
+
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json_dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def read_json(path: str | os.PathLike, what: str = "file") -> Any:
@@ -53,8 +85,60 @@ def read_json(path: str | os.PathLike, what: str = "file") -> Any:
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{what} {path} is not valid JSON ({e}); it may be truncated or corrupt") from e
+
+
+def read_json_object(path: str | os.PathLike, what: str = "file", required: dict | None = None) -> dict:
+    """:func:`read_json` of a file that must hold a JSON object, with ``required`` keys of the
+    given types ({key: type or tuple of types}); errors name the file, the key and what was expected."""
+    obj = read_json(path, what=what)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{what} {path}: expected a JSON object, found a JSON {_json_type(obj)}")
+    for key, types in (required or {}).items():
+        if key not in obj:
+            raise ValueError(f"{what} {path}: the key {key!r} is missing")
+        if not isinstance(obj[key], types) or (isinstance(obj[key], bool) and bool not in _as_tuple(types)):
+            names = " or ".join(_JSON_NAMES.get(t, t.__name__) for t in _as_tuple(types))
+            raise ValueError(f"{what} {path}: {key!r} must be a JSON {names}, found a JSON {_json_type(obj[key])}")
+    return obj
+
+
+_JSON_NAMES = {dict: "object", list: "list", str: "string", int: "integer", float: "number", bool: "boolean"}
+
+
+def _as_tuple(t) -> tuple:
+    return t if isinstance(t, tuple) else (t,)
+
+
+def _json_type(v: Any) -> str:
+    if v is None:
+        return "null"
+    for t in (bool, dict, list, str, int, float):
+        if isinstance(v, t):
+            return _JSON_NAMES[t]
+    return type(v).__name__
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def inside(directory: str | os.PathLike, relative: str, what: str) -> Path:
+    """``directory / relative``, refused unless it stays inside ``directory`` (no absolute path,
+    no ``..``, no symbolic link out of it): a record must not make a reader open foreign files."""
+    directory = Path(directory)
+    if not isinstance(relative, str) or not relative or Path(relative).is_absolute():
+        raise ValueError(f"{what}: {relative!r} is not a relative path inside {directory}")
+    p = directory / relative
+    base = directory.resolve()
+    if p.resolve() != base and base not in p.resolve().parents:
+        raise ValueError(f"{what}: {relative!r} points outside {directory}; refusing to read it")
+    return p
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -115,12 +199,14 @@ def save_checkpoint(
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in state_dict.items()}
-    atomic_write_bytes(directory / f"{name}.safetensors", st_save(tensors))
+    blob = st_save(tensors)
+    atomic_write_bytes(directory / f"{name}.safetensors", blob)
     meta = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
         "kind": kind,
         "weights": f"{name}.safetensors",
+        "sha256": hashlib.sha256(blob).hexdigest(),  # checked by load_checkpoint (load and resume)
         "config": config_to_dict(config),
         "extra": extra or {},
     }
@@ -131,26 +217,144 @@ def save_checkpoint(
 def load_checkpoint(directory: str | os.PathLike, kind: str, name: str = "model") -> tuple[dict, dict, dict]:
     """Load a checkpoint written by :func:`save_checkpoint`; returns (state_dict, config, extra).
 
-    Raises a ValueError naming the problem on a missing, foreign or truncated checkpoint.
+    Raises a ValueError naming the problem on a missing, foreign, truncated or corrupt checkpoint:
+    the weights must match the sha256 recorded in the JSON and lie inside ``directory``.
     """
+    import sys
+
     from safetensors.torch import load as st_load
 
     directory = Path(directory)
-    meta = read_json(directory / f"{name}.json", what="checkpoint config")
+    jpath = directory / f"{name}.json"
+    meta = read_json_object(jpath, what="checkpoint config")
     if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{directory / (name + '.json')} is not a trivla-min checkpoint")
+        raise ValueError(f"{jpath} is not a trivla-min checkpoint")
     if meta.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"checkpoint version {meta.get('version')} not supported (expected {CHECKPOINT_VERSION})")
+        v = meta.get("version")
+        raise ValueError(f"{jpath}: checkpoint version {v} not supported (expected {CHECKPOINT_VERSION})")
     if meta.get("kind") != kind:
         raise ValueError(f"checkpoint in {directory} holds a {meta.get('kind')!r}, expected a {kind!r}")
-    wpath = directory / meta["weights"]
+    meta = read_json_object(jpath, what="checkpoint config", required={"weights": str, "config": dict})
+    if not isinstance(meta.get("extra", {}), dict):
+        raise ValueError(f"checkpoint config {jpath}: 'extra' must be a JSON object")
+    wpath = inside(directory, meta["weights"], f"checkpoint config {jpath}: weights")
     if not wpath.is_file():
         raise FileNotFoundError(f"checkpoint weights missing: {wpath}")
+    blob = wpath.read_bytes()
+    recorded = meta.get("sha256")
+    if recorded is None:
+        if str(jpath) not in _WARNED:
+            _WARNED.add(str(jpath))
+            print(f"warning: {jpath} records no sha256 (written before checksums); its weights are not verified",
+                  file=sys.stderr)  # fmt: skip
+    elif hashlib.sha256(blob).hexdigest() != recorded:
+        raise ValueError(
+            f"checkpoint weights {wpath} do not match the sha256 recorded in {jpath.name}: the file is corrupt; "
+            f"delete {jpath.name} and {wpath.name} (and retrain or restore them)"
+        )
     try:
-        state = st_load(wpath.read_bytes())
+        state = st_load(blob)
     except Exception as e:  # safetensors raises its own error types
         raise ValueError(f"checkpoint weights {wpath} are corrupt or truncated ({e})") from e
     return state, meta["config"], meta.get("extra", {})
+
+
+_WARNED: set[str] = set()
+
+
+# ---------------------------------------------------------------------------------------------
+# One writer per directory; training that stops on non-finite numbers
+# ---------------------------------------------------------------------------------------------
+
+LOCK_NAME = ".lock"
+_HELD_LOCKS: dict[str, list] = {}  # resolved lock path -> [fd, holders in this process]
+
+
+class LockedError(ValueError):
+    """Another process holds a directory's lock (the message names its pid)."""
+
+
+class DirLock:
+    """An advisory lock (``fcntl.flock``) on ``DIR/.lock``: one writer per dataset or run directory.
+
+    A second process refuses at once with :class:`LockedError` naming the holder's pid (written
+    into the lock file); the lock goes with the process (kill -9 included), so a stale lock
+    file never blocks anything. Re-entrant within one process. Use as a context manager, or keep
+    the object alive for as long as the directory is written (it releases when collected)."""
+
+    def __init__(self, directory: str | os.PathLike, what: str):
+        import fcntl
+
+        self.directory = Path(directory)
+        self._key: str | None = None
+        if self.directory.exists() and not self.directory.is_dir():
+            raise ValueError(f"{self.directory} exists and is not a directory; choose another --out")
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self.path = self.directory / LOCK_NAME
+            key = str(self.path.resolve())
+            if key in _HELD_LOCKS:
+                _HELD_LOCKS[key][1] += 1
+                self._key = key
+                return
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        except (NotADirectoryError, FileExistsError, PermissionError) as e:
+            raise ValueError(f"cannot write in {self.directory} ({e.strerror}); choose another --out") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").split()
+            os.close(fd)
+            pid = holder[0] if holder else "unknown"
+            by = " ".join(holder[1:]) or "process"
+            raise LockedError(
+                f"{self.directory} is in use by another {by} (pid {pid}); wait for it to finish or stop it, "
+                f"then rerun (its lock is {self.path})"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {what}\n".encode(), 0)
+        self._key = key
+        _HELD_LOCKS[key] = [fd, 1]
+
+    def release(self) -> None:
+        key, self._key = self._key, None
+        entry = _HELD_LOCKS.get(key) if key else None
+        if entry is None:
+            return
+        entry[1] -= 1
+        if entry[1] == 0:
+            del _HELD_LOCKS[key]
+            os.close(entry[0])  # closing the descriptor releases the flock
+
+    def __enter__(self) -> DirLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.release()
+
+
+class NonFiniteError(ValueError):
+    """Training produced a NaN or infinite loss or gradient; nothing was updated or saved."""
+
+
+def check_finite(step: int, loss: Any, grad_norm: Any = None, what: str = "training") -> None:
+    """Stop ``what`` at (1-based) ``step`` if the loss or the gradient norm is NaN or infinite.
+
+    Call it after ``backward()`` and before ``optimizer.step()``: the weights never see the bad
+    gradient and no checkpoint is written, so the last good one stays on disk for a resume."""
+    import math
+
+    for name, v in (("loss", loss), ("gradient norm", grad_norm)):
+        v = float(v.detach()) if hasattr(v, "detach") else v
+        if v is not None and not math.isfinite(v):
+            raise NonFiniteError(
+                f"{what} stopped at step {step}: the {name} is {v}; no weights were updated and the "
+                "last good checkpoint is kept (check the data with inspect, or lower --lr)"
+            )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -251,7 +455,7 @@ class JsonlLogger:
         self._f = open(self.path, "a", buffering=1)
 
     def log(self, **row: Any) -> None:
-        self._f.write(json.dumps(row, sort_keys=True) + "\n")
+        self._f.write(json_dumps(row, sort_keys=True) + "\n")
 
     def close(self) -> None:
         self._f.close()

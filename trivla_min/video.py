@@ -175,7 +175,8 @@ def _tuples(d: dict) -> dict:
 
 
 def preset(name: str) -> VideoConfig:
-    """Named presets: ``tiny`` (tests, seconds), ``cpu`` (chapters, minutes), ``paper`` (SVD sizes)."""
+    """Named presets: ``tiny`` (tests, seconds), ``cpu`` (MT10-trained, minutes), ``fast`` (the
+    corpus-pretrained System 3 sized for the latency budget), ``paper`` (SVD sizes)."""
     if name == "tiny":
         return VideoConfig(
             autoencoder=AutoencoderConfig(widths=(8, 16, 16), res_blocks=0),
@@ -191,6 +192,19 @@ def preset(name: str) -> VideoConfig:
         )
     if name == "cpu":
         return VideoConfig()
+    if name == "fast":
+        # Sized for the full system's 28 ms chunk budget (docs/SYSTEM3.md, "The fast preset"):
+        # an 8x downsampling autoencoder (64 px -> 8 x 8 latents of 8 channels) makes the UNet's
+        # one pass ~1.5x cheaper than the cpu preset's 16 x 16 latents; F_p at 4 x 4 also gives the
+        # Video Former 4x fewer tokens. Trained on the 47-task corpus (trivla-min pretrain).
+        return VideoConfig(
+            autoencoder=AutoencoderConfig(latent_channels=8, widths=(16, 32, 64, 64)),
+            unet=VideoUNetConfig(latent_channels=8, feature_size=4),
+            ae_steps=1000,
+            unet_steps=2500,
+            heldout_slots=2,
+            save_every=250,
+        )
     if name == "paper":
         # SVD-XT / VPP: 256 px frames -> 32x32x4 latents, 16 frames, widths 320..1280, two
         # layers per block, cross-attention width 1024; F_p from up blocks 0 and 1 at 16x16.
@@ -208,10 +222,10 @@ def preset(name: str) -> VideoConfig:
             video_stride=1,
             sample_steps=25,
         )
-    raise ValueError(f"unknown video preset {name!r}; choose tiny, cpu or paper")
+    raise ValueError(f"unknown video preset {name!r}; choose tiny, cpu, fast or paper")
 
 
-PRESETS = ("tiny", "cpu", "paper")
+PRESETS = ("tiny", "cpu", "fast", "paper")
 
 # ---------------------------------------------------------------------------------------------
 # Building blocks
@@ -548,8 +562,9 @@ def add_noise(x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Ten
 
 def diffusion_loss(unet: VideoUNet, x0, z0, ctx, ctx_mask, generator: torch.Generator | None = None):
     """Paper eq. 1: E || V(x_t, l_emb, s_0) - x_0 ||^2 with t ~ U(0, 1) and eps ~ N(0, I)."""
-    t = torch.rand(x0.shape[0], generator=generator)
-    eps = torch.randn(x0.shape, generator=generator)
+    g_dev = generator.device if generator is not None else x0.device  # draws on the generator's device
+    t = torch.rand(x0.shape[0], generator=generator, device=g_dev).to(x0.device)
+    eps = torch.randn(x0.shape, generator=generator, device=g_dev).to(x0.device)
     return F.mse_loss(unet(add_noise(x0, t, eps), t, z0, ctx, ctx_mask), x0)
 
 
@@ -564,7 +579,7 @@ def ddim_sample(unet: VideoUNet, z0, ctx, ctx_mask, steps: int, noise: torch.Ten
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    times = torch.linspace(1.0, 0.0, steps + 1)
+    times = torch.linspace(1.0, 0.0, steps + 1, device=noise.device)
     x = noise
     x0_hat = noise
     for i in range(steps):
@@ -621,13 +636,14 @@ class VideoModel(nn.Module):
         if isinstance(texts, str):
             texts = [texts]
         if isinstance(texts, torch.Tensor):
-            return texts, torch.ones(texts.shape[:2], dtype=torch.bool)
+            return texts, torch.ones(texts.shape[:2], dtype=torch.bool, device=texts.device)
         if isinstance(texts, tuple) and len(texts) == 2 and isinstance(texts[0], torch.Tensor):
             return texts
         toks = [self.text_tokens(s) for s in texts]
         L = max(len(t) for t in toks)
-        ctx = torch.zeros(len(toks), L, self.cfg.unet.text_dim)
-        mask = torch.zeros(len(toks), L, dtype=torch.bool)
+        dev = self.feature_noise.device  # MiniLM runs on the CPU; its states go to the model's device
+        ctx = torch.zeros(len(toks), L, self.cfg.unet.text_dim, device=dev)
+        mask = torch.zeros(len(toks), L, dtype=torch.bool, device=dev)
         for i, tk in enumerate(toks):
             ctx[i, : len(tk)], mask[i, : len(tk)] = tk, True
         return ctx, mask
@@ -643,9 +659,9 @@ class VideoModel(nn.Module):
         z0 = self.autoencoder.encode(images)  # (B, 4, h, w)
         if noise is None:
             noise = self.feature_noise.expand(b, *self.feature_noise.shape)
-        elif isinstance(noise, torch.Generator):
-            noise = torch.randn((b, *self.feature_noise.shape), generator=noise)
-        return z0, ctx, mask, noise
+        elif isinstance(noise, torch.Generator):  # drawn on the generator's device, then moved
+            noise = torch.randn((b, *self.feature_noise.shape), generator=noise, device=noise.device)
+        return z0, ctx.to(z0.device), mask.to(z0.device), noise.to(z0.device)
 
     @torch.no_grad()
     def features(self, images: torch.Tensor, texts, noise=None, blocks: tuple[int, ...] | None = None):
@@ -655,7 +671,7 @@ class VideoModel(nn.Module):
         a (B, T, 4, h, w) tensor. ``blocks`` overrides cfg.unet.feature_blocks."""
         blocks = tuple(blocks if blocks is not None else self.cfg.unet.feature_blocks)
         z0, ctx, mask, noise = self._prepare(images, texts, noise)
-        feats = self.unet(noise, torch.ones(images.shape[0]), z0, ctx, mask, feature_blocks=blocks)
+        feats = self.unet(noise, torch.ones(images.shape[0], device=z0.device), z0, ctx, mask, feature_blocks=blocks)
         return interpolate_features(feats, blocks, self.cfg.unet.feature_size)
 
     @torch.no_grad()
@@ -675,7 +691,7 @@ class VideoModel(nn.Module):
     def one_step_prediction(self, images: torch.Tensor, texts, noise=None) -> torch.Tensor:
         """The decoded x0_hat of the same one step (paper Fig. "vp", red): (B, T, 3, H, W) float."""
         z0, ctx, mask, noise = self._prepare(images, texts, noise)
-        x0 = self.unet(noise, torch.ones(images.shape[0]), z0, ctx, mask)
+        x0 = self.unet(noise, torch.ones(images.shape[0], device=z0.device), z0, ctx, mask)
         return self.autoencoder.decode(x0)
 
     @torch.no_grad()

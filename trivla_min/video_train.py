@@ -36,11 +36,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from trivla_min.dataset import VIEWS, DemoDataset
+from trivla_min.checkpoints import verify_if_shipped
+from trivla_min.dataset import VIEWS, DemoDataset, check_trainable
+from trivla_min.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.utils import (
+    DirLock,
     JsonlLogger,
     atomic_write_bytes,
     atomic_write_json,
+    check_finite,
     config_to_dict,
     derive_seed,
     load_checkpoint,
@@ -112,11 +116,12 @@ class VideoData:
 
     @torch.no_grad()
     def encode_all(self, model: VideoModel, batch: int = 256) -> None:
-        """Cache standardised latents of every frame: latents[ep][view] (L, 4, h, w)."""
+        """Cache standardised latents of every frame: latents[ep][view] (L, 4, h, w), on the model's device."""
         self.latents = []
+        dev = model.feature_noise.device
         for fr in self.frames:
             self.latents.append(
-                {v: torch.cat([model.autoencoder.encode(x) for x in fr[v].split(batch)]) for v in VIEWS}
+                {v: torch.cat([model.autoencoder.encode(x.to(dev)) for x in fr[v].split(batch)]) for v in VIEWS}
             )
 
     def latent_batch(self, wins) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
@@ -169,7 +174,9 @@ def lr_at(step: int, total: int, base: float, warmup: int = 50) -> float:
 
 
 def load_video_model(run_dir: str | os.PathLike) -> VideoModel:
-    """Load the finished model of a run directory (``model.{json,safetensors}``)."""
+    """Load the finished model of a run directory (``model.{json,safetensors}``) or of a shipped
+    checkpoint folder (``checkpoints/system3``: every file checked against MANIFEST.json first)."""
+    verify_if_shipped(run_dir)
     state, cfg, extra = load_checkpoint(run_dir, KIND)
     if not extra.get("done"):
         raise ValueError(f"{run_dir}/model.json is not a finished System 3 model")
@@ -181,6 +188,17 @@ def load_video_model(run_dir: str | os.PathLike) -> VideoModel:
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
+
+
+class _AutoencoderLoss(torch.nn.Module):
+    """Stage 1's loss as a module's forward, so DistributedDataParallel can wrap it."""
+
+    def __init__(self, autoencoder: torch.nn.Module):
+        super().__init__()
+        self.autoencoder = autoencoder
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mse_loss(self.autoencoder.decode_raw(self.autoencoder.encode_raw(x)).float(), x)
 
 
 def _null_language(model: VideoModel, ctx, mask, drop: torch.Tensor):
@@ -203,20 +221,40 @@ def train_video(
     log_every: int = 25,
     verbose: bool = True,
     stop_after: int | None = None,
+    device: str | torch.device = "cpu",
+    dtype: str = "float32",
 ) -> VideoModel | None:
     """Train (or resume) both stages in ``out_dir``; returns the trained model in eval mode.
 
+    ``device`` / ``dtype``: where, and in what compute precision (bfloat16 = autocast; weights
+    and checkpoints stay float32), see trivla_min.distributed.
+
+    Under torchrun (WORLD_SIZE > 1) each process trains on its rows of every global batch with
+    DistributedDataParallel: all ranks draw the same frames, windows, times and noise (functions
+    of (seed, stage, step)) and keep rows :meth:`World.shard`; each rank's loss is a mean over
+    equally many rows, so DDP's average of the gradients is the one-process gradient. Rank 0
+    alone writes the run directory; ``ae_batch`` and ``unet_batch`` must divide by the number of
+    processes.
+
     ``stop_after``: stop after that many optimiser steps in this call, right after a checkpoint
     (an interrupted run, for tests of resume); returns None then."""
+    from trivla_min.distributed import autocast, init, resolve_device, wrap_ddp
+
     out = Path(out_dir)
+    dev = resolve_device(device)
+    world = init(dev)
+    ae_rows, unet_rows = world.shard(cfg.ae_batch), world.shard(cfg.unet_batch)  # this rank's rows
     out.mkdir(parents=True, exist_ok=True)
+    _lock = DirLock(out, "train-video") if world.is_main else None  # one writer per run directory
     if threads:
         torch.set_num_threads(threads)
-    say = print if verbose else (lambda *a, **k: None)
-    atomic_write_json(out / "config.json", config_to_dict(cfg))
+    say = print if verbose and world.is_main else (lambda *a, **k: None)
+    if world.is_main:
+        atomic_write_json(out / "config.json", config_to_dict(cfg))
     seed_everything(cfg.seed)
     data = VideoData(data_dir, cfg)
-    model = VideoModel(cfg)
+    check_trainable(data.ds.spec, data_dir)
+    model = VideoModel(cfg).to(dev)
     stage, step = "autoencoder", 0
     ae_opt = torch.optim.AdamW(model.autoencoder.parameters(), lr=cfg.ae_lr, weight_decay=0.0)
     un_opt = torch.optim.AdamW(model.unet.parameters(), lr=cfg.unet_lr, weight_decay=0.01)
@@ -229,42 +267,57 @@ def train_video(
         opt = ae_opt if stage == "autoencoder" else un_opt
         _load_opt(opt, {k: v for k, v in state.items() if k.startswith("opt.")}, extra["opt_scalars"])
         say(f"resuming {out}: stage {stage}, step {step}")
+    world.barrier()  # every rank has read the run directory before rank 0 writes to it
 
     def step_rngs(stage: str, step: int):
         """Per-step random streams: a resumed run draws exactly what an uninterrupted one would."""
         s = derive_seed(cfg.seed, stage, step)
         return np.random.default_rng(s), torch.Generator().manual_seed(s)
 
-    logger = JsonlLogger(out / "metrics.jsonl")
+    logger = JsonlLogger(out / "metrics.jsonl") if world.is_main else None
     calls = 0
     t_start = time.perf_counter()
 
+    def global_loss(loss: torch.Tensor) -> float:
+        """The global batch's loss (the mean of the ranks' equal-sized shards); a collective."""
+        return world.all_sum(loss.detach()).item() / world.size
+
     def checkpoint(stage, step, opt, done=False):
-        tens, scal = _opt_tensors(opt)
-        sd = dict(model.state_dict())
-        sd.update(tens)
-        extra = {"stage": stage, "step": step, "opt_scalars": scal, "done": done}
-        save_checkpoint(out, sd, cfg, KIND, extra=extra, name="train_state")
+        if world.is_main:  # the ranks hold identical weights; one writes them
+            tens, scal = _opt_tensors(opt)
+            sd = dict(model.state_dict())
+            sd.update(tens)
+            extra = {"stage": stage, "step": step, "opt_scalars": scal, "done": done}
+            save_checkpoint(out, sd, cfg, KIND, extra=extra, name="train_state")
+        world.barrier()
 
     # --- stage 1: autoencoder --------------------------------------------------------------
     if stage == "autoencoder":
         model.autoencoder.train()
-        bar = progress(range(step, cfg.ae_steps), total=cfg.ae_steps - step, desc="autoencoder")
+        ae_loss = wrap_ddp(_AutoencoderLoss(model.autoencoder), dev, world)
+        bar = progress(range(step, cfg.ae_steps), total=cfg.ae_steps - step, desc="autoencoder",
+                       disable=None if world.is_main else True)  # fmt: skip
         for step in bar:
             for g in ae_opt.param_groups:
                 g["lr"] = lr_at(step, cfg.ae_steps, cfg.ae_lr)
             rng, _ = step_rngs("autoencoder", step)
-            x = model.autoencoder.to_float(data.random_frames(cfg.ae_batch, rng))
-            loss = F.mse_loss(model.autoencoder.decode_raw(model.autoencoder.encode_raw(x)), x)
+            frames = data.random_frames(cfg.ae_batch, rng)[ae_rows]  # the global batch, this rank's rows
+            x = model.autoencoder.to_float(frames.to(dev))
+            with autocast(dev, dtype):
+                loss = ae_loss(x)
             ae_opt.zero_grad(set_to_none=True)
             loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.autoencoder.parameters(), float("inf"))  # norm only
+            check_finite(step + 1, loss, grad_norm, "train-video (autoencoder)")  # before the update
             ae_opt.step()
             if step % log_every == 0 or step == cfg.ae_steps - 1:
-                mse255 = loss.item() * 127.5**2
-                row = {"stage": "autoencoder", "step": step, "loss": loss.item(),
+                value = global_loss(loss)
+                mse255 = value * 127.5**2
+                row = {"stage": "autoencoder", "step": step, "loss": value,
                        "psnr_db": 10 * math.log10(255**2 / max(mse255, 1e-9)),
                        "elapsed_s": time.perf_counter() - t_start}  # fmt: skip
-                logger.log(**row)
+                if logger is not None:
+                    logger.log(**row)
                 say(f"[ae {step:5d}/{cfg.ae_steps}] loss {row['loss']:.5f} psnr {row['psnr_db']:.2f} dB")
             if (step + 1) % cfg.save_every == 0:
                 checkpoint("autoencoder", step + 1, ae_opt)
@@ -272,8 +325,9 @@ def train_video(
             if stop_after is not None and calls >= stop_after:
                 checkpoint("autoencoder", step + 1, ae_opt)
                 return None
+        del ae_loss
         model.autoencoder.eval()
-        set_latent_stats(model, data, step_rngs("latent-stats", 0)[0])
+        set_latent_stats(model, data, step_rngs("latent-stats", 0)[0])  # the same on every rank
         stage, step = "unet", 0
         checkpoint(stage, step, un_opt)
 
@@ -284,28 +338,34 @@ def train_video(
     for s in instructions:
         model.text_tokens(s)  # cache l_emb once per instruction
     model.unet.train()
-    bar = progress(range(step, cfg.unet_steps), total=cfg.unet_steps - step, desc="video unet")
+    unet = wrap_ddp(model.unet, dev, world)
+    bar = progress(range(step, cfg.unet_steps), total=cfg.unet_steps - step, desc="video unet",
+                   disable=None if world.is_main else True)  # fmt: skip
     for step in bar:
         for g in un_opt.param_groups:
             g["lr"] = lr_at(step, cfg.unet_steps, cfg.unet_lr)
         rng, gen = step_rngs("unet", step)
-        x0, z0, texts = data.latent_batch(data.windows(data.train, cfg.unet_batch, rng))
+        n = cfg.unet_batch  # the global batch: every rank draws all of it and keeps its rows
+        x0, z0, texts = data.latent_batch(data.windows(data.train, n, rng)[unet_rows])
         ctx, mask = model.language(texts)
-        drop = torch.rand(len(texts), generator=gen) < cfg.language_dropout
+        drop = (torch.rand(n, generator=gen) < cfg.language_dropout)[unet_rows].to(dev)
         ctx, mask = _null_language(model, ctx, mask, drop)
-        t = torch.rand(len(texts), generator=gen)
-        eps = torch.randn(x0.shape, generator=gen)
+        t = torch.rand(n, generator=gen)[unet_rows].to(dev)  # drawn on the CPU generator, then moved
+        eps = torch.randn((n, *x0.shape[1:]), generator=gen)[unet_rows].to(dev)
         ab = alpha_bar(t).view(-1, 1, 1, 1, 1)
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * eps  # q(x_t | x_0)
-        loss = F.mse_loss(model.unet(x_t, t, z0, ctx, mask), x0)  # paper eq. 1 (x0-prediction)
+        with autocast(dev, dtype):
+            loss = F.mse_loss(unet(x_t, t, z0, ctx, mask).float(), x0)  # paper eq. 1 (x0-prediction)
         un_opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.unet.parameters(), 1.0)
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.unet.parameters(), 1.0)
+        check_finite(step + 1, loss, grad_norm, "train-video (unet)")  # before the update
         un_opt.step()
         if step % log_every == 0 or step == cfg.unet_steps - 1:
-            row = {"stage": "unet", "step": step, "loss": loss.item(), "lr": un_opt.param_groups[0]["lr"],
+            row = {"stage": "unet", "step": step, "loss": global_loss(loss), "lr": un_opt.param_groups[0]["lr"],
                    "elapsed_s": time.perf_counter() - t_start}  # fmt: skip
-            logger.log(**row)
+            if logger is not None:
+                logger.log(**row)
             say(f"[unet {step:5d}/{cfg.unet_steps}] loss {row['loss']:.5f}")
         if (step + 1) % cfg.save_every == 0:
             checkpoint("unet", step + 1, un_opt)
@@ -313,12 +373,16 @@ def train_video(
         if stop_after is not None and calls >= stop_after:
             checkpoint("unet", step + 1, un_opt)
             return None
+    del unet
     model.eval()
     elapsed = time.perf_counter() - t_start
-    save_checkpoint(out, model.state_dict(), cfg, KIND, extra={"done": True, "train_seconds_this_call": elapsed})
+    if world.is_main:
+        save_checkpoint(out, model.state_dict(), cfg, KIND, extra={"done": True, "train_seconds_this_call": elapsed,
+                        "threads": torch.get_num_threads(), "processes": world.size})  # fmt: skip
     checkpoint("unet", cfg.unet_steps, un_opt, done=True)
-    logger.log(stage="done", elapsed_s=elapsed)
-    logger.close()
+    if logger is not None:
+        logger.log(stage="done", elapsed_s=elapsed)
+        logger.close()
     say(f"trained in {elapsed:.0f} s -> {out}")
     return model
 
@@ -326,7 +390,7 @@ def train_video(
 @torch.no_grad()
 def set_latent_stats(model: VideoModel, data: VideoData, rng: np.random.Generator, n: int = 1024) -> None:
     """Per-channel mean / std of raw latents of n training frames -> the autoencoder's buffers."""
-    x = model.autoencoder.to_float(data.random_frames(n, rng))
+    x = model.autoencoder.to_float(data.random_frames(n, rng).to(model.feature_noise.device))
     z = torch.cat([model.autoencoder.encode_raw(b) for b in x.split(256)])
     model.autoencoder.latent_mean.copy_(z.mean((0, 2, 3)))
     model.autoencoder.latent_std.copy_(z.std((0, 2, 3)).clamp_min(1e-3))
@@ -457,7 +521,7 @@ def log_figure_inputs(
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min train-video", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="dataset directory (trivla-min-demos)")
-    p.add_argument("--preset", default="cpu", choices=["tiny", "cpu", "paper"])
+    p.add_argument("--preset", default="cpu", choices=["tiny", "cpu", "fast", "paper"])
     p.add_argument("--out", required=True, help="run directory (resumed / loaded if it exists)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: faster than 2 on a shared 2-core machine)"
@@ -465,7 +529,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ae-steps", type=int, help="override the preset's autoencoder steps")
     p.add_argument("--unet-steps", type=int, help="override the preset's UNet steps")
     p.add_argument("--eval-windows", type=int, default=48, help="held-out windows for eval.json (0: skip)")
+    from trivla_min.distributed import add_runtime_args, resolve_device
+
+    add_runtime_args(p)
     a = p.parse_args(argv)
+    a.data = str(resolve_lerobot(a.data))  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
     cfg = video_preset(a.preset)
     over = {k: v for k, v in [("ae_steps", a.ae_steps), ("unet_steps", a.unet_steps)] if v is not None}
     if over:
@@ -474,11 +542,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: no dataset at {a.data} (make one with python -m data_tools.make_demos)", file=sys.stderr)
         return 2
     try:
-        model = train_or_load_video(a.data, cfg, a.out, threads=a.threads)
+        device = resolve_device(a.device)
+        model = train_or_load_video(a.data, cfg, a.out, threads=a.threads, device=device, dtype=a.dtype)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if a.eval_windows:
+    model = model.cpu()  # the held-out evaluation below runs on the CPU
+    from trivla_min.distributed import world
+
+    if a.eval_windows and world().is_main:  # under torchrun, rank 0 alone evaluates and writes
         torch.set_num_threads(a.threads)
         res = evaluate(model, VideoData(a.data, cfg), n_windows=a.eval_windows)
         atomic_write_json(Path(a.out) / "eval.json", res)
@@ -487,4 +559,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

@@ -116,6 +116,10 @@ class VLMConfig:
             "cpu": dict(),
             # the paper's 64 tokens per view at 64 px (patch 4 -> 16x16 patches -> 64 tokens)
             "cpu64": dict(patch_size=4),
+            # sized for the full system's 28 ms chunk budget (docs/SYSTEM2.md, "The fast preset"):
+            # a 2-layer ViT of width 96 and MiniLM cut at layer 2 of 6 (the cpu preset's layer 3
+            # costs ~4 ms more per chunk); pretrained on the 47-task corpus (trivla-min pretrain)
+            "fast": dict(vit_width=96, vit_layers=2, select_layer=2),
             # Eagle-2's vision side: SigLIP so400m at 224 px, patch 14 -> 64 tokens; MiniLM as the LM
             # (the full-size LM path is the SmolVLM/Idefics3 adapter in trivla_min.vlm_hf)
             "paper": dict(image_size=224, patch_size=14, vit_width=1152, vit_layers=27, vit_heads=16,

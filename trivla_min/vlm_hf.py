@@ -83,13 +83,23 @@ class Idefics3VLM(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, select_layer: int, dtype=torch.float32, **kw) -> Idefics3VLM:
-        """Load an Idefics3 / SmolVLM checkpoint from a local directory (config.json, weights, tokenizer)."""
-        from transformers import AutoTokenizer, Idefics3ForConditionalGeneration
+        """Load an Idefics3 / SmolVLM checkpoint from a local directory (config.json, weights, tokenizer).
+        model_type ``idefics3`` (SmolVLM) and ``smolvlm`` (SmolVLM2) have the same structure; each
+        loads with its own class."""
+        import json
+
+        import transformers
+        from transformers import AutoTokenizer
 
         path = Path(path)
         if not (path / "config.json").is_file():
             raise FileNotFoundError(f"no Idefics3/SmolVLM checkpoint in {path} (config.json missing)")
-        full = Idefics3ForConditionalGeneration.from_pretrained(str(path), local_files_only=True, dtype=dtype)
+        kind = json.loads((path / "config.json").read_text()).get("model_type")
+        classes = {"idefics3": "Idefics3ForConditionalGeneration", "smolvlm": "SmolVLMForConditionalGeneration"}
+        if kind not in classes:
+            raise ValueError(f"{path / 'config.json'}: model_type {kind!r} is not one of {sorted(classes)}")
+        cls_full = getattr(transformers, classes[kind])
+        full = cls_full.from_pretrained(str(path), local_files_only=True, dtype=dtype)
         tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
         model = full.model.eval()
         return cls(model, _HFTokenizer(tok, model.config.image_token_id), select_layer, **kw)
@@ -120,6 +130,7 @@ class Idefics3VLM(nn.Module):
                 raise ValueError(f"view {name!r} must be uint8 (B, 3, H, W), got {v.dtype} {tuple(v.shape)}")
         lay = self.layout(instructions)
         t = self.tokenizer
+        dev = self.model.device  # token ids, mask and pixels are built here, then live on the model's device
         ids = torch.full((b, lay.length), t.pad_token_id, dtype=torch.long)
         ids[:, 0] = t.bos_token_id
         for v in self.views:
@@ -130,7 +141,8 @@ class Idefics3VLM(nn.Module):
         for i, text in enumerate(instructions):
             ids[i, t0 : t0 + lay.text_lengths[i]] = torch.tensor(self._ids(text), dtype=torch.long)
         mask = torch.arange(lay.length)[None] < (t0 + torch.tensor(lay.text_lengths))[:, None]  # right padding
-        x = torch.stack((static, wrist), 1).float() / 127.5 - 1  # (B, V, 3, H, W); SigLIP's mean = std = 0.5
+        ids, mask = ids.to(dev), mask.to(dev)
+        x = torch.stack((static, wrist), 1).to(dev).float() / 127.5 - 1  # (B, V, 3, H, W); SigLIP: mean = std = 0.5
         if x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
             x = F.interpolate(x.flatten(0, 1), size=(self.image_size,) * 2, mode="bilinear", align_corners=False)
             x = x.view(b, len(self.views), 3, self.image_size, self.image_size)
@@ -155,3 +167,42 @@ def tiny_random(select_layer: int = 2, seed: int = 0) -> Idefics3VLM:
         scale_factor=2, image_token_id=tok.image_token_id, pad_token_id=tok.pad_token_id,
     )  # fmt: skip
     return Idefics3VLM(Idefics3Model(cfg).eval(), tok, select_layer)
+
+
+def save_tiny_random(path: str | os.PathLike, seed: int = 0, model_type: str = "idefics3") -> Path:
+    """Write a random tiny SmolVLM / Idefics3 checkpoint with a real (word-level) tokenizer to
+    ``path``, in the layout of a Hugging Face model directory (config.json, model.safetensors,
+    tokenizer.json ...), so that :meth:`Idefics3VLM.from_pretrained` and the command line load
+    it exactly as they load real weights. Same sizes as :func:`tiny_random`. ``model_type``:
+    ``idefics3`` (SmolVLM's classes) or ``smolvlm`` (SmolVLM2's)."""
+    import transformers
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    path = Path(path)
+    special = ["<pad>", "<s>", "<unk>", "<fake_token_around_image>", "<image>"]
+    words = sorted(set(_TINY_WORDS.split()))
+    vocab = {w: i for i, w in enumerate(special + words)}
+    core = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    core.pre_tokenizer = pre_tokenizers.Whitespace()
+    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token="<pad>", bos_token="<s>", unk_token="<unk>",
+                                  additional_special_tokens=["<fake_token_around_image>", "<image>"])  # fmt: skip
+    torch.manual_seed(seed)
+    prefix = {"idefics3": "Idefics3", "smolvlm": "SmolVLM"}[model_type]
+    cfg = getattr(transformers, f"{prefix}Config")(
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+                           image_size=32, patch_size=8),
+        text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=3,
+                         num_attention_heads=4, num_key_value_heads=2, vocab_size=len(vocab),
+                         max_position_embeddings=256, pad_token_id=vocab["<pad>"], bos_token_id=vocab["<s>"]),
+        scale_factor=2, image_token_id=vocab["<image>"], pad_token_id=vocab["<pad>"],
+    )  # fmt: skip
+    getattr(transformers, f"{prefix}ForConditionalGeneration")(cfg).eval().save_pretrained(path)
+    tok.save_pretrained(path)
+    return path
+
+
+# the words of MetaWorld's instructions and paraphrases are many; a tiny vocabulary covers the
+# tests' and the MT10 canonical instructions, the rest maps to <unk> (a random model either way)
+_TINY_WORDS = """reach the red goal press button down from top open close drawer window door push puck to
+pick and place it on peg insert into hole put a move hand gripper slide left right towards away block"""

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,9 +38,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from trivla_min import captions as C
+from trivla_min.checkpoints import verify_if_shipped
+from trivla_min.dataset import check_trainable, read_spec
+from trivla_min.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.utils import (
+    DirLock,
     JsonlLogger,
     atomic_write_json,
+    check_finite,
     config_from_dict,
     config_to_dict,
     load_checkpoint,
@@ -89,6 +95,8 @@ class VLMTrainConfig:
                          eval_frames=32),
             "cpu": dict(),
             "cpu64": dict(vlm_preset="cpu64"),
+            # the corpus pretraining of System 2 (trivla-min pretrain): 47 tasks, so more steps
+            "fast": dict(vlm_preset="fast", steps=2000, heldout_fraction=0.1, eval_every=250, save_every=250),
             "paper": dict(vlm_preset="paper", steps=20000, batch_size=256, lr=3e-4),
         }  # fmt: skip
         if name not in presets:
@@ -116,7 +124,8 @@ class SigLIPHead(nn.Module):
 
     def image_embedding(self, vlm: VLM, static: torch.Tensor, wrist: torch.Tensor) -> torch.Tensor:
         """Views only (no instruction the task could be copied from) -> z (B, n_facts, D), unit norm."""
-        q, mask = vlm(static, wrist, [""] * static.shape[0])
+        dev = self.log_t.device  # frames live on the CPU; the VLM and head on their device
+        q, mask = vlm(static.to(dev), wrist.to(dev), [""] * static.shape[0])
         h = pool(q, mask)  # (B, D)
         return F.normalize(torch.stack([self.proj[f](h) for f in C.CLAUSE_FACTS], 1), dim=-1)
 
@@ -285,9 +294,9 @@ def retrieval(vlm: VLM, head: SigLIPHead, frames: Frames) -> dict:
     for i in range(0, len(frames), 128):
         z = head.image_embedding(vlm, frames.static[i : i + 128], frames.wrist[i : i + 128])
         for ti in range(n_tasks):
-            task = torch.full((len(z),), ti)
+            task = torch.full((len(z),), ti, device=z.device)
             for f, lg in zip(C.CLAUSE_FACTS, head.logits(z, bank, task)):
-                scores[f].append((ti, i, lg))
+                scores[f].append((ti, i, lg.float().cpu()))  # the scoring below runs on the CPU
     vlm.train(was)
     full = {}
     for f in C.CLAUSE_FACTS:
@@ -356,8 +365,22 @@ def _load_opt_state(opt: torch.optim.Optimizer, params: dict, sd: dict) -> None:
             for k, v in sd.items()
             if k.startswith(f"opt.{n}.") and k.count(".") == n.count(".") + 2
         }  # noqa: E501
-        if st:
-            opt.state[p] = st
+        if st:  # moments on the parameter's device; Adam's step counter stays on the CPU
+            opt.state[p] = {k: (v if k == "step" else v.to(p.device)) for k, v in st.items()}
+
+
+class _SigLIPLogits(nn.Module):
+    """The VLM, its SigLIP head and the clause bank as one forward (views -> per-fact logits), so
+    DistributedDataParallel can wrap the whole trained graph."""
+
+    def __init__(self, vlm: VLM, head: SigLIPHead, tasks: list[str], bank: ClauseBank | None):
+        super().__init__()
+        self.vlm, self.head, self.tasks, self.bank = vlm, head, tasks, bank
+
+    def forward(self, static: torch.Tensor, wrist: torch.Tensor, task: torch.Tensor) -> list[torch.Tensor]:
+        step_bank = self.bank or ClauseBank(self.vlm, self.tasks)  # a trainable ("scratch") LM: re-embed each step
+        z = self.head.image_embedding(self.vlm, static, wrist)
+        return [lg.float() for lg in self.head.logits(z, step_bank, task)]
 
 
 def lr_at(step: int, cfg: VLMTrainConfig) -> float:
@@ -367,15 +390,45 @@ def lr_at(step: int, cfg: VLMTrainConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
 
 
-def train(data_dir, cfg: VLMTrainConfig, out_dir, log_every: int = 10) -> tuple[VLM, SigLIPHead, dict]:
-    """Pretrain; resumes from ``out_dir/partial.json`` if present. Returns (vlm, head, final metrics)."""
+def train(
+    data_dir,
+    cfg: VLMTrainConfig,
+    out_dir,
+    log_every: int = 10,
+    device="cpu",
+    dtype: str = "float32",
+    stop_at: int | None = None,
+) -> tuple[VLM, SigLIPHead, dict] | None:
+    """Pretrain; resumes from ``out_dir/partial.json`` if present. Returns (vlm, head, final metrics).
+
+    ``device`` / ``dtype``: where, and in what compute precision (bfloat16 = autocast; weights and
+    checkpoints stay float32), see trivla_min.distributed.
+
+    Under torchrun (WORLD_SIZE > 1) each process trains on its rows of every global batch with
+    DistributedDataParallel: all ranks draw the same frames and shifts and keep rows
+    :meth:`World.shard`; each rank's SigLIP loss is a mean over equally many rows, so DDP's
+    average of the gradients is the one-process gradient. Rank 0 alone evaluates and writes the
+    run directory (the other ranks return empty metrics); ``batch_size`` must divide by the
+    number of processes. A partial checkpoint keeps the two random streams, so a resumed run
+    draws what an uninterrupted one would.
+
+    ``stop_at``: stop after that step without finishing, as a kill would (returns None)."""
+    from trivla_min.distributed import autocast, init, resolve_device, wrap_ddp
+
+    dev = resolve_device(device)
+    world = init(dev)
+    rows = world.shard(cfg.batch_size)  # this rank's rows of each global batch (all rows for one process)
+    say = print if world.is_main else (lambda *a, **k: None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    _lock = DirLock(out_dir, "train-vlm") if world.is_main else None  # one writer per run directory
     seed_everything(cfg.seed)
     vcfg = cfg.vlm_config()
-    atomic_write_json(out_dir / "config.json", {"train": config_to_dict(cfg), "data": str(data_dir)})
+    if world.is_main:
+        atomic_write_json(out_dir / "config.json", {"train": config_to_dict(cfg), "data": str(data_dir)})
+    check_trainable(read_spec(data_dir), data_dir)
     train_f, held_f = load_frames(data_dir, cfg.heldout_fraction, vcfg.image_size)
-    vlm, head = VLM(vcfg), SigLIPHead(vcfg.lm_width)
+    vlm, head = VLM(vcfg).to(dev), SigLIPHead(vcfg.lm_width).to(dev)
     params = _trainable(vlm, head)
     scalars = {"head.log_t", "head.bias"}  # temperature and bias: a faster rate (they start far from their optimum)
     decay = [p for n, p in params.items() if p.ndim >= 2]
@@ -384,53 +437,78 @@ def train(data_dir, cfg: VLMTrainConfig, out_dir, log_every: int = 10) -> tuple[
                              {"params": no_decay, "weight_decay": 0.0, "scale": 1.0},
                              {"params": [params[n] for n in sorted(scalars)], "weight_decay": 0.0, "scale": 20.0}],
                             lr=cfg.lr)  # fmt: skip
-    start = 0
+    start, streams = 0, None
     if (out_dir / "partial.json").is_file():
         sd, saved_cfg, extra = load_checkpoint(out_dir, KIND, name="partial")
         if saved_cfg == config_to_dict(cfg):
             _load_state(vlm, head, sd)
             _load_opt_state(opt, params, sd)
             start = int(extra["step"])
-            print(f"resuming {out_dir} from step {start}")
+            if "rng" in extra and "rng.torch" in sd:  # partials written before these were saved: reseeded
+                streams = (extra["rng"], sd["rng.torch"])
+            say(f"resuming {out_dir} from step {start}")
+    world.barrier()  # every rank has read the run directory before rank 0 writes to it
     bank = ClauseBank(vlm, train_f.tasks) if vcfg.freeze_lm else None  # frozen LM: clause embeddings once
     all_labels = ClauseBank.labels(bank or ClauseBank(vlm, train_f.tasks), train_f.facts)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + start)
     rng = np.random.default_rng(cfg.seed * 1000 + start)
+    if streams is not None:  # the streams exactly where the interrupted run left them
+        rng.bit_generator.state = streams[0]
+        gen.set_state(streams[1].to(torch.uint8))
+    model = wrap_ddp(_SigLIPLogits(vlm, head, train_f.tasks, bank), dev, world)
     eval_sub = held_f.subset(np.random.default_rng(cfg.seed).permutation(len(held_f))[: cfg.eval_frames])
     metrics = {}
     vlm.train()
-    logger = JsonlLogger(out_dir / "metrics.jsonl")
+    logger = JsonlLogger(out_dir / "metrics.jsonl") if world.is_main else None
     t0 = time.perf_counter()
-    for step in progress(range(start, cfg.steps), desc="train-vlm", total=cfg.steps, disable=None):
+    bar = progress(range(start, cfg.steps), desc="train-vlm", total=cfg.steps,
+                   disable=None if world.is_main else True)  # fmt: skip
+    for step in bar:
         idx = torch.as_tensor(rng.choice(len(train_f), cfg.batch_size, replace=False))
-        s = random_shift(train_f.static[idx], cfg.shift, gen)
-        w = random_shift(train_f.wrist[idx], cfg.shift, gen)
-        step_bank = bank or ClauseBank(vlm, train_f.tasks)  # a trainable ("scratch") LM: re-embed each step
-        z = head.image_embedding(vlm, s, w)
-        task = torch.as_tensor(train_f.task)[idx]
-        logits = head.logits(z, step_bank, task)
-        losses = {f: siglip_loss(lg, F.one_hot(all_labels[f][idx], lg.shape[1]).bool())
+        s = random_shift(train_f.static[idx], cfg.shift, gen)[rows]  # the global batch's draws, this rank's rows
+        w = random_shift(train_f.wrist[idx], cfg.shift, gen)[rows]
+        idx = idx[rows]
+        with autocast(dev, dtype):
+            task = torch.as_tensor(train_f.task)[idx].to(dev)
+            logits = model(s, w, task)
+        losses = {f: siglip_loss(lg, F.one_hot(all_labels[f][idx], lg.shape[1]).bool().to(dev))
                   for f, lg in zip(C.CLAUSE_FACTS, logits)}  # fmt: skip
         loss = sum(losses.values())
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg) * g["scale"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(list(params.values()), 1.0)
+        grad_norm = torch.nn.utils.clip_grad_norm_(list(params.values()), 1.0)
+        check_finite(step + 1, loss, grad_norm, "train-vlm")  # before the update; last checkpoint kept
         opt.step()
         done = step + 1
-        if done % log_every == 0 or done == cfg.steps:
-            logger.log(step=done, loss=float(loss.detach()), lr=lr_at(step, cfg), elapsed_s=time.perf_counter() - t0,
-                       **{f"loss_{f}": float(v.detach()) for f, v in losses.items()})  # fmt: skip
-        if done % cfg.eval_every == 0 and done < cfg.steps:
+        if done % log_every == 0 or done == cfg.steps or done % cfg.eval_every == 0:  # the global batch's losses
+            both = world.all_sum(torch.stack([loss.detach(), *(v.detach() for v in losses.values())])) / world.size
+            glob = {"loss": float(both[0]), **{f"loss_{f}": float(v) for f, v in zip(losses, both[1:])}}
+        if logger is not None and (done % log_every == 0 or done == cfg.steps):
+            logger.log(step=done, loss=glob["loss"], lr=lr_at(step, cfg), elapsed_s=time.perf_counter() - t0,
+                       **{k: v for k, v in glob.items() if k != "loss"})  # fmt: skip
+        if world.is_main and done % cfg.eval_every == 0 and done < cfg.steps:  # rank 0 alone evaluates
             metrics = retrieval(vlm, head, eval_sub)
             logger.log(step=done, split="heldout_subset", **metrics)
-            print(f"step {done}: loss {float(loss.detach()):.3f} held-out top1 {metrics['top1']:.3f} "
+            print(f"step {done}: loss {glob['loss']:.3f} held-out top1 {metrics['top1']:.3f} "
                   f"task {metrics['fact_task']:.3f}")  # fmt: skip
         if done % cfg.save_every == 0 and done < cfg.steps:
-            sd = {**_state(vlm, head), **_opt_state(opt, params)}
-            save_checkpoint(out_dir, sd, cfg, KIND, extra={"step": done}, name="partial")
+            if world.is_main:  # the ranks hold identical weights and streams; one writes them
+                sd = {**_state(vlm, head), **_opt_state(opt, params), "rng.torch": gen.get_state()}
+                extra = {"step": done, "rng": rng.bit_generator.state}
+                save_checkpoint(out_dir, sd, cfg, KIND, extra=extra, name="partial")
+            world.barrier()
+        if stop_at is not None and done >= stop_at:
+            if logger is not None:
+                logger.close()
+            world.barrier()
+            return None
+    del model
     vlm.eval()
+    if not world.is_main:  # the other ranks: rank 0 evaluates and writes the run directory
+        world.barrier()
+        return vlm, head, {}
     metrics = retrieval(vlm, head, held_f)
     metrics["train_seconds"] = time.perf_counter() - t0
     metrics["threads"] = torch.get_num_threads()
@@ -438,15 +516,18 @@ def train(data_dir, cfg: VLMTrainConfig, out_dir, log_every: int = 10) -> tuple[
     logger.log(step=cfg.steps, split="heldout", **metrics)
     logger.close()
     save_checkpoint(out_dir, _state(vlm, head), cfg, KIND, extra={"finished": True, "step": cfg.steps,
-                    "data": str(data_dir), "heldout": metrics})  # fmt: skip
+                    "data": str(data_dir), "heldout": metrics, "threads": torch.get_num_threads()})  # fmt: skip
     atomic_write_json(out_dir / "retrieval.json", metrics)
     for p in (out_dir / "partial.json", out_dir / "partial.safetensors"):
         p.unlink(missing_ok=True)
+    world.barrier()
     return vlm, head, metrics
 
 
 def load_vlm(out_dir) -> tuple[VLM, SigLIPHead, dict]:
-    """Load a finished run: (vlm in eval mode, head, extra with held-out metrics)."""
+    """Load a finished run or a shipped checkpoint folder (``checkpoints/system2``, checked against
+    MANIFEST.json first): (vlm in eval mode, head, extra with held-out metrics)."""
+    verify_if_shipped(out_dir)
     sd, cfg_d, extra = load_checkpoint(out_dir, KIND)
     cfg = config_from_dict(VLMTrainConfig, cfg_d)
     vlm, head = VLM(cfg.vlm_config()), SigLIPHead(cfg.vlm_config().lm_width)
@@ -482,7 +563,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--select-layer", type=int, default=None, help="LM layer k read and trained at")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--force", action="store_true", help="retrain even if a finished run exists")
+    from trivla_min.distributed import add_runtime_args, resolve_device
+
+    add_runtime_args(ap)
     a = ap.parse_args(argv)
+    a.data = str(resolve_lerobot(a.data))  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
     if a.threads:
         torch.set_num_threads(a.threads)
     over = {} if a.steps is None else {"steps": a.steps}
@@ -491,14 +576,27 @@ def main(argv: list[str] | None = None) -> int:
         cfg.resolve(select_layer=a.select_layer)
     out = Path(a.out or Path("runs") / f"vlm_{a.preset}")
     if a.force and (out / "model.json").is_file():
-        (out / "model.json").unlink()
+        (out / "model.json").unlink(missing_ok=True)  # missing_ok: under torchrun every rank unlinks
     if (out / "model.json").is_file():
         _, saved, extra = load_checkpoint(out, KIND)
         if saved == config_to_dict(cfg) and extra.get("finished"):
             print(f"{out} already holds this finished run; held-out retrieval: {extra['heldout']}")
             return 0
-    _, _, m = train(a.data, cfg, out)
+    try:
+        device = resolve_device(a.device)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    _, _, m = train(a.data, cfg, out, device=device, dtype=a.dtype)
+    if not m:  # not rank 0 under torchrun: rank 0 evaluates and reports
+        return 0
     print(f"held-out retrieval ({m['frames']} frames, {m['candidates']} candidate captions): top1 {m['top1']:.3f} "
           f"top5 {m['top5']:.3f}; per fact: " + ", ".join(f"{k[5:]} {v:.3f}" for k, v in m.items()
           if k.startswith("fact_")))  # fmt: skip
     return 0
+
+
+if __name__ == "__main__":  # python -m trivla_min.vlm_train, e.g. under torchrun (docs/GPU.md)
+    from trivla_min.cli import run_command
+
+    sys.exit(run_command(main))

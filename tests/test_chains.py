@@ -1,0 +1,200 @@
+"""The chain scene, its task registry, experts, chain sampling, metric and demonstration format."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from trivla_min import chain_tasks as ct
+from trivla_min.chain_eval import ExpertAgent, bootstrap_ci, run_chain, summarize
+from trivla_min.chain_scene import FIXTURES, INITIAL, PARTS, ChainEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = ChainEnv(render=False)
+    yield e
+    e.close()
+
+
+def _fixture_of_body(model, body_id: int) -> str | None:
+    name = model.body(body_id).name
+    for prefix in PARTS:
+        if name.startswith(prefix + "/"):
+            return prefix
+    return "puck" if name == "obj" else None
+
+
+@pytest.mark.parametrize("pick", [0, 1])
+def test_reset_reads_back_the_state_and_fixtures_do_not_touch(env, pick):
+    initial = {f: sorted(INITIAL[f])[pick % len(INITIAL[f])] for f in FIXTURES}
+    for seed in (0, 1):
+        _, info = env.reset(seed=seed, initial=initial)
+        assert info["symbolic"] == initial
+        m, d = env.model, env.data
+        for i in range(d.ncon):
+            a, b = (_fixture_of_body(m, m.geom_bodyid[g]) for g in (d.contact[i].geom1, d.contact[i].geom2))
+            assert a is None or b is None or a == b, f"{a} touches {b} at reset (seed {seed}, {initial})"
+
+
+def test_layout_jitter_is_seeded_and_small(env):
+    _, a = env.reset(seed=5)
+    _, b = env.reset(seed=5)
+    _, c = env.reset(seed=6)
+    assert a["layout"] == b["layout"] and a["layout"] != c["layout"]
+    for prefix, (_, _, pos) in PARTS.items():
+        assert np.max(np.abs(np.subtract(c["layout"][prefix][:2], pos[:2]))) <= 0.02 + 1e-9
+
+
+def test_registry_preconditions_effects_and_instructions():
+    assert len(ct.SUBTASKS) >= 8
+    heldout = {t for s in ct.SUBTASK_NAMES for t in ct.heldout_instructions(s)}
+    train = {t for s in ct.SUBTASK_NAMES for t in ct.train_instructions(s)}
+    assert not heldout & train and len(heldout) == 2 * len(ct.SUBTASKS)
+    for s in ct.SUBTASKS.values():
+        assert s.effect not in s.pre and s.fixture in FIXTURES
+        st = {f: sorted(INITIAL[f])[0] for f in FIXTURES} | {s.fixture: s.pre[0]}
+        assert ct.valid(s.name, st) and ct.apply(s.name, st)[s.fixture] == s.effect
+        assert not ct.valid(s.name, ct.apply(s.name, st))
+
+
+def test_chains_are_valid_seeded_and_never_demonstrated():
+    chains = ct.sample_chains(50, seed=0, split="eval")
+    assert chains == ct.sample_chains(50, seed=0, split="eval")
+    train = {c["scene_seed"] for c in ct.sample_chains(50, seed=0, split="train")}
+    assert not train & {c["scene_seed"] for c in chains}
+    assert len({tuple(c["subtasks"]) for c in chains}) > 20  # varied orders and directions
+    for c in chains:
+        st = dict(c["initial"])
+        assert len({ct.SUBTASKS[s].fixture for s in c["subtasks"]}) == 5  # no two of one category
+        for s in c["subtasks"]:
+            assert ct.valid(s, st)
+            st = ct.apply(s, st)
+
+
+@pytest.mark.parametrize("subtask", ["turn-faucet-right", "move-puck-left"])
+def test_expert_from_a_random_start(env, subtask):
+    start = next(c for c in ct.subtask_starts(2, seed=3) if c["subtasks"] == [subtask])
+    rec = run_chain(env, ExpertAgent(), start, budget=360)
+    assert rec["completed"] == 1, rec["results"]
+    assert env.symbolic()[ct.SUBTASKS[subtask].fixture] == ct.SUBTASKS[subtask].effect
+
+
+def test_one_chain_with_the_expert(env):
+    rec = run_chain(env, ExpertAgent(), ct.sample_chains(1, seed=0)[0], budget=360)
+    assert rec["completed"] == 5, rec["results"]
+    assert [r["reason"] for r in rec["results"]] == ["success"] * 5
+
+
+def test_side_effect_is_failure_and_reported(env):
+    initial = {"drawer": "closed", "window": "closed", "faucet": "left", "light": "off", "puck": "left"}
+    env.reset(seed=0, initial=initial)
+    start = env.symbolic()
+    env.set_instruction("turn on the light", "turn-on-light")
+    env.data.qpos[env._qadr["drawer"]] = -0.15  # the drawer "bumped" open
+    env.data.userdata[0] = 1.0  # and the light on: the effect alone would be a success
+    ok, side = ct.judge(env, "turn-on-light", start)
+    assert not ok and side == ["drawer"]
+
+
+def test_button_toggles_the_light_once_per_press_and_state_replays(env):
+    import mujoco
+
+    env.reset(
+        seed=0, initial={"drawer": "closed", "window": "closed", "faucet": "left", "light": "off", "puck": "left"}
+    )
+    saved = env.sim_state()
+    a = env._qadr["button"]
+
+    def hold(q: float, times: int = 3):
+        for _ in range(times):
+            env.data.qpos[a] = q
+            mujoco.mj_forward(env.model, env.data)
+            env._update_button()
+
+    hold(-0.072)  # pressed (MetaWorld's 0.024 of the hole) and held: one toggle
+    assert env.symbolic()["light"] == "on"
+    hold(0.0)  # released: the latch opens
+    hold(-0.072)
+    assert env.symbolic()["light"] == "off"
+    hold(0.0)
+    hold(-0.072)
+    env.set_sim_state(saved)  # the light lives in the simulator state
+    assert env.symbolic()["light"] == "off"
+    assert np.allclose(env.model.geom_rgba[env._lamp_geom], (0.25, 0.25, 0.25, 1.0))
+
+
+def test_summary_average_length_and_intervals():
+    recs = [{"completed": k, "results": []} for k in (5, 5, 4, 2, 0)]
+    s = summarize(recs)
+    assert s["avg_len"] == pytest.approx(3.2)
+    assert s["success_at"]["1"]["rate"] == pytest.approx(0.8) and s["success_at"]["5"]["rate"] == pytest.approx(0.4)
+    lo, hi = s["avg_len_ci95"]
+    assert lo < 3.2 < hi
+    assert bootstrap_ci(np.ones(10)) == (1.0, 1.0)
+
+
+def test_chain_demos_are_a_dataset_and_resume(tmp_path):
+    from data_tools import make_chain_demos as mcd
+    from trivla_min import dataset as ds
+
+    out = tmp_path / "chains"
+    argv = ["--out", str(out), "--chains", "1", "--length", "2"]
+    assert mcd.main(argv) == 0
+    index = ds.verify(out)
+    assert index["num_episodes"] == 2
+    table = json.loads((out / "chains.json").read_text())["chains"][0]
+    assert table["starts"] == [0, table["lengths"][0]] and len(table["subtasks"]) == 2
+    metas = [json.loads((out / ds.episode_dirname("chains", k) / "episode.json").read_text()) for k in range(2)]
+    assert [m["position"] for m in metas] == [0, 1] and metas[0]["chain_subtasks"] == table["subtasks"]
+    for m in metas:
+        assert m["instruction"] in ct.train_instructions(m["subtask"])
+    first = ds.DemoDataset(out).episode(1)
+    assert first["success"][-1] and not first["success"][:-1].any()
+    import shutil
+
+    shutil.rmtree(out / ds.episode_dirname("chains", 1))  # as if killed between segments
+    (out / "index.json").unlink()
+    assert mcd.main(argv) == 0
+    again = json.loads((out / ds.episode_dirname("chains", 1) / "episode.json").read_text())
+    assert again["sha256"] == metas[1]["sha256"]  # the same segment, bit for bit
+
+
+def test_cli_registers_eval_chains():
+    from trivla_min.cli import COMMANDS
+
+    assert COMMANDS["eval-chains"][0] == "trivla_min.chain_eval"
+
+
+def test_chain_recording_shows_instruction_changes(tmp_path):
+    from trivla_min.chain_viz import ChainRecorder, record_rrd
+    from trivla_min.viz_rerun import read_rrd_summary
+
+    chain = dict(ct.sample_chains(1, seed=0)[0])
+    chain["subtasks"] = chain["subtasks"][:2]
+    steps = ChainRecorder()
+    with ChainEnv(render=True, image_size=64) as env:
+        rec = run_chain(env, ExpertAgent(), chain, budget=360, on_step=steps)
+    assert rec["completed"] == 2
+    path = record_rrd(steps, rec, tmp_path / "chain.rrd")
+    s = read_rrd_summary(path)
+    second = steps.starts[1][0]
+    assert sorted(s["/instruction"]["steps"]) == [0, second]  # the instruction changes on the timeline
+    assert len(s["/camera/static"]["steps"]) == len(steps.state)
+
+
+def test_evaluation_scenes_reset_to_their_state(env):
+    for c in ct.sample_chains(100, seed=0):  # all 1000 and 1000 training ones checked once: docs/CHAINS.md
+        _, info = env.reset(seed=c["scene_seed"], initial=c["initial"])
+        assert info["symbolic"] == c["initial"]
+
+
+def test_the_evaluation_set_is_fixed():
+    import hashlib
+
+    # sha256 of the first 100 evaluation chains (all 1000: 5747032a3b520cf2, docs/CHAINS.md); a change
+    # here changes the benchmark: bump it only on purpose and say so in docs/CHAINS.md
+    first = ct.sample_chains(100, seed=0, split="eval")
+    assert hashlib.sha256(json.dumps(first, sort_keys=True).encode()).hexdigest()[:16] == "47c492cd5064a740"
