@@ -18,11 +18,10 @@ import dataclasses
 import sys
 import time
 
-import numpy as np
 import torch
 
 from trivla_min import video
-from trivla_min.utils import print_json_line, torch_threads
+from trivla_min.utils import print_json_line, time_fn, torch_threads
 from trivla_min.vlm import VLM, VLMConfig
 
 
@@ -52,22 +51,10 @@ def _vlm_candidates() -> dict[str, VLMConfig]:
     }
 
 
-def cpu_ms(fn, n: int, warmup: int = 3) -> dict:
-    """p50 / p90 of the calling thread's CPU time per call, in ms."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(n):
-        t0 = time.thread_time()
-        fn()
-        ts.append(time.thread_time() - t0)
-    return {"p50_ms": float(np.percentile(ts, 50) * 1e3), "p90_ms": float(np.percentile(ts, 90) * 1e3)}
-
-
 def _both(fn, n: int) -> dict:
-    fp32 = cpu_ms(fn, n)
+    fp32 = time_fn(fn, n, clock=time.thread_time)  # CPU time of the one torch thread
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        bf16 = cpu_ms(fn, n)
+        bf16 = time_fn(fn, n, clock=time.thread_time)
     return {"fp32": fp32, "bf16": bf16}
 
 

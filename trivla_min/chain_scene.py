@@ -37,7 +37,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from trivla_min.env import _OPEN_RENDERERS, CAMERAS, ROTATED_CAMERAS, SAWYER, SUPPORTED_IMAGE_SIZES, _register_renderer  # noqa: E402
+from trivla_min.env import (  # noqa: E402
+    _OPEN_RENDERERS,
+    CAMERAS,
+    SAWYER,
+    SUPPORTED_IMAGE_SIZES,
+    _register_renderer,
+    render_camera,
+)
 
 FIXTURES = ("drawer", "window", "faucet", "light", "puck")
 # prefix -> (MetaWorld task file, wrapper body, nominal position)
@@ -385,13 +392,7 @@ class ChainEnv:
     def render_view(self, camera: str) -> np.ndarray:
         if self._renderer is None:
             raise RuntimeError("this env was made with render=False")
-        r = self._renderer
-        r.update_scene(self.data, camera=camera)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        img = r.render()
-        if camera in ROTATED_CAMERAS:
-            img = img[::-1, ::-1]
-        return np.ascontiguousarray(img)
+        return render_camera(self._renderer, self.data, camera)
 
     def _obs(self) -> dict:
         obs = {"state": self.robot_state(), "instruction": self.instruction}

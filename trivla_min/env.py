@@ -235,13 +235,7 @@ class MetaWorldEnv:
         """Render one camera as uint8 (H, W, 3), upright."""
         if self._renderer is None:
             raise RuntimeError("this env was made with render=False")
-        r = self._renderer
-        r.update_scene(self.data, camera=camera)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        img = r.render()
-        if camera in ROTATED_CAMERAS:
-            img = img[::-1, ::-1]
-        return np.ascontiguousarray(img)
+        return render_camera(self._renderer, self.data, camera)
 
     def _obs(self) -> dict:
         obs = {"state": self.robot_state(), "instruction": self.instruction}
@@ -319,6 +313,17 @@ class MetaWorldEnv:
 
 
 ENV_CLASSES = {"metaworld": MetaWorldEnv}
+
+
+def render_camera(renderer, data, camera: str) -> np.ndarray:
+    """One camera through a fast-settings renderer as uint8 (H, W, 3), upright (the corner cameras
+    come out rotated 180 degrees), reflections off: the one render path of every env here."""
+    renderer.update_scene(data, camera=camera)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    img = renderer.render()
+    if camera in ROTATED_CAMERAS:
+        img = img[::-1, ::-1]
+    return np.ascontiguousarray(img)
 
 
 def make_env(task: str, **kwargs) -> MetaWorldEnv:

@@ -424,15 +424,16 @@ def percentiles_ms(samples_s: list[float] | np.ndarray) -> dict:
     }
 
 
-def time_fn(fn, n: int = 20, warmup: int = 3) -> dict:
-    """Call ``fn()`` ``warmup + n`` times; return :func:`percentiles_ms` of the last ``n``."""
+def time_fn(fn, n: int = 20, warmup: int = 3, clock=time.perf_counter) -> dict:
+    """Call ``fn()`` ``warmup + n`` times; return :func:`percentiles_ms` of the last ``n``.
+    ``clock``: wall time by default; ``time.thread_time`` counts the calling thread's CPU time only."""
     for _ in range(warmup):
         fn()
     samples = []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        samples.append(time.perf_counter() - t0)
+        samples.append(clock() - t0)
     return percentiles_ms(samples)
 
 
