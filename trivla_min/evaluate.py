@@ -37,8 +37,17 @@ from pathlib import Path
 
 import numpy as np
 
+from trivla_min.checkpoints import verify_if_shipped
 from trivla_min.tasks import DIFFICULTY, canonical_task_name, resolve_tasks
-from trivla_min.utils import atomic_write_bytes, atomic_write_json, derive_seed, percentiles_ms, read_json, spawn_pool
+from trivla_min.utils import (
+    atomic_write_bytes,
+    atomic_write_json,
+    default_out_dir,
+    derive_seed,
+    percentiles_ms,
+    read_json,
+    spawn_pool,
+)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -386,6 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = args.suite or ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
     out = args.out or args.ckpt / f"eval_{name}_s{args.seed}"
+    if args.out is None and verify_if_shipped(args.ckpt) is not None:  # a shipped folder stays as listed
+        out = default_out_dir() / f"eval_{args.ckpt.name}_{name}_s{args.seed}"
     t0 = time.perf_counter()
     try:
         summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
