@@ -193,10 +193,10 @@ def preset(name: str) -> VideoConfig:
     if name == "cpu":
         return VideoConfig()
     if name == "fast":
-        # Sized for the full system's 28 ms chunk budget (docs/SYSTEM3.md, "The fast preset"):
-        # an 8x downsampling autoencoder (64 px -> 8 x 8 latents of 8 channels) makes the UNet's
-        # one pass ~1.5x cheaper than the cpu preset's 16 x 16 latents; F_p at 4 x 4 also gives the
-        # Video Former 4x fewer tokens. Trained on the 47-task corpus (trivla-min pretrain).
+        # For the full system's 28 ms chunk budget (docs/PRETRAINING.md, section 2): an 8x
+        # downsampling autoencoder (64 px -> 8 x 8 latents of 8 channels); F_p at 4 x 4 gives the
+        # Video Former 4x fewer tokens. Its one pass measured 13.3 ms against the cpu preset's 14.7
+        # (python -m trivla_min.bench presets): within noise. Pretrained by trivla-min pretrain.
         return VideoConfig(
             autoencoder=AutoencoderConfig(latent_channels=8, widths=(16, 32, 64, 64)),
             unet=VideoUNetConfig(latent_channels=8, feature_size=4),
