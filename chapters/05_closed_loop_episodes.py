@@ -14,11 +14,13 @@
 # 3. Record an episode for rerun (`.rrd`) and as a self-contained viser page (`.html`), and check
 #    both files.
 #
-# **Prerequisites.** Chapters 00 and 03. A trained policy run directory in `TRIVLA_POLICY`
-# (from `trivla-min train-policy` or chapter 04) gives meaningful rollouts; otherwise the full
-# system of `trivla-min ablation` (`runs/ablation_mt10_30n/s2s3`) is used if it exists, and
-# without either the chapter trains a small policy itself (quick mode: a few seconds, untrained
-# in all but name).
+# **Prerequisites.** Chapters 00 and 03. By default the chapter runs the policy that ships with
+# the repository, `checkpoints/policy_only_mt10` (trained on MT10, 30 demonstrations per task;
+# `TRIVLA_POLICY=checkpoints/policy_full_mt10` runs the paper's full system on the shipped
+# System 2/3 instead, about 4x slower per chunk). `TRIVLA_POLICY` takes any trained run
+# directory; `TRIVLA_RETRAIN=1` ignores the shipped policy, and then the chapter uses the full
+# system of `trivla-min ablation` (`runs/ablation_mt10_30n/s2s3`) if it exists, or trains a small
+# policy itself (quick mode: a few seconds, untrained in all but name).
 #
 # **Runtime on a 2-core CPU.** About 1 minute in quick mode; about 10 minutes otherwise (a
 # small policy is trained on three tasks unless `TRIVLA_POLICY` is set).
@@ -47,12 +49,17 @@ QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch th
 
 # %%
 from data_tools.make_demos import main as make_demos  # noqa: E402
+from trivla_min import checkpoints as ck  # noqa: E402
 from trivla_min.policy_train import train, train_config  # noqa: E402
 
 TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
 policy_dir = os.environ.get("TRIVLA_POLICY")
+shipped = ck.default_dir() / "policy_only_mt10"  # ships with the repository (hashes checked on load)
 full_system = OUT / "ablation_mt10_30n" / "s2s3"  # trivla-min ablation's full system, if it has been run
-if not policy_dir and not QUICK and (full_system / "model.json").is_file():
+if not policy_dir and os.environ.get("TRIVLA_RETRAIN") != "1" and (shipped / "model.json").is_file():
+    policy_dir = str(shipped)
+    TASKS = ["drawer-close", "window-close"] if QUICK else ["drawer-open", "button-press-topdown", "push"]
+elif not policy_dir and not QUICK and (full_system / "model.json").is_file():
     policy_dir = str(full_system)
     TASKS = ["drawer-open", "button-press-topdown", "push"]
 if policy_dir and (Path(policy_dir) / "model.json").is_file():
@@ -77,7 +84,7 @@ else:
 from trivla_min.evaluate import evaluate, markdown  # noqa: E402
 
 episodes = 2 if QUICK else 10
-max_steps = 60 if QUICK else 300
+max_steps = 150 if QUICK else 300  # the shipped policy needs 70-120 steps on these tasks
 summary, records, log = evaluate(policy_dir, TASKS, episodes, seed=0, max_steps=max_steps, workers=2,
                                  record_first=True)  # fmt: skip
 meta = {"ckpt": str(policy_dir), "episodes_per_task": episodes, "seed": 0, "n_action_steps": "default",
