@@ -24,14 +24,13 @@ Written to OUT/results.json, OUT/results.md and OUT/chains.jsonl, each atomicall
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from trivla_min.utils import atomic_write_bytes, atomic_write_json, derive_seed
+from trivla_min.utils import derive_seed, write_results_dir
 
 DEFAULT_BUDGET = 360  # steps per subtask, CALVIN's EP_LEN
 
@@ -200,12 +199,8 @@ def evaluate_chains(agent, chains: list[dict], budget: int = DEFAULT_BUDGET, ins
 
 
 def write_results(out: str | Path, summary: dict, records: list[dict], meta: dict) -> str:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "chains.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in records).encode())
     md = markdown(summary, meta)
-    atomic_write_bytes(out / "results.md", md.encode())
-    atomic_write_json(out / "results.json", {"meta": meta, **summary})  # last: its presence means complete
+    write_results_dir(out, "chains.jsonl", records, md, {"meta": meta, **summary})
     return md
 
 

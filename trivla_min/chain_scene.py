@@ -42,8 +42,8 @@ from trivla_min.env import (  # noqa: E402
     CAMERAS,
     SAWYER,
     SUPPORTED_IMAGE_SIZES,
+    TwoViewObservations,
     _register_renderer,
-    render_camera,
 )
 
 FIXTURES = ("drawer", "window", "faucet", "light", "puck")
@@ -180,7 +180,7 @@ def sample_initial(rng: np.random.Generator) -> dict:
     return {f: str(rng.choice(sorted(INITIAL[f]))) for f in FIXTURES}
 
 
-class ChainEnv:
+class ChainEnv(TwoViewObservations):
     """The composed scene with two camera views and proprioceptive state only.
 
     >>> env = ChainEnv()
@@ -388,18 +388,6 @@ class ChainEnv:
         d = self.data
         grip = np.clip(np.linalg.norm(d.body("rightclaw").xpos - d.body("leftclaw").xpos) / 0.1, 0.0, 1.0)
         return np.array([*d.body("hand").xpos, grip], dtype=np.float32)
-
-    def render_view(self, camera: str) -> np.ndarray:
-        if self._renderer is None:
-            raise RuntimeError("this env was made with render=False")
-        return render_camera(self._renderer, self.data, camera)
-
-    def _obs(self) -> dict:
-        obs = {"state": self.robot_state(), "instruction": self.instruction}
-        if self._renderer is not None:
-            obs["static"] = self.render_view(self.config.static_camera)
-            obs["wrist"] = self.render_view(self.config.wrist_camera)
-        return obs
 
     # -- privileged, never for a policy ----------------------------------------------------
 

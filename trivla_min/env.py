@@ -135,7 +135,26 @@ def _register_renderer(env: MetaWorldEnv) -> None:
         _ATEXIT_REGISTERED = True
 
 
-class MetaWorldEnv:
+class TwoViewObservations:
+    """The observation every env here returns: robot state, instruction and the two camera views,
+    rendered through :func:`render_camera`. Needs ``_renderer`` (None: no images), ``data``,
+    ``config.static_camera`` / ``config.wrist_camera``, ``instruction`` and ``robot_state()``."""
+
+    def render_view(self, camera: str) -> np.ndarray:
+        """Render one camera as uint8 (H, W, 3), upright."""
+        if self._renderer is None:
+            raise RuntimeError("this env was made with render=False")
+        return render_camera(self._renderer, self.data, camera)
+
+    def _obs(self) -> dict:
+        obs = {"state": self.robot_state(), "instruction": self.instruction}
+        if self._renderer is not None:
+            obs["static"] = self.render_view(self.config.static_camera)
+            obs["wrist"] = self.render_view(self.config.wrist_camera)
+        return obs
+
+
+class MetaWorldEnv(TwoViewObservations):
     """One MetaWorld v3 task with two camera views and proprioceptive state only.
 
     >>> env = MetaWorldEnv("drawer-open")
@@ -230,19 +249,6 @@ class MetaWorldEnv:
     def robot_state(self) -> np.ndarray:
         """q_t: hand position (3) and gripper opening (1). Nothing of objects or goals."""
         return np.asarray(self._raw_obs[:4], dtype=np.float32).copy()
-
-    def render_view(self, camera: str) -> np.ndarray:
-        """Render one camera as uint8 (H, W, 3), upright."""
-        if self._renderer is None:
-            raise RuntimeError("this env was made with render=False")
-        return render_camera(self._renderer, self.data, camera)
-
-    def _obs(self) -> dict:
-        obs = {"state": self.robot_state(), "instruction": self.instruction}
-        if self._renderer is not None:
-            obs["static"] = self.render_view(self.config.static_camera)
-            obs["wrist"] = self.render_view(self.config.wrist_camera)
-        return obs
 
     # -- privileged, never for a policy ----------------------------------------------------
 

@@ -28,7 +28,6 @@ worker processes (spawn) by default.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -40,13 +39,12 @@ import numpy as np
 from trivla_min.checkpoints import verify_if_shipped
 from trivla_min.tasks import DIFFICULTY, canonical_task_name, resolve_tasks
 from trivla_min.utils import (
-    atomic_write_bytes,
-    atomic_write_json,
     default_out_dir,
     derive_seed,
     percentiles_ms,
     read_json,
     spawn_pool,
+    write_results_dir,
 )
 
 
@@ -294,12 +292,8 @@ def evaluate(
 def write_results(out: str | Path, summary: dict, episodes: list[dict], meta: dict) -> str:
     """OUT/results.json ({"meta": ..., **summary}), OUT/episodes.jsonl and OUT/results.md, each
     written atomically; returns the Markdown."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "episodes.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in episodes).encode())
     md = markdown(summary, meta)
-    atomic_write_bytes(out / "results.md", md.encode())
-    atomic_write_json(out / "results.json", {"meta": meta, **summary})  # last: its presence means complete
+    write_results_dir(out, "episodes.jsonl", episodes, md, {"meta": meta, **summary})
     return md
 
 

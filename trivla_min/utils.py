@@ -78,6 +78,16 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_bytes(path, (json_dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def write_results_dir(out: str | os.PathLike, rows_name: str, rows: list[dict], md: str, record: dict) -> None:
+    """An evaluation's files, each written atomically: ``OUT/<rows_name>`` (one JSON object per line),
+    ``OUT/results.md`` and, last (its presence means complete), ``OUT/results.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / rows_name, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
+    atomic_write_bytes(out / "results.md", md.encode())
+    atomic_write_json(out / "results.json", record)
+
+
 def read_json(path: str | os.PathLike, what: str = "file") -> Any:
     """Read a JSON file with an error that names the file and the problem."""
     path = Path(path)
