@@ -15,9 +15,11 @@
 #    weights as an uninterrupted one; a finished run is loaded, not retrained.
 # 5. Time one chunk of each variant, and read the full MetaWorld table if it has been made.
 #
-# **Prerequisites.** Chapters 01 (System 2), 02 (System 3) and 03 (the flow head). Their runs are
-# used if present (`$TRIVLA_OUT/vlm_cpu`, `$TRIVLA_OUT/video_cpu`, or `TRIVLA_VLM` /
-# `TRIVLA_VIDEO`); otherwise this chapter trains small ones itself.
+# **Prerequisites.** Chapters 01 (System 2), 02 (System 3) and 03 (the flow head). By default the
+# frozen systems are the corpus-pretrained ones that ship in `checkpoints/system2` and
+# `checkpoints/system3` (hashes checked on load); `TRIVLA_VLM` / `TRIVLA_VIDEO` name other runs,
+# and `TRIVLA_RETRAIN=1` uses chapter 01/02's runs (`$TRIVLA_OUT/vlm_cpu`, `$TRIVLA_OUT/video_cpu`)
+# or trains small ones here.
 #
 # **Runtime on a 2-core CPU.** Quick mode (`TRIVLA_QUICK=1`): about 1 minute, untrained models, checks
 # that everything runs. Otherwise about 10 minutes when chapters 01 and 02 left their runs: 3 tasks x
@@ -58,10 +60,16 @@ assert make_demos(["--tasks", ",".join(TASKS), "--episodes-per-task", "3" if QUI
 
 
 def frozen_run(kind: str) -> Path:
-    """The System 2/3 run to use: $TRIVLA_VLM / $TRIVLA_VIDEO, a chapter 01/02 run, or a new small one."""
+    """The System 2/3 run to use: $TRIVLA_VLM / $TRIVLA_VIDEO, the shipped checkpoint, or (with
+    TRIVLA_RETRAIN=1) a chapter 01/02 run or a new small one."""
+    from trivla_min import checkpoints as ck
+
     env = os.environ.get({"video": "TRIVLA_VIDEO", "vlm": "TRIVLA_VLM"}[kind])
     if env:
         return Path(env)
+    shipped = ck.default_dir() / {"video": "system3", "vlm": "system2"}[kind]
+    if os.environ.get("TRIVLA_RETRAIN") != "1" and (shipped / "model.json").is_file():
+        return shipped
     made = OUT / {"video": "video_quick", "vlm": "vlm_cpu_quick"}[kind] if QUICK else OUT / f"{kind}_cpu"
     if (made / "model.json").is_file():  # made by chapter 01 / 02
         return made
@@ -221,14 +229,13 @@ for variant, run in runs.items():
     print(f"{variant:<12} chunk p50 {r['chunk_p50_ms']:5.1f} ms  p90 {r['chunk_p90_ms']:5.1f} ms | {parts}")
 
 # %% [markdown]
-# The full MetaWorld ablation (MT10, 30 demonstrations per task, 2400 steps, 20 episodes per
-# task on held-out variations) is one command; it took about 4 hours of wall time on this shared
-# 2-core machine (three trainings and three evaluations), so it is not run by this chapter. If it
-# has been run, its table is shown (docs/POLICY.md discusses it: the paper's ordering is not
-# reproduced here):
+# The full MetaWorld ablation (MT10, 30 demonstrations per task, 2400 steps, 25 distinct held-out
+# scenes per task, three training seeds per row; docs/EVALUATION.md) is one command; one seed of
+# one row takes about an hour of this 2-core machine (training and evaluation), so it is not run
+# by this chapter. If it has been run, its table is shown (docs/POLICY.md discusses it):
 #
-#     trivla-min ablation --data data/mt10_30n --video runs/video_cpu --vlm runs/vlm_cpu \
-#         --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --episodes-per-task 20
+#     trivla-min ablation --data data/mt10_30n --video checkpoints/system3 --vlm checkpoints/system2 \
+#         --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --seeds 0,1,2 --episodes-per-task 25
 
 # %%
 table = Path(os.environ.get("TRIVLA_ABLATION", "runs/ablation_mt10_30n")) / "table4.md"

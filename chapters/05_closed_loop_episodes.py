@@ -19,7 +19,7 @@
 # `TRIVLA_POLICY=checkpoints/policy_full_mt10` runs the paper's full system on the shipped
 # System 2/3 instead, about 4x slower per chunk). `TRIVLA_POLICY` takes any trained run
 # directory; `TRIVLA_RETRAIN=1` ignores the shipped policy, and then the chapter uses the full
-# system of `trivla-min ablation` (`runs/ablation_mt10_30n/s2s3`) if it exists, or trains a small
+# system of `trivla-min ablation` (`runs/ablation_mt10_30n/s2s3/seed0`) if it exists, or trains a small
 # policy itself (quick mode: a few seconds, untrained in all but name).
 #
 # **Runtime on a 2-core CPU.** About 1 minute in quick mode; about 10 minutes otherwise (a
@@ -55,7 +55,7 @@ from trivla_min.policy_train import train, train_config  # noqa: E402
 TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
 policy_dir = os.environ.get("TRIVLA_POLICY")
 shipped = ck.default_dir() / "policy_only_mt10"  # ships with the repository (hashes checked on load)
-full_system = OUT / "ablation_mt10_30n" / "s2s3"  # trivla-min ablation's full system, if it has been run
+full_system = OUT / "ablation_mt10_30n" / "s2s3" / "seed0"  # trivla-min ablation's s2s3 row, if it has been run
 if not policy_dir and os.environ.get("TRIVLA_RETRAIN") != "1" and (shipped / "model.json").is_file():
     policy_dir = str(shipped)
     TASKS = ["drawer-close", "window-close"] if QUICK else ["drawer-open", "button-press-topdown", "push"]

@@ -5,7 +5,8 @@
 
 Reads only what the ablation wrote (ablation.json, each variant's eval results.json,
 latency.json and model.json) and writes OUT.md (the table: ours for every directory, then the
-paper's rows) and OUT.png: success per variant with 95% Wilson intervals, one group of bars per
+paper's rows) and OUT.png: success per variant with 95% bootstrap intervals over training seeds and scenes
+(trivla_min.stats), one group of bars per
 directory (e.g. all demonstrations and 10% of them), and the one-thread latency per chunk split
 into its parts. Nothing is trained or evaluated here.
 """
@@ -24,6 +25,8 @@ import numpy as np  # noqa: E402
 from trivla_min.ablation import ROWS, table  # noqa: E402
 from trivla_min.utils import atomic_write_bytes  # noqa: E402
 
+LABELS = {"policy_only": "S1 only", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3", "full": "full (no CNN)"}
+LABELS = [LABELS[v] for v in ROWS]
 PART_ORDER = ["image_encoder", "instruction", "state_encoder", "system3", "video_former", "system2", "head"]
 
 
@@ -37,11 +40,12 @@ def draw(js: dict, out: Path) -> Path:
         rates = [r[v]["success"] if v in r else np.nan for v in ROWS]
         err = np.array([[r[v]["success"] - r[v]["ci95"][0], r[v]["ci95"][1] - r[v]["success"]] if v in r else [0, 0]
                         for v in ROWS]).T  # fmt: skip
-        n = b["rows"][0]["episodes"] // max(1, len(b["spec"]["tasks"]))
+        n = min(b["rows"][0]["scenes_per_task"].values())
+        seeds = max(len(row["seeds"]) for row in b["rows"])
         a1.bar(x + (i - (len(blocks) - 1) / 2) * w, rates, w, yerr=err, capsize=3,
-               label=f"{b['spec']['data_label']} ({n} episodes/task)")  # fmt: skip
-    a1.set_xticks(x, ["S1 (policy only)", "S1 + S3", "S1 + S2 + S3"])
-    a1.set_ylim(0, 1.05), a1.set_ylabel("success, held-out variations (95% CI)")
+               label=f"{b['spec']['data_label']} ({n} scenes/task, {seeds} seed(s))")  # fmt: skip
+    a1.set_xticks(x, LABELS, fontsize=8)
+    a1.set_ylim(0, 1.05), a1.set_ylabel("success, held-out scenes (95% CI)")
     a1.legend(fontsize=8, loc="upper left")
     a1.set_title("closed-loop success", fontsize=10)
     rows = {row["variant"]: row for row in blocks[0]["rows"]} if blocks else {}
@@ -55,7 +59,7 @@ def draw(js: dict, out: Path) -> Path:
         if v in rows:
             a2.text(xi, bottom[xi] + 1, f"chunk {rows[v]['latency_p50_ms']:.0f} ms", ha="center", fontsize=8)
     a2.axhline(28, ls="--", c="k", lw=1, label="28 ms target (full system)")
-    a2.set_xticks(x, ["S1", "S1 + S3", "S1 + S2 + S3"])
+    a2.set_xticks(x, LABELS, fontsize=8)
     a2.set_ylabel("ms per chunk, p50, one thread")
     a2.set_title("latency per chunk and its parts", fontsize=10)
     a2.set_ylim(0, max(40.0, 1.15 * float(bottom.max())))

@@ -1,4 +1,5 @@
-"""Every chapter runs top to bottom in quick mode, as a plain script, and reads as a notebook."""
+"""Every chapter runs top to bottom in quick mode, as a plain script, and has the house shape as
+percent-format cells (read by trivla_min.percent, no notebook package)."""
 
 import os
 import subprocess
@@ -17,15 +18,18 @@ def test_there_are_chapters():
 
 @pytest.mark.parametrize("chapter", CHAPTERS, ids=lambda p: p.stem)
 def test_chapter_has_the_house_format(chapter):
-    import jupytext
+    from trivla_min.percent import read_cells
 
-    nb = jupytext.read(chapter)
-    kinds = [c.cell_type for c in nb.cells]
-    assert kinds[0] == "markdown" and nb.cells[0].source.startswith("# Chapter"), "header cell missing"
-    header = nb.cells[0].source
+    cells = read_cells(chapter)
+    kinds = [c.kind for c in cells]
+    assert kinds[0] == "markdown" and cells[0].source.startswith("# Chapter"), "header cell missing"
+    header = cells[0].source
     for part in ("What this reproduces", "Goals", "Prerequisites", "Runtime", "What you should see"):
         assert part in header, f"header lacks '{part}'"
-    text = "\n".join(c.source for c in nb.cells if c.cell_type == "markdown")
+    for c in cells:
+        if c.kind == "code" and c.source.strip():
+            compile(c.source, f"{chapter.name}:{c.line}", "exec")  # each cell parses on its own
+    text = "\n".join(c.source for c in cells if c.kind == "markdown")
     assert "## Summary" in text and "## Exercises" in text
     assert kinds.count("code") >= 5 and kinds.count("markdown") >= kinds.count("code") // 2
 

@@ -39,7 +39,7 @@ def test_bad_inputs_are_clear_errors(env):
     with pytest.raises(KeyError, match="unknown task"):
         MetaWorldEnv("open-the-fridge")
     with pytest.raises(ValueError, match="variation must be"):
-        env.reset(variation=50)
+        env.reset(variation=100)  # 0-49 MetaWorld, 50-99 fresh held-out scenes
     env.reset(variation=0)
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         env.step(np.zeros(3))

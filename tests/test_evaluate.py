@@ -20,11 +20,17 @@ def test_wilson_interval_known_values():
     assert lo == pytest.approx(0.7225, abs=1e-4) and hi == 1.0
 
 
-def test_plan_cycles_held_out_variations_and_phrasings():
+def test_plan_walks_distinct_held_out_scenes_and_cycles_phrasings():
+    from trivla_min.scenes import N_EVAL_SCENES, eval_scenes
+
     plan = ev.plan_episodes("reach", 12, seed=3, phrasings=["a", "b", "c"])
-    assert [p["variation"] for p in plan] == list(EVAL_VARIATIONS) + list(EVAL_VARIATIONS[:2])
+    # reach's 10 MetaWorld held-out variations are all disjoint from training: they come first
+    assert [p["variation"] for p in plan] == list(EVAL_VARIATIONS) + [50, 51]
     assert all(p["variation"] >= 40 for p in plan)  # never a training variation
-    assert len({p["seed"] for p in plan}) == 12  # repeats of a variation get new seeds
+    assert len({p["seed"] for p in plan}) == 12
+    long = ev.plan_episodes("reach", N_EVAL_SCENES + 2, seed=3)
+    assert [p["variation"] for p in long] == list(eval_scenes("reach")) + list(eval_scenes("reach")[:2])
+    assert len({p["seed"] for p in long}) == N_EVAL_SCENES + 2  # repeats of a scene get new seeds
     assert [p["instruction"] for p in plan[:4]] == ["a", "b", "c", "a"]
     assert plan == ev.plan_episodes("reach", 12, seed=3, phrasings=["a", "b", "c"])  # a pure function
     assert ev.plan_episodes("reach", 1, seed=0)[0]["instruction"]  # canonical by default

@@ -36,7 +36,7 @@ def test_reproduce_runs_every_stage(tiny_repro):
     report = (tiny_repro / "RESULTS.md").read_text()
     assert "| s2s3 | S1 + S2 + S3 |" in report and "142.69 ms" in report  # ours, then the paper's row
     # same settings, same evaluation protocol: the policy is loaded and nothing is re-evaluated
-    res = tiny_repro / "ablation" / "s3" / "eval_reach-drawer-close_e1_s0_T5" / "results.json"
+    res = tiny_repro / "ablation" / "s3" / "seed0" / "eval_reach-drawer-close_e1_s0_T5" / "results.json"
     before = res.stat().st_mtime_ns
     from trivla_min.reproduce import main
 
@@ -63,10 +63,10 @@ def test_table_lists_missing_rows(tmp_path):
     from trivla_min.ablation import table
 
     (tmp_path / "ablation.json").write_text(json.dumps({"variants": ["policy_only"], "suite": "mt10",
-                                                        "episodes_per_task": 20, "seed": 0, "n_action_steps": 5,
-                                                        "data_label": "mt10_30n"}))  # fmt: skip
+                                                        "episodes_per_task": 20, "seeds": [0, 1], "eval_seed": 0,
+                                                        "n_action_steps": 5, "data_label": "mt10_30n"}))  # fmt: skip
     md, js = table([tmp_path])
-    assert "Not run yet" in md and "mt10_30n policy_only" in md
+    assert "Not run yet" in md and "mt10_30n policy_only seed 0" in md and "mt10_30n policy_only seed 1" in md
     assert js["blocks"][0]["rows"] == [] and js["paper"]["s2s3"]["latency_ms"] == 142.69
 
 
@@ -78,7 +78,7 @@ def test_moved_run_is_loaded_not_retrained(tiny_repro, tmp_path, capsys):
     from trivla_min.policy_train import train_config, train_with_sources
 
     moved = tmp_path / "s3_moved"
-    shutil.copytree(tiny_repro / "ablation" / "s3", moved)
+    shutil.copytree(tiny_repro / "ablation" / "s3" / "seed0", moved)
     cfg = train_config("tiny", variant="s3", steps=4, lr=5e-4, seed=0)  # as reproduce --preset tiny ran it
     train_with_sources(tiny_repro / "data", moved, cfg, video=tiny_repro / "video")
     out = capsys.readouterr().out
@@ -92,7 +92,7 @@ def test_policy_batches_both_views_through_system3(tiny_repro):
 
     from trivla_min.policy import load_policy_with_sources
 
-    policy = load_policy_with_sources(tiny_repro / "ablation" / "s3")
+    policy = load_policy_with_sources(tiny_repro / "ablation" / "s3" / "seed0")
     video = policy.sources["video"]
     rng = np.random.default_rng(0)
     s, w = (torch.from_numpy(rng.integers(0, 256, (1, 3, 64, 64), dtype=np.uint8)) for _ in range(2))
@@ -132,3 +132,31 @@ def test_reproduce_uses_the_shipped_systems(tmp_path, monkeypatch):
     assert [r["variant"] for r in rows] == ["full"]
     assert {n: dict(e["files"]) for n, e in ck.read_manifest(root)["checkpoints"].items()} == before
     ck.verify_all(root)
+
+
+@pytest.mark.slow
+def test_ablation_with_seeds_bootstraps_and_pairs_rows(tiny_repro, tmp_path):
+    """Two training seeds per row: one run each, one distinct scene per episode, the row's interval
+    over seeds and scenes, and the paired difference with policy_only on the same scenes."""
+    from trivla_min.ablation import main, run_dir
+    from trivla_min.utils import read_json
+
+    out = tmp_path / "abl"
+    argv = ["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm", str(tiny_repro / "vlm"),
+            "--out", str(out), "--preset", "tiny", "--tasks", "reach,drawer-close", "--episodes-per-task", "2",
+            "--max-steps", "10", "--workers", "1", "--steps", "4", "--variants", "policy_only,s3",
+            "--seeds", "0,1"]  # fmt: skip
+    assert main(argv) == 0
+    rows = {r["variant"]: r for r in json.loads((out / "table4.json").read_text())["blocks"][0]["rows"]}
+    assert rows["policy_only"]["seeds"] == [0, 1] and len(rows["s3"]["per_seed"]) == 2
+    assert rows["s3"]["scenes_per_task"] == {"drawer-close": 2, "reach": 2}
+    pd = rows["s3"]["vs_policy_only"]
+    assert pd["n_seeds"] == [2, 2] and pd["ci95"][0] <= pd["difference"] <= pd["ci95"][1]
+    res = read_json(run_dir(out, "policy_only", 1) / "eval_reach-drawer-close_e2_s0_T5" / "results.json")
+    assert res["meta"]["train_seed"] == 1
+    w0 = (run_dir(out, "policy_only", 0) / "model.safetensors").read_bytes()
+    assert w0 != (run_dir(out, "policy_only", 1) / "model.safetensors").read_bytes()  # two different trainings
+    assert main([*argv[:-1], "0,1,2", "--variants", "policy_only"]) == 0  # adding a seed adds only its run
+    spec = read_json(out / "ablation.json")
+    assert spec["seeds"] == [0, 1, 2] and spec["variants"] == ["policy_only", "s3"]
+    assert main([*argv[:-1], "1,1"]) == 2  # repeated seed refused

@@ -47,3 +47,32 @@ def test_no_notebooks_or_generated_artefacts_tracked():
         assert set(shipped) - {"checkpoints/MANIFEST.json"} <= listed, "tracked files the manifest does not list"
         total = sum((ROOT / f).stat().st_size for f in shipped)
         assert total <= 40 * 2**20, f"checkpoints/ holds {total / 2**20:.1f} MiB, over 40 MiB"
+
+
+JUPYTER_PACKAGES = ("jupyter", "jupytext", "nbconvert", "nbformat", "ipykernel", "notebook", "jupyterlab", "nbclient")
+
+
+def test_jupyter_free():
+    """The user asked for a Jupyter-free, nbformat-less repository: no notebook package in any
+    dependency list or setup script, no jupytext config, and no code importing one."""
+    import re
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    deps = list(project.get("dependencies", []))
+    for extra in project.get("optional-dependencies", {}).values():
+        deps += extra
+    names = {re.split(r"[<>=!~\[; ]", d, maxsplit=1)[0].lower() for d in deps}
+    assert not names & set(JUPYTER_PACKAGES), f"notebook packages in pyproject.toml: {names & set(JUPYTER_PACKAGES)}"
+    for script in [*(ROOT / "scripts").glob("*.sh"), ROOT / ".ci" / "run"]:
+        if script.is_file():
+            text = script.read_text()
+            hits = [p for p in JUPYTER_PACKAGES if re.search(rf"\b(pip|install)\b.*\b{p}\b", text)]
+            assert not hits, f"{script.name} installs {hits}"
+    assert not (ROOT / "jupytext.toml").exists()
+    pattern = re.compile(rf"^\s*(import|from)\s+({'|'.join(JUPYTER_PACKAGES)}|IPython)\b", re.M)
+    for folder in ("trivla_min", "data_tools", "chapters", "figures", "tests", "scripts"):
+        for f in (ROOT / folder).rglob("*.py"):
+            assert not pattern.search(f.read_text(encoding="utf-8")), (
+                f"{f.relative_to(ROOT)} imports a notebook package"
+            )

@@ -1,7 +1,7 @@
 """``trivla-min ablation``: the paper's Table 4 on MetaWorld, by one command.
 
-    trivla-min ablation --data data/mt10_30n --video runs/video_cpu --vlm runs/vlm_cpu \\
-        --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --episodes-per-task 20
+    trivla-min ablation --data data/mt10_30n --video checkpoints/system3 --vlm checkpoints/system2 \\
+        --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --seeds 0,1,2 --episodes-per-task 25
     trivla-min ablation ... --fraction 0.1 --out runs/ablation_mt10_30n_f10     # 10% of the demos
     python figures/table4_ablation.py runs/ablation_mt10_30n runs/ablation_mt10_30n_f10  # table only
 
@@ -13,19 +13,26 @@ The three rows of the paper's sub-system ablation (its Table 4, on CALVIN there)
 - ``s2s3``: plus System 2 (the frozen VLM's middle-layer tokens): the whole TriVLA-min.
 
 Every row is trained on the same demonstrations (``--fraction`` of each task's episodes), with
-the same seed, optimiser, schedule, batch and number of steps, and evaluated with the same
-closed-loop protocol (``trivla-min eval``: held-out variations, seed, re-planning interval).
-Each stage is skipped when its output is already complete, so a rerun only fills the gaps:
+the same optimiser, schedule, batch and number of steps, once per training seed (``--seeds``),
+and evaluated with the same closed-loop protocol (``trivla-min eval``: the same held-out scenes
+of trivla_min.scenes, one distinct scene per episode up to 50 per task, evaluation seed
+``--eval-seed``, re-planning interval). Each stage is skipped when its output is already
+complete, so a rerun only fills the gaps (and adding a seed adds only its runs):
 
-    OUT/<variant>/                  a train-policy run (train-or-load; resumes after a kill)
-    OUT/<variant>/eval_<suite>_e<N>_s<seed>_T<n>/   results.{json,md}, episodes.jsonl
-    OUT/<variant>/latency.json      predict_action_chunk p50/p90 on one thread (bench policy's timer)
+    OUT/<variant>/seed<k>/          a train-policy run (train-or-load; resumes after a kill)
+    OUT/<variant>/seed<k>/eval_<suite>_e<N>_s<eval seed>_T<n>/   results.{json,md}, episodes.jsonl
+    OUT/<variant>/seed<k>/latency.json   predict_action_chunk p50/p90 on one thread (bench policy)
     OUT/table4.{md,json}            the table
 
-Latency is measured with one torch thread, after the evaluation, on the trained checkpoint with
-its System 2/3 attached; the load average at that moment is stored next to it, because a busy
-2-core machine inflates it. Success is the mean over tasks with the Wilson 95% interval of the
-pooled episodes (equal episodes per task, so the two agree).
+Success of a row is the mean over tasks of the mean over its seeds and scenes, with a 95%
+bootstrap interval over training seeds and scenes (trivla_min.stats: repeats of a scene are never
+counted as independent); each row after the first is also compared with ``policy_only``, paired
+on the same scenes (difference, interval, share of replicates in which it is better). Every
+number is a mean over checkpoints (seeds), never the best of them. Latency is measured with one
+torch thread on the first seed's checkpoint with its System 2/3 attached, after its evaluation;
+the load average at that moment is stored next to it, because a busy 2-core machine inflates it.
+A second budget per row is a second ablation directory (``--steps``; docs/POLICY.md says how it
+was chosen); ``table`` lays several directories side by side.
 """
 
 from __future__ import annotations
@@ -56,8 +63,18 @@ def eval_dir(run: Path, suite: str, episodes: int, seed: int, n_action_steps: in
     return run / f"eval_{suite}_e{episodes}_s{seed}_T{n_action_steps}"
 
 
+def run_dir(out: Path, variant: str, seed: int) -> Path:
+    """Where the ablation trains ``variant`` with training seed ``seed``."""
+    return out / variant / f"seed{seed}"
+
+
+def spec_seeds(spec: dict) -> list[int]:
+    return list(spec.get("seeds", [spec.get("seed", 0)]))
+
+
 def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: int, n_action_steps: int,
-                 max_steps: int = 500, workers: int = 2, command: str = "") -> dict:  # fmt: skip
+                 max_steps: int = 500, workers: int = 2, command: str = "",
+                 train_seed: int | None = None) -> dict:  # fmt: skip
     """results.json of ``out`` if it holds this protocol's evaluation of ``run``, else run it."""
     from trivla_min.evaluate import evaluate, repeats_note, write_results
 
@@ -73,7 +90,8 @@ def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: in
     t0 = time.perf_counter()
     summary, episodes_, _ = evaluate(run, tasks, episodes, seed, None, max_steps, workers, n_action_steps)
     meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes),
-            "wall_seconds": time.perf_counter() - t0, "workers": workers}  # fmt: skip
+            "wall_seconds": time.perf_counter() - t0, "workers": workers, "train_seed": train_seed,
+            "scene_protocol": "trivla_min.scenes v1"}  # fmt: skip
     write_results(out, summary, episodes_, meta)
     return {"meta": meta, **summary}
 
@@ -98,48 +116,77 @@ def _fmt_ms(r: dict) -> str:
     return f"{r['chunk_p50_ms']:.1f} / {r['chunk_p90_ms']:.1f}"
 
 
-def table(dirs: list[Path]) -> tuple[str, dict]:
+def table(dirs: list[Path], n_boot: int = 2000) -> tuple[str, dict]:
     """Markdown and JSON of the ablation directories ``dirs`` (each a ``trivla-min ablation``
     --out): one block of rows per directory, the paper's rows after them."""
+    from trivla_min import stats
     from trivla_min.policy import CHECKPOINT_KIND
+    from trivla_min.tasks import DIFFICULTY
     from trivla_min.utils import load_checkpoint
 
     blocks, lines, missing = [], [], []
-    lines += ["| data | variant | systems | success (95% CI; successes/episodes) | easy | middle | hard | "
-              "latency p50 / p90 ms (1 thread) | chunks/s | trainable params | frozen params | train min |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += ["| data | variant | systems | seeds | success (95% CI over seeds and scenes) | vs policy only, paired "
+              "(95% CI; P better) | easy | middle | hard | latency p50 / p90 ms (1 thread) | trainable params | "
+              "frozen params | train min per seed |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for d in dirs:
         spec = read_json(d / "ablation.json", what="ablation record")
-        rows = []
+        seeds = spec_seeds(spec)
+        eval_seed = spec.get("eval_seed", spec.get("seed", 0))
+        rows, runs_of = [], {}
         for v in spec["variants"]:
-            run = d / v
-            f_res = eval_dir(run, spec["suite"], spec["episodes_per_task"], spec["seed"], spec["n_action_steps"])
-            if not (f_res / "results.json").is_file() or not (run / "latency.json").is_file():
-                missing.append(f"{spec['data_label']} {v}")
+            have = []
+            for k in seeds:
+                run = run_dir(d, v, k)
+                f = eval_dir(run, spec["suite"], spec["episodes_per_task"], eval_seed, spec["n_action_steps"])
+                if (f / "results.json").is_file() and (f / "episodes.jsonl").is_file():
+                    have.append((k, run, f))
+                else:
+                    missing.append(f"{spec['data_label']} {v} seed {k}")
+            first = run_dir(d, v, seeds[0])
+            if not have or not (first / "latency.json").is_file():
+                if have:
+                    missing.append(f"{spec['data_label']} {v} latency")
                 continue
-            res = read_json(f_res / "results.json", what="evaluation results")
-            lat = read_json(run / "latency.json", what="latency record")
-            _, _, extra = load_checkpoint(run, CHECKPOINT_KIND)
-            o, g = res["overall"], res["per_difficulty"]
+            runs = [stats.load_run(f) for _, _, f in have]
+            runs_of[v] = runs
+            s = stats.success(runs, n_boot=n_boot)
+            lat = read_json(first / "latency.json", what="latency record")
+            _, _, extra = load_checkpoint(have[0][1], CHECKPOINT_KIND)
+            groups = {}
+            for g in ("easy", "middle", "hard"):
+                vals = [x for t, x in s["per_task"].items() if DIFFICULTY[t] == g]
+                if vals:
+                    groups[g] = sum(vals) / len(vals)
+            train_s = [load_checkpoint(run, CHECKPOINT_KIND)[2]["train_seconds"] for _, run, _ in have]
             row = {
                 "data": spec["data_label"], "variant": v, "systems": SYSTEMS[v],
-                "success": o["mean_over_tasks"], "ci95": o["ci95"],
-                "successes": o["successes"], "episodes": o["episodes"],
-                **{k: g[k]["success_rate"] for k in ("easy", "middle", "hard") if k in g},
+                "seeds": [k for k, _, _ in have], "success": s["success"], "ci95": s["ci95"],
+                "per_seed": s["per_seed"], "per_task": s["per_task"], "scenes_per_task": s["scenes_per_task"],
+                "episodes": sum(len(sc) for r in runs for sc in r["scenes"].values()),
+                **groups,
                 "latency_p50_ms": lat["chunk_p50_ms"], "latency_p90_ms": lat["chunk_p90_ms"],
                 "chunk_rate_hz": lat["chunk_rate_hz"], "action_rate_hz": lat["action_rate_hz"],
                 "parts_p50_ms": lat["parts_p50_ms"], "load_average_1min": lat.get("load_average_1min"),
                 "trainable_params": extra["params"], "frozen_params": lat["frozen_params"],
-                "train_seconds": extra["train_seconds"], "episodes_trained": extra["episodes"],
-                "eval_seconds": res["meta"].get("wall_seconds"),
+                "train_seconds": sum(train_s) / len(train_s), "episodes_trained": extra["episodes"],
             }  # fmt: skip
+            if v != "policy_only" and "policy_only" in runs_of:
+                try:
+                    row["vs_policy_only"] = stats.paired_difference(runs, runs_of["policy_only"], n_boot=n_boot)
+                except ValueError as e:  # evaluated on other scenes: say so rather than compare
+                    row["vs_policy_only_error"] = str(e)
             rows.append(row)
-            groups = " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in ("easy", "middle", "hard"))
+            pair = "-"
+            if "vs_policy_only" in row:
+                pd = row["vs_policy_only"]
+                pair = f"{pd['difference']:+.3f} ({pd['ci95'][0]:+.2f} to {pd['ci95'][1]:+.2f}; {pd['p_a_better']:.0%})"
+            g = " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in ("easy", "middle", "hard"))
             lines.append(
-                f"| {row['data']} | {v} | {row['systems']} | **{row['success']:.3f}** "
-                f"({row['ci95'][0]:.2f}-{row['ci95'][1]:.2f}; {row['successes']}/{row['episodes']}) | {groups} | "
-                f"{_fmt_ms(lat)} | {lat['chunk_rate_hz']:.1f} | {row['trainable_params'] / 1e6:.2f}M | "
-                f"{row['frozen_params'] / 1e6:.2f}M | {row['train_seconds'] / 60:.0f} |"
+                f"| {row['data']} | {v} | {row['systems']} | {len(have)} | **{row['success']:.3f}** "
+                f"({row['ci95'][0]:.2f}-{row['ci95'][1]:.2f}) | {pair} | {g} | {_fmt_ms(lat)} | "
+                f"{row['trainable_params'] / 1e6:.2f}M | {row['frozen_params'] / 1e6:.2f}M | "
+                f"{row['train_seconds'] / 60:.0f} |"
             )
         blocks.append({"dir": str(d), "spec": spec, "rows": rows})
     if missing:
@@ -155,12 +202,6 @@ def table(dirs: list[Path]) -> tuple[str, dict]:
             ratio = r["s2s3"]["latency_p50_ms"] / r["policy_only"]["latency_p50_ms"]
             lines.append(f"\n{b['spec']['data_label']}: overhead of System 2 + 3 over the policy alone "
                          f"{ratio:.1f}x (paper 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x).")  # fmt: skip
-        for a, bb in (("policy_only", "s3"), ("s3", "s2s3")):
-            if a in r and bb in r:
-                ds = r[bb]["success"] - r[a]["success"]
-                dt = r[bb]["latency_p50_ms"] - r[a]["latency_p50_ms"]
-                lines.append(f"- {b['spec']['data_label']}: {a} -> {bb}: success {ds:+.3f} for "
-                             f"{dt:+.1f} ms per chunk")  # fmt: skip
     return "\n".join(lines) + "\n", {"blocks": blocks, "paper": PAPER}
 
 
@@ -176,15 +217,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--batch-size", type=int)
-    p.add_argument("--seed", type=int, default=0, help="training and evaluation seed")
+    p.add_argument("--seeds", default="0", help="comma-separated training seeds, one trained policy each (e.g. 0,1,2)")
+    p.add_argument("--eval-seed", type=int, default=0, help="evaluation seed (the policy's flow noise), same for all")
     p.add_argument("--suite", default="mt10")
     p.add_argument("--tasks", help="comma-separated tasks instead of --suite")
-    p.add_argument("--episodes-per-task", type=int, default=20)
+    p.add_argument("--episodes-per-task", type=int, default=25, help="one distinct held-out scene each (up to 50)")
     p.add_argument("--n-action-steps", type=int, default=5, help="actions executed per chunk before re-planning")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--label", help="name of the data in the table (default: the dataset directory's name)")
     p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
+    p.add_argument("--record", type=Path, help="also write the table as a result record (trivla_min.record)")
     args = p.parse_args(argv)
 
     import torch
@@ -199,6 +242,12 @@ def main(argv: list[str] | None = None) -> int:
         if bad or not variants:
             raise ValueError(f"--variants: unknown {bad}; choose from {list(ROWS)}")
         tasks = resolve_tasks(None if args.tasks else args.suite, args.tasks)
+        try:
+            seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"--seeds takes comma-separated integers, got {args.seeds!r}") from None
+        if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+            raise ValueError(f"--seeds must list distinct non-negative integers, got {args.seeds!r}")
         if not (args.data / "index.json").is_file():
             raise FileNotFoundError(f"--data {args.data}: not a dataset (index.json missing); make it with make-demos")
     except (KeyError, ValueError, FileNotFoundError) as e:
@@ -209,43 +258,48 @@ def main(argv: list[str] | None = None) -> int:
     label = (args.label or args.data.name) + (f" x{args.fraction:g}" if args.fraction else "")
     spec = {"data": str(args.data.resolve()), "data_label": label, "video": str(args.video.resolve()),
             "vlm": str(args.vlm.resolve()), "variants": variants, "preset": args.preset, "fraction": args.fraction,
-            "train_overrides": overrides, "seed": args.seed, "suite": suite, "tasks": tasks,
+            "train_overrides": overrides, "eval_seed": args.eval_seed, "suite": suite, "tasks": tasks,
             "episodes_per_task": args.episodes_per_task, "n_action_steps": args.n_action_steps,
             "max_steps": args.max_steps,
             "command": "trivla-min ablation " + " ".join(argv if argv is not None else sys.argv[1:])}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     if (args.out / "ablation.json").is_file():
         old = read_json(args.out / "ablation.json", what="ablation record")
-        differ = [k for k in spec if k not in ("command", "variants", "data_label") and old.get(k) != spec[k]]
+        differ = [k for k in spec if k not in ("command", "variants", "data_label", "seeds") and old.get(k) != spec[k]]
         if differ:
             what = ", ".join(f"{k}: {old.get(k)!r} there, {spec[k]!r} now" for k in differ)
             print(f"error: {args.out} holds an ablation with other settings ({what}); choose a new --out",
                   file=sys.stderr)  # fmt: skip
             return 2
         spec["variants"] = [v for v in ROWS if v in set(old["variants"]) | set(variants)]
+        seeds = sorted(set(spec_seeds(old)) | set(seeds))
+    spec["seeds"] = seeds
     atomic_write_json(args.out / "ablation.json", spec)
     t_all = time.perf_counter()
     try:
         for v in variants:
-            run = args.out / v
-            cfg = train_config(args.preset, variant=v, fraction=args.fraction, seed=args.seed, **overrides)
-            print(f"\n== {v}: train (or load) {run}", flush=True)
-            if v == "policy_only":
-                train(args.data, run, cfg)
-            else:
-                vlm = args.vlm if v in ("s2s3", "full") else None
-                train_with_sources(args.data, run, cfg, video=args.video, vlm=vlm)
-            print(f"== {v}: evaluate on {suite}, {args.episodes_per_task} episodes per task", flush=True)
-            out = eval_dir(run, suite, args.episodes_per_task, args.seed, args.n_action_steps)
-            command = (f"trivla-min eval --ckpt {run} --{'tasks' if args.tasks else 'suite'} "
-                       f"{args.tasks or suite} --episodes-per-task {args.episodes_per_task} --seed {args.seed} "
-                       f"--n-action-steps {args.n_action_steps} --max-steps {args.max_steps} --out {out}")  # fmt: skip
-            res = eval_or_load(run, out, tasks, args.episodes_per_task, args.seed, args.n_action_steps,
-                               args.max_steps, args.workers, command)  # fmt: skip
-            o = res["overall"]
-            print(f"   {v}: success {o['mean_over_tasks']:.3f} ({o['ci95'][0]:.2f}-{o['ci95'][1]:.2f})", flush=True)
-            lat = latency_or_load(run, args.n_action_steps, retime=args.retime)
-            print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
+            for k in seeds:
+                run = run_dir(args.out, v, k)
+                cfg = train_config(args.preset, variant=v, fraction=args.fraction, seed=k, **overrides)
+                print(f"\n== {v} seed {k}: train (or load) {run}", flush=True)
+                if v == "policy_only":
+                    train(args.data, run, cfg)
+                else:
+                    vlm = args.vlm if v in ("s2s3", "full") else None
+                    train_with_sources(args.data, run, cfg, video=args.video, vlm=vlm)
+                print(f"== {v} seed {k}: evaluate on {suite}, {args.episodes_per_task} episodes per task", flush=True)
+                out = eval_dir(run, suite, args.episodes_per_task, args.eval_seed, args.n_action_steps)
+                command = (f"trivla-min eval --ckpt {run} --{'tasks' if args.tasks else 'suite'} "
+                           f"{args.tasks or suite} --episodes-per-task {args.episodes_per_task} "
+                           f"--seed {args.eval_seed} --n-action-steps {args.n_action_steps} "
+                           f"--max-steps {args.max_steps} --out {out}")  # fmt: skip
+                res = eval_or_load(run, out, tasks, args.episodes_per_task, args.eval_seed, args.n_action_steps,
+                                   args.max_steps, args.workers, command, train_seed=k)  # fmt: skip
+                o = res["overall"]
+                print(f"   {v} seed {k}: success {o['mean_over_tasks']:.3f}", flush=True)
+                if k == seeds[0]:
+                    lat = latency_or_load(run, args.n_action_steps, retime=args.retime)
+                    print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -254,6 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out / "table4.json", js)
     print("\n" + md)
     print(f"wrote {args.out / 'table4.md'} and table4.json ({time.perf_counter() - t_all:.0f} s)")
+    if args.record:
+        from trivla_min.record import write_record
+
+        print(f"recorded {write_record(args.record, 'ablation', js, spec['command'])}")
     return 0
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -128,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="cpu", choices=["tiny", "cpu"])
     p.add_argument("--systems", default="fast", choices=["fast", "cpu"],
                    help="System 2/3 presets: fast (the shipped checkpoints) or cpu (the earlier ones)")  # fmt: skip
+    p.add_argument("--record", type=Path, help="write a result record (trivla_min.record), e.g. results/X.json")
     from trivla_min.distributed import add_runtime_args, resolve_device
 
     add_runtime_args(p)
@@ -164,18 +166,15 @@ def main(argv: list[str] | None = None) -> int:
         ratio = full[0]["chunk_p50_ms"] / base[0]["chunk_p50_ms"]
         print(f"overhead of System 2 + 3 over the policy alone (one thread, p50): {ratio:.1f}x "
               f"(paper: 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x on an H100)")  # fmt: skip
-    print_json_line(
-        {
-            "bench": "policy",
-            "preset": args.preset,
-            "systems": args.systems,
-            "n": args.n,
-            "device": str(device),
-            "dtype": args.dtype,
-            "machine": machine_info(),
-            "results": results,
-        }  # fmt: skip
-    )
+    figures = {"bench": "policy", "preset": args.preset, "systems": args.systems, "n": args.n,
+               "device": str(device), "dtype": args.dtype, "machine": machine_info(), "target_ms": TARGET_MS,
+               "results": results}  # fmt: skip
+    print_json_line(figures)
+    if args.record:
+        from trivla_min.record import write_record
+
+        command = "python -m trivla_min.bench policy " + " ".join(argv if argv is not None else sys.argv[2:])
+        print(f"recorded {write_record(args.record, 'bench_policy', figures, command)}")
     return 0
 
 

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "checkpoints": ("trivla_min.checkpoints", "verify the shipped checkpoints, or ship a trained policy"),
     "train-policy": ("trivla_min.policy_train", "train System 1 on frozen System 2 + 3 features"),
     "eval": ("trivla_min.evaluate", "closed-loop MetaWorld evaluation of a trained policy"),
+    "compare": ("trivla_min.stats", "success with bootstrap intervals over scenes and seeds; paired A - B"),
     "eval-chains": ("trivla_min.chain_eval", "5-subtask chains in one scene: CALVIN's average length"),
     "ablation": ("trivla_min.ablation", "the paper's Table 4: train, evaluate and time the three variants"),
     "reproduce": ("trivla_min.reproduce", "the end-to-end mini reproduction (README's main job)"),

@@ -20,8 +20,10 @@ are the only cue where the goal is.
 Variations: MetaWorld gives 50 goal/object variations per task (``metaworld.MT1(name, seed)``).
 We fix that seed (:data:`VARIATION_SEED`) so the 50 are the same everywhere, and split them:
 :data:`TRAIN_VARIATIONS` (0-39) for demonstrations, :data:`EVAL_VARIATIONS` (40-49) held out for
-closed-loop evaluation. Physics and rendering are deterministic: the same variation and the same
-actions give the same episode, bit for bit.
+closed-loop evaluation. Ids 50-99 are *fresh* held-out scenes drawn by MetaWorld's own reset,
+seeded, and checked disjoint from training (:mod:`trivla_min.scenes`); the evaluation runs
+:func:`trivla_min.scenes.eval_scenes`. Physics and rendering are deterministic: the same
+variation and the same actions give the same episode, bit for bit.
 
 Rendering: one ``mujoco.Renderer`` per env (several envs sharing gymnasium's ``env.render()``
 corrupt each other's images, MetaWorld issue 448), shadows, multisampling and reflections off:
@@ -45,7 +47,8 @@ import numpy as np  # noqa: E402
 from trivla_min.tasks import DIFFICULTY, canonical_task_name, task_family  # noqa: E402
 
 VARIATION_SEED = 0  # seed of metaworld.MT1: fixes which 50 variations exist for every task
-N_VARIATIONS = 50
+N_VARIATIONS = 50  # MetaWorld's own; scene ids 50..99 are fresh held-out ones (trivla_min.scenes)
+N_SCENES = 100
 TRAIN_VARIATIONS = tuple(range(0, 40))
 EVAL_VARIATIONS = tuple(range(40, 50))
 SUPPORTED_IMAGE_SIZES = (64, 96, 128, 224)
@@ -199,12 +202,13 @@ class MetaWorldEnv(TwoViewObservations):
     # -- episode ---------------------------------------------------------------------------
 
     def reset(self, variation: int = 0, seed: int | None = None, instruction: str | None = None):
-        """Start an episode in ``variation`` (0..49). ``seed`` seeds the env's own generator
+        """Start an episode in ``variation`` (0..49 MetaWorld's, 50..99 fresh held-out scenes of
+        :mod:`trivla_min.scenes`). ``seed`` seeds the env's own generator
         (MetaWorld draws nothing from it once a variation is set; it is kept for the record).
         Returns ``(obs, info)``."""
         self._check_open()
-        if not isinstance(variation, (int, np.integer)) or not 0 <= variation < N_VARIATIONS:
-            raise ValueError(f"variation must be an int in 0..{N_VARIATIONS - 1}, got {variation!r}")
+        if not isinstance(variation, (int, np.integer)) or not 0 <= variation < N_SCENES:
+            raise ValueError(f"variation must be an int in 0..{N_SCENES - 1}, got {variation!r}")
         if instruction is None:
             from trivla_min.language import canonical_instruction
 
@@ -213,7 +217,12 @@ class MetaWorldEnv(TwoViewObservations):
             raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
         self.variation = int(variation)
         self.instruction = instruction
-        self._env.set_task(self._tasks[self.variation])
+        if self.variation < N_VARIATIONS:
+            self._env.set_task(self._tasks[self.variation])
+        else:
+            from trivla_min.scenes import scene_task
+
+            self._env.set_task(scene_task(self.task, self.variation))
         if seed is not None:
             self._env.seed(int(seed))
         raw, _ = self._env.reset()

@@ -6,11 +6,14 @@
     trivla-min eval --ckpt runs/s2s3 --suite mt10     # re-attaches the System 2/3 runs it recorded
 
 Protocol (a pure function of the command line):
-- episode i of a task runs variation ``EVAL_VARIATIONS[i % 10]`` (40..49, never in training
-  demos) with episode seed ``derive_seed(seed, task, i)``, which also seeds the policy's flow
-  noise. With more than 10 episodes per task the 10 held-out variations repeat with new seeds:
-  MetaWorld is deterministic given the variation, so a repeat differs only through the
-  policy's noise (flow sampling); repeats measure the policy's stochasticity, not new scenes.
+- episode i of a task runs scene ``eval_scenes(task)[i % 50]`` (trivla_min.scenes: MetaWorld's
+  held-out variations 40-49 that are disjoint from training, then fresh seeded placements, ids
+  50-99, checked disjoint from training; never in any demonstration) with episode seed
+  ``derive_seed(seed, task, i)``, which also seeds the policy's flow noise. Up to 50 episodes
+  per task, every episode is a distinct scene; beyond that the scenes repeat with new seeds, and
+  since MetaWorld is deterministic given the scene, a repeat differs only through the policy's
+  noise. ``trivla-min compare`` (trivla_min.stats) averages repeats per scene before its
+  bootstrap over scenes and training seeds, and pairs two variants on the same scenes.
 - instruction: the canonical one, or with ``--instructions FILE.json`` ({task: [phrasing, ...]})
   the phrasings round-robin over episodes (phrasing ``i % len``); ``--instructions heldout``
   uses the two paraphrases per task that no demonstration was labelled with.
@@ -61,15 +64,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def plan_episodes(task: str, episodes: int, seed: int, phrasings: list[str] | None = None) -> list[dict]:
     """(variation, seed, instruction) of each episode of a task; see the module docstring."""
-    from trivla_min.env import EVAL_VARIATIONS
     from trivla_min.language import canonical_instruction
+    from trivla_min.scenes import eval_scenes
 
     phrasings = phrasings or [canonical_instruction(task)]
+    scenes = eval_scenes(task)
     return [
         {
             "task": task,
             "episode": i,
-            "variation": int(EVAL_VARIATIONS[i % len(EVAL_VARIATIONS)]),
+            "variation": int(scenes[i % len(scenes)]),
             "seed": derive_seed(seed, task, i),
             "instruction": phrasings[i % len(phrasings)],
         }
@@ -203,7 +207,7 @@ def markdown(summary: dict, meta: dict) -> str:
         f"# Closed-loop evaluation: {meta['ckpt']}",
         "",
         f"Command: `{meta['command']}`  ",
-        f"{meta['episodes_per_task']} episodes per task on held-out variations 40-49 (seed {meta['seed']}, "
+        f"{meta['episodes_per_task']} episodes per task on held-out scenes (trivla_min.scenes; seed {meta['seed']}, "
         f"n_action_steps {meta['n_action_steps']}, max {meta['max_steps']} steps); {meta['note']}",
         "",
         "| task | group | success | 95% CI | mean steps (successes) |",
@@ -298,9 +302,14 @@ def write_results(out: str | Path, summary: dict, episodes: list[dict], meta: di
 
 
 def repeats_note(episodes_per_task: int) -> str:
-    if episodes_per_task > 10:
-        return "the 10 held-out variations repeat with new seeds, so repeats differ only by the policy's flow noise"
-    return "each episode a distinct held-out variation"
+    from trivla_min.scenes import N_EVAL_SCENES
+
+    if episodes_per_task > N_EVAL_SCENES:
+        return (
+            f"the {N_EVAL_SCENES} held-out scenes repeat with new seeds, so repeats differ only by the policy's "
+            "flow noise (trivla-min compare averages them per scene)"
+        )
+    return "each episode a distinct held-out scene"
 
 
 def _load_instructions(path: Path, tasks: list[str]) -> dict:
@@ -340,6 +349,14 @@ def _viewers():
     return record_rrd, export_html
 
 
+def _train_seed(ckpt: Path) -> int | None:
+    """The training seed recorded in a policy checkpoint (None for an older one)."""
+    from trivla_min.utils import read_json
+
+    return ((read_json(Path(ckpt) / "model.json", what="policy checkpoint").get("extra") or {}).get("train_config")
+            or {}).get("seed")  # fmt: skip
+
+
 def _sources_used(ckpt: Path, video: Path | None, vlm: Path | None) -> dict:
     """{kind: resolved run directory} of the System 2/3 runs the evaluated policy ran with."""
     from trivla_min.policy import CHECKPOINT_KIND
@@ -367,6 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record-rrd", type=Path, help="record the first episode as a rerun .rrd")
     p.add_argument("--record-html", type=Path, help="record the first episode as a viser HTML page")
     p.add_argument("--out", type=Path, help="results directory (default: CKPT/eval_<tasks>_s<seed>)")
+    p.add_argument("--record", type=Path, help="also write a result record (trivla_min.record), e.g. results/X.json")
     p.add_argument("--video", type=Path,
                    help="System 3 (run or diffusers SVD dir) overriding the checkpoint's own")  # fmt: skip
     p.add_argument("--vlm", type=Path,
@@ -409,9 +427,16 @@ def main(argv: list[str] | None = None) -> int:
             "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
             "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
             "instructions": str(args.instructions) if args.instructions else "canonical",
+            "train_seed": _train_seed(args.ckpt), "scene_protocol": "trivla_min.scenes v1",
             "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip
     md = write_results(out, summary, episodes, meta)
     print(md)
+    if args.record:
+        from trivla_min.record import write_record
+
+        keep = ("task", "episode", "variation", "seed", "instruction", "success", "steps")
+        figures = {"meta": meta, **summary, "episodes": [{k: e[k] for k in keep} for e in episodes]}
+        print(f"recorded {write_record(args.record, 'eval', figures, command)}")
     if recorders is not None and log is not None:
         record_rrd, export_html = recorders
         if args.record_rrd:

@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--heldout-slots", type=int, default=1, help="last slots of each task scored (default 1)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, help="write the results as JSON")
+    p.add_argument("--record", type=Path, help="write a result record (trivla_min.record), e.g. results/X.json")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     for d in a.data:
@@ -122,6 +123,13 @@ def main(argv: list[str] | None = None) -> int:
                       f"{facts}", flush=True)  # fmt: skip
     if a.out:
         atomic_write_json(a.out, result)
+    if a.record:
+        from trivla_min.record import write_record
+
+        result["inputs"] = {"video": str(a.video) if a.video else None, "vlm": str(a.vlm) if a.vlm else None,
+                            "data": [str(d) for d in a.data], "heldout_slots": a.heldout_slots}  # fmt: skip
+        command = "python -m trivla_min.probes_prior " + " ".join(map(str, argv if argv is not None else sys.argv[1:]))
+        print(f"recorded {write_record(a.record, 'prior_probes', result, command)}")
     return 0
 
 

@@ -210,11 +210,13 @@ def stage_ablation(p: ReproPreset, run: Path, workers: int) -> dict:
 def stage_report(p: ReproPreset, run: Path, workers: int, summary: dict | None = None) -> dict:
     from runpy import run_path
 
-    from trivla_min.ablation import eval_dir
+    from trivla_min.ablation import eval_dir, run_dir, spec_seeds
 
     spec = read_json(run / "ablation" / "ablation.json", what="ablation record")
-    results = [eval_dir(run / "ablation" / v, spec["suite"], spec["episodes_per_task"], spec["seed"],
-                        spec["n_action_steps"]) / "results.json" for v in spec["variants"]]  # fmt: skip
+    seed0 = spec_seeds(spec)[0]
+    results = [eval_dir(run_dir(run / "ablation", v, seed0), spec["suite"], spec["episodes_per_task"],
+                        spec.get("eval_seed", 0), spec["n_action_steps"]) / "results.json"
+               for v in spec["variants"]]  # fmt: skip
     fig = run / "figures" / "policy_eval.png"
     run_path(str(repo_root() / "figures" / "policy_eval.py"), run_name="fig")["main"](
         [*map(str, results), "--labels", *spec["variants"], "--out", str(fig)]

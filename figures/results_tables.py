@@ -1,0 +1,210 @@
+"""Tables drawn from result records (``results/*.json``, trivla_min.record) and nothing else.
+
+Each generator takes record names (file stems under ``results/``) and returns Markdown. The docs
+hold generated tables between markers that name the generator and its arguments::
+
+    <!-- results: eval_table eval_policy_only_mt10_e25 eval_policy_full_mt10_e25 -->
+    ...generated Markdown...
+    <!-- /results -->
+
+``python -m figures --docs`` rewrites every marked block; tests/test_docs_results.py fails when a
+block differs from what the records give, so a number in the docs cannot drift from its record.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from trivla_min.record import read_record
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "results"
+MARKER = re.compile(r"<!-- results: (?P<args>[^>]+?) -->\n(?P<body>.*?)<!-- /results -->", re.S)
+
+
+def load(name: str, results: Path = RESULTS, kind: str | None = None) -> dict:
+    path = results / f"{name}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no result record {path} (the docs name it; rerun its command with --record)")
+    return read_record(path, kind)
+
+
+def _label(rec: dict, name: str) -> str:
+    return rec["figures"].get("meta", {}).get("label") or name
+
+
+def _machine(rec: dict) -> str:
+    p = rec["provenance"]
+    m = p.get("machine", {})
+    load = f"{p['load_average'][0]:.1f}" if p.get("load_average") else "not recorded"
+    return (f"{m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, {p.get('threads', '?')} torch thread(s), "
+            f"load {load}, {p.get('date', '?')[:10]}, "
+            f"commit {str(p.get('commit'))[:7]}{'+' if p.get('dirty') else ''}")  # fmt: skip
+
+
+def eval_table(*names: str, results: Path = RESULTS) -> str:
+    """Per-task success of evaluation records side by side, difficulty means, the mean over tasks
+    with its bootstrap interval over scenes (trivla_min.stats), and each record's command."""
+    from trivla_min import stats
+    from trivla_min.tasks import DIFFICULTY
+
+    recs = [load(n, results, "eval") for n in names]
+    runs = [stats.load_run(results / f"{n}.json") for n in names]
+    tasks = recs[0]["figures"]["meta"]["tasks"]
+    head = "| task | group | " + " | ".join(_label(r, n) for r, n in zip(recs, names)) + " |"
+    lines = [head, "|---|---|" + "---|" * len(recs)]
+    for t in tasks:
+        cells = []
+        for r in recs:
+            v = r["figures"]["per_task"].get(t)
+            cells.append("-" if v is None else f"{v['successes']}/{v['episodes']}")
+        lines.append(f"| {t} | {DIFFICULTY[t]} | " + " | ".join(cells) + " |")
+    for g in ("easy", "middle", "hard"):
+        cells = []
+        for r in recs:
+            v = r["figures"]["per_difficulty"].get(g)
+            cells.append("-" if v is None else f"{v['success_rate']:.2f}")
+        lines.append(f"| *{g}* | | " + " | ".join(cells) + " |")
+    cells = []
+    for run in runs:
+        s = stats.success([run], n_boot=2000)
+        cells.append(f"**{s['success']:.3f}** ({s['ci95'][0]:.2f}-{s['ci95'][1]:.2f})")
+    lines.append("| **mean over tasks** (95% CI over scenes) | | " + " | ".join(cells) + " |")
+    cells = [f"{r['figures']['latency_ms']['chunk']['p50_ms']:.1f}" if "chunk" in r["figures"]["latency_ms"] else "-"
+             for r in recs]  # fmt: skip
+    lines.append("| chunk p50 ms in the evaluation (1 thread) | | " + " | ".join(cells) + " |")
+    lines.append("")
+    for r, n in zip(recs, names):
+        lines.append(f"- {_label(r, n)} (`results/{n}.json`): `{r['provenance']['command']}`; {_machine(r)}")
+    return "\n".join(lines) + "\n"
+
+
+def compare_table(*names: str, results: Path = RESULTS) -> str:
+    """Paired comparisons (``trivla-min compare --record``): A, B, A - B with intervals."""
+    lines = ["| A | B | A | B | A - B, paired on the same scenes (95% CI) | A better in | seeds A / B |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for n in names:
+        f = load(n, results, "compare")["figures"]
+        sa, sb, d = f["success_a"], f["success_b"], f["paired"]
+        a, b = (", ".join(Path(x).stem for x in f[k]) for k in ("a", "b"))
+        lines.append(f"| {a} | {b} | {sa['success']:.3f} ({sa['ci95'][0]:.2f}-{sa['ci95'][1]:.2f}) | "
+                     f"{sb['success']:.3f} ({sb['ci95'][0]:.2f}-{sb['ci95'][1]:.2f}) | **{d['difference']:+.3f}** "
+                     f"({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f}) | {d['p_a_better']:.0%} of replicates | "
+                     f"{d['n_seeds'][0]} / {d['n_seeds'][1]} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _video_r2(rows: list[dict], features: str, target: str, k: int) -> float:
+    return next(r["r2"] for r in rows if r["features"] == features and r["target"] == target and r["k"] == k)
+
+
+def probes_video(*names: str, results: Path = RESULTS) -> str:
+    """System 3 probe R^2 (F_p / clean latent) of several prior-probe records per probe set, target
+    and horizon; the first record's random-init baseline in the last column."""
+    recs = [load(n, results, "prior_probes") for n in names]
+    base = recs[0]["figures"]["video"]
+    head = " | ".join(f"{n}: F_p / clean" for n in names)
+    lines = [
+        f"| probe set | target | k | {head} | random init: F_p / clean |",
+        "|---|---|---|" + "---|" * (len(recs) + 1),
+    ]
+    for probe_set in base:
+        for target in ("hand", "object"):
+            for k in (4, 8, 16):
+                cells = []
+                for r in recs:
+                    rows = r["figures"]["video"].get(probe_set, {}).get("pretrained")
+                    cells.append("-" if rows is None else
+                                 f"{_video_r2(rows, 'one_step', target, k):.2f} / "
+                                 f"{_video_r2(rows, 'clean_latent', target, k):.2f}")  # fmt: skip
+                rnd = base[probe_set]["random_init"]
+                cells.append(
+                    f"{_video_r2(rnd, 'one_step', target, k):.2f} / {_video_r2(rnd, 'clean_latent', target, k):.2f}"
+                )
+                lines.append(f"| {probe_set} | {target} | {k} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for r, n in zip(recs, names):
+        lines.append(f"- `results/{n}.json`: `{r['provenance']['command']}`; {_machine(r)}")
+    return "\n".join(lines) + "\n"
+
+
+def probes_vlm(*names: str, results: Path = RESULTS) -> str:
+    """System 2 caption retrieval and fact accuracies (pretrained / random init, chance)."""
+    facts = ("task", "where", "gripper", "hand", "phase")
+    lines = ["| record | probe set | candidates | top-1 (chance) | " + " | ".join(facts) + " |",
+             "|---|---|---|---|" + "---|" * len(facts)]  # fmt: skip
+    for n in names:
+        rec = load(n, results, "prior_probes")
+        for probe_set, d in rec["figures"]["vlm"].items():
+            p, r = d["pretrained"], d["random_init"]
+            cells = [f"{p['fact_' + f]:.2f} / {r['fact_' + f]:.2f} ({p['chance_' + f]:.2f})" for f in facts]
+            lines.append(f"| {n} | {probe_set} | {p['candidates']} | {p['top1']:.3f} / {r['top1']:.3f} "
+                         f"({p['chance_top1']:.4f}) | " + " | ".join(cells) + " |")  # fmt: skip
+    lines.append("")
+    lines.append("Each cell: pretrained / the same architecture with random weights (chance).")
+    return "\n".join(lines) + "\n"
+
+
+def bench_policy(*names: str, results: Path = RESULTS) -> str:
+    """Chunk latency p50/p90 per variant and its parts (``bench policy --record``)."""
+    lines = ["| record | variant | threads | chunk p50 / p90 ms | min ms | parts p50 ms |", "|---|---|---|---|---|---|"]
+    for n in names:
+        rec = load(n, results, "bench_policy")
+        for r in rec["figures"]["results"]:
+            if not r.get("available"):
+                continue
+            parts = ", ".join(f"{k} {v:.1f}" for k, v in r["parts_p50_ms"].items())
+            lines.append(f"| {n} | {r['variant']} | {r['threads']} | {r['chunk_p50_ms']:.1f} / "
+                         f"{r['chunk_p90_ms']:.1f} | {r['chunk_min_ms']:.1f} | {parts} |")  # fmt: skip
+        lines.append("")
+        lines.append(f"- `results/{n}.json`: `{rec['provenance']['command']}`; {_machine(rec)}; target "
+                     f"{rec['figures'].get('target_ms', 28):.0f} ms p50 for the full system")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def scenes_table(name: str, results: Path = RESULTS) -> str:
+    """The evaluation scenes per task (``python -m trivla_min.scenes --record``)."""
+    rec = load(name, results, "scenes")
+    f = rec["figures"]
+    lines = ["| task | d_min (mm) | MetaWorld held-out 40-49 kept | fresh | nearest training placement, mm "
+             "(min / median) | expert solves |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in f["tasks"]:
+        d = sorted(1000 * x for x in r["min_distance_to_training"])
+        fresh = sum(s >= 50 for s in r["scenes"])
+        ok = r.get("expert_success")
+        lines.append(f"| {r['task']} | {1000 * r['d_min']:.1f} | {len(r['scenes']) - fresh} | {fresh} | "
+                     f"{d[0]:.1f} / {d[len(d) // 2]:.1f} | {f'{sum(ok)}/{len(ok)}' if ok else '-'} |")  # fmt: skip
+    lines += ["", f"- `results/{name}.json`: `{rec['provenance']['command']}`; {_machine(rec)}"]
+    return "\n".join(lines) + "\n"
+
+
+GENERATORS = {"scenes_table": scenes_table, "eval_table": eval_table, "compare_table": compare_table,
+              "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
+
+
+def render(args: str, results: Path = RESULTS) -> str:
+    name, *rest = args.split()
+    if name not in GENERATORS:
+        raise ValueError(f"unknown results generator {name!r}; known: {sorted(GENERATORS)}")
+    return GENERATORS[name](*rest, results=results)
+
+
+def doc_files() -> list[Path]:
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def regenerate(text: str, results: Path = RESULTS) -> str:
+    """``text`` with every marked block replaced by what the records give."""
+    return MARKER.sub(lambda m: f"<!-- results: {m['args']} -->\n{render(m['args'], results)}<!-- /results -->", text)
+
+
+def stale_blocks(results: Path = RESULTS) -> list[str]:
+    """``file: generator args`` of every marked block that differs from what the records give."""
+    out = []
+    for f in doc_files():
+        text = f.read_text(encoding="utf-8")
+        for m in MARKER.finditer(text):
+            if render(m["args"], results) != m["body"]:
+                out.append(f"{f.relative_to(ROOT)}: {m['args']}")
+    return out

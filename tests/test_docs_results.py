@@ -1,0 +1,62 @@
+"""Numbers in the docs come from result records: generated blocks match results/, records parse,
+and python -m figures draws from results/ alone."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from figures import results_tables as rt
+from trivla_min.record import SCHEMA, read_record, write_record
+
+
+def test_every_record_in_results_parses():
+    files = sorted(rt.RESULTS.glob("*.json"))
+    assert files, "results/ holds no records"
+    for f in files:
+        rec = read_record(f)
+        assert rec["provenance"].get("command"), f"{f.name}: no command"
+        assert rec["provenance"].get("machine"), f"{f.name}: no machine"
+
+
+def test_generated_blocks_in_the_docs_match_the_records():
+    stale = rt.stale_blocks()
+    assert not stale, f"stale generated tables (run python -m figures --docs): {stale}"
+
+
+def test_a_changed_number_is_caught(tmp_path):
+    """Regenerating replaces an edited number, so the staleness check cannot pass by accident."""
+    row = {"available": True, "variant": "full", "threads": 1, "chunk_p50_ms": 30.0, "chunk_p90_ms": 33.0,
+           "chunk_min_ms": 29.0, "parts_p50_ms": {"head": 8.0}}  # fmt: skip
+    prov = {"command": "x", "machine": {"cpu": "c"}, "threads": 1, "load_average": [0.5], "date": "d"}
+    rec = {"schema": SCHEMA, "kind": "bench_policy", "provenance": prov, "figures": {"results": [row]}}
+    (tmp_path / "r.json").write_text(json.dumps(rec))
+    good = rt.regenerate("<!-- results: bench_policy r -->\n\n<!-- /results -->", tmp_path)
+    assert "30.0 / 33.0" in good
+    assert rt.regenerate(good.replace("30.0 / 33.0", "25.0 / 33.0"), tmp_path) == good
+    with pytest.raises(ValueError, match="unknown results generator"):
+        rt.render("no_such_table r", tmp_path)
+    with pytest.raises(FileNotFoundError, match="rerun its command with --record"):
+        rt.render("bench_policy missing", tmp_path)
+
+
+def test_record_roundtrip_and_refusals(tmp_path):
+    p = write_record(tmp_path / "x.json", "eval", {"a": 1}, command="trivla-min eval ...")
+    rec = read_record(p, "eval")
+    assert rec["figures"] == {"a": 1} and rec["provenance"]["date"] and "cpu_count" in rec["provenance"]["machine"]
+    with pytest.raises(ValueError, match="expected 'compare'"):
+        read_record(p, "compare")
+    (tmp_path / "y.json").write_text('{"kind": "eval"}')
+    with pytest.raises(ValueError, match="not a trivla-min result record"):
+        read_record(tmp_path / "y.json")
+    with pytest.raises(ValueError, match=".json"):
+        write_record(tmp_path / "z.txt", "eval", {})
+
+
+def test_figures_command_draws_from_records_alone(tmp_path):
+    from figures.__main__ import main
+
+    assert main(["--out", str(tmp_path)]) == 0
+    assert any(tmp_path.glob("*.png"))
+    assert main(["--check"]) == 0
