@@ -181,3 +181,14 @@ def test_s2s3_train_and_eval_reattach_sources(tiny_dataset, tiny_sources, tmp_pa
         assert rc == 0  # --vlm override
     finally:
         moved.rename(vlm)
+
+
+@pytest.mark.slow
+def test_eval_suite_chains_runs_a_policy_on_the_chain_set(tiny_ckpt, tmp_path):
+    """`trivla-min eval --suite chains`: the first N evaluation chains of the long-horizon set,
+    the policy acting in the chain scene, scored by average length (trivla_min.chain_eval)."""
+    out = tmp_path / "chains"
+    assert ev.main(["--ckpt", str(tiny_ckpt), "--suite", "chains", "--episodes-per-task", "1", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["chains"] == 1 and 0.0 <= res["avg_len"] <= 5.0 and res["meta"]["instructions"] == "canonical"
+    assert res["meta"]["command"].startswith("trivla-min eval --ckpt")

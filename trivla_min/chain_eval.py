@@ -215,6 +215,42 @@ def record_first(agent, chain: dict, args: argparse.Namespace, image_size: int) 
     return record_rrd(steps, record, args.record_rrd)
 
 
+def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1000, starts: int | None = None,
+        seed: int = 0, budget: int = DEFAULT_BUDGET, instructions: str = "canonical", action_noise: float = 0.0,
+        record_rrd: Path | None = None) -> dict:  # fmt: skip
+    """Evaluate ``agent`` on the first ``chains`` evaluation chains (or ``starts`` random starts per
+    subtask), write OUT/results.{json,md} and chains.jsonl, optionally record the first chain."""
+    from trivla_min.chain_tasks import sample_chains, subtask_starts
+
+    todo = subtask_starts(starts, seed) if starts else sample_chains(chains, seed, "eval")
+    t0 = time.perf_counter()
+    summary, records = evaluate_chains(agent, todo, budget, instructions, render=render, image_size=size)
+    if starts:  # one subtask per "chain": only the per-subtask table means anything
+        summary["mode"] = f"{starts} random starts per subtask"
+    meta = {"agent": agent.name, "command": command, "seed": seed, "budget": budget, "instructions": instructions,
+            "action_noise": action_noise, "wall_seconds": time.perf_counter() - t0}  # fmt: skip
+    print(write_results(out, summary, records, meta))
+    print(f"wrote {out}/results.json, results.md, chains.jsonl")
+    if record_rrd:
+        ns = argparse.Namespace(budget=budget, instructions=instructions, record_rrd=record_rrd)
+        print(f"recorded {record_first(agent, todo[0], ns, size)}")
+    return summary
+
+
+def policy_agent(ckpt: Path):
+    """(agent, render, image size) of a trained policy with its System 2/3 re-attached."""
+    if not (Path(ckpt) / "model.json").is_file():
+        raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing)")
+    import torch
+
+    from trivla_min.policy import load_policy_with_sources
+
+    torch.set_num_threads(1)
+    policy = load_policy_with_sources(str(Path(ckpt).resolve()))
+    policy.eval()
+    return PolicyAgent(policy, name=str(ckpt)), True, policy.config.image_size
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min eval-chains", description=__doc__.split("\n\n")[0])
     g = p.add_mutually_exclusive_group(required=True)
@@ -230,8 +266,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="results directory (default: runs/chains_<agent>_s<seed>)")
     p.add_argument("--record-rrd", type=Path, help="also record the first chain, rendered, as a rerun .rrd")
     args = p.parse_args(argv)
-    from trivla_min.chain_tasks import sample_chains, subtask_starts
-
     if args.chains < 1 or args.budget < 1:
         print("error: --chains and --budget must be at least 1", file=sys.stderr)
         return 2
@@ -240,34 +274,16 @@ def main(argv: list[str] | None = None) -> int:
             agent, render, size = ExpertAgent(args.action_noise), False, 64
             agent.name = f"expert (action noise {args.action_noise})"
         else:
-            if not (args.ckpt / "model.json").is_file():
-                raise FileNotFoundError(f"no finished policy in {args.ckpt} (model.json missing)")
-            import torch
-
-            from trivla_min.policy import load_policy_with_sources
-
-            torch.set_num_threads(1)
-            policy = load_policy_with_sources(str(args.ckpt.resolve()))
-            policy.eval()
-            agent, render, size = PolicyAgent(policy, name=str(args.ckpt)), True, policy.config.image_size
+            agent, render, size = policy_agent(args.ckpt)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    chains = subtask_starts(args.starts, args.seed) if args.starts else sample_chains(args.chains, args.seed, "eval")
-    t0 = time.perf_counter()
-    summary, records = evaluate_chains(agent, chains, args.budget, args.instructions, render=render, image_size=size)
-    if args.starts:  # one subtask per "chain": only the per-subtask table means anything
-        summary["mode"] = f"{args.starts} random starts per subtask"
+    command = "trivla-min eval-chains " + " ".join(argv if argv is not None else sys.argv[1:])
     tag = ("expert" if args.expert else args.ckpt.name) + ("_starts" if args.starts else "")
     out = args.out or Path("runs") / f"chains_{tag}_n{args.action_noise}_s{args.seed}"
-    command = "trivla-min eval-chains " + " ".join(argv if argv is not None else sys.argv[1:])
-    meta = {"agent": agent.name, "command": command,
-            "seed": args.seed, "budget": args.budget, "instructions": args.instructions,
-            "action_noise": args.action_noise, "wall_seconds": time.perf_counter() - t0}  # fmt: skip
-    print(write_results(out, summary, records, meta))
-    print(f"wrote {out}/results.json, results.md, chains.jsonl")
-    if args.record_rrd:
-        print(f"recorded {record_first(agent, chains[0], args, size)}")
+    run(agent, render, size, out, command, chains=args.chains, starts=args.starts, seed=args.seed,
+        budget=args.budget, instructions=args.instructions, action_noise=args.action_noise,
+        record_rrd=args.record_rrd)  # fmt: skip
     return 0
 
 

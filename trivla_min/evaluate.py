@@ -349,6 +349,21 @@ def _viewers():
     return record_rrd, export_html
 
 
+def _eval_chains(args, argv) -> int:
+    """``eval --suite chains``: the first ``--episodes-per-task`` evaluation chains (trivla_min.chain_eval)."""
+    from trivla_min import chain_eval
+
+    if args.instructions is not None and str(args.instructions) not in ("heldout",):
+        raise ValueError("--suite chains takes --instructions heldout or none (its phrasings are templated)")
+    agent, render, size = chain_eval.policy_agent(args.ckpt)
+    out = args.out or default_out_dir() / f"chains_{args.ckpt.name}_s{args.seed}"
+    command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
+    phrasing = "heldout" if args.instructions else "canonical"
+    chain_eval.run(agent, render, size, out, command, chains=args.episodes_per_task, seed=args.seed,
+                   instructions=phrasing, record_rrd=args.record_rrd)  # fmt: skip
+    return 0
+
+
 def _train_seed(ckpt: Path) -> int | None:
     """The training seed recorded in a policy checkpoint (None for an older one)."""
     from trivla_min.utils import read_json
@@ -372,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--ckpt", required=True, type=Path, help="run directory of train-policy (model.json)")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--suite", help="mt10, mt50, easy, middle or hard")
+    g.add_argument("--suite", help="mt10, mt50, easy, middle, hard, or chains (the long-horizon set, docs/CHAINS.md)")
     g.add_argument("--tasks", help="comma-separated task names")
     p.add_argument("--episodes-per-task", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
@@ -393,6 +408,8 @@ def main(argv: list[str] | None = None) -> int:
 
     add_runtime_args(p)
     args = p.parse_args(argv)
+    if args.suite == "chains":  # the long-horizon chain set: episodes per task = chains evaluated
+        return _eval_chains(args, argv)
     try:
         for flag, value in (("--workers", args.workers), ("--episodes-per-task", args.episodes_per_task),
                             ("--max-steps", args.max_steps), ("--n-action-steps", args.n_action_steps)):  # fmt: skip
