@@ -46,10 +46,11 @@ def fig_eval(names: list[str], recs: dict, results: Path, out: Path) -> Path:
         f = recs[n]["figures"]
         s = stats.success([stats.load_run(results / f"{n}.json")], n_boot=2000)
         vals = [f["per_task"][t]["success_rate"] if t in f["per_task"] else np.nan for t in tasks] + [s["success"]]
-        err = np.zeros((2, len(vals)))
-        err[:, -1] = [s["success"] - s["ci95"][0], s["ci95"][1] - s["success"]]
         scenes = min(s["scenes_per_task"].values())
-        ax.bar(x + (i - (len(names) - 1) / 2) * w, vals, w, yerr=err, capsize=3, label=f"{n} ({scenes} scenes/task)")
+        xs = x + (i - (len(names) - 1) / 2) * w
+        ax.bar(xs, vals, w, label=f"{n} ({scenes} scenes/task)")
+        ax.errorbar(xs[-1], s["success"], yerr=[[s["success"] - s["ci95"][0]], [s["ci95"][1] - s["success"]]],
+                    fmt="none", ecolor="k", capsize=3)  # fmt: skip
     ax.set_xticks(x, [*tasks, "mean (95% CI)"], rotation=30, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success, held-out scenes")

@@ -179,7 +179,32 @@ def scenes_table(name: str, results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
-GENERATORS = {"scenes_table": scenes_table, "eval_table": eval_table, "compare_table": compare_table,
+def pretrain_table(*names: str, results: Path = RESULTS) -> str:
+    """Held-out evaluations of pretrained System 3 and System 2 (``trivla-min pretrain --record``)."""
+    lines = ["| record | System 3: AE PSNR | future-frame MSE on moving pixels: one step / full 20-step / copy s_t / "
+             "copy AE(s_t) | System 2: caption top-1 / top-5 (candidates) | task / where / gripper / hand / phase |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for n in names:
+        rec = load(n, results, "pretrain")
+        f = rec["figures"]
+        s3, s2 = f.get("system3", {}).get("heldout"), f.get("system2", {}).get("heldout")
+        c3 = "- | -" if not s3 else (
+            f"{s3['ae_psnr_db']:.1f} dB | {s3['mse_one_step_moving']:.0f} / {s3['mse_full_moving']:.0f} / "
+            f"{s3['mse_copy_moving']:.0f} / {s3['mse_copy_ae_moving']:.0f} ({s3['n_windows']} windows, "
+            f"{s3['heldout_episodes']} held-out episodes)")  # fmt: skip
+        c2 = "- | -" if not s2 else (
+            f"{s2['top1']:.3f} / {s2['top5']:.3f} ({s2['candidates']}; chance {s2['chance_top1']:.5f}) | "
+            + " / ".join(f"{s2['fact_' + k]:.2f}" for k in ("task", "where", "gripper", "hand", "phase")))  # fmt: skip
+        lines.append(f"| {n} | {c3} | {c2} |")
+    lines.append("")
+    for n in names:
+        rec = load(n, results, "pretrain")
+        lines.append(f"- `results/{n}.json`: `{rec['provenance']['command']}`; {_machine(rec)}")
+    return "\n".join(lines) + "\n"
+
+
+GENERATORS = {"pretrain_table": pretrain_table, "scenes_table": scenes_table, "eval_table": eval_table,
+              "compare_table": compare_table,
               "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
 
 

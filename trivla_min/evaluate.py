@@ -453,7 +453,8 @@ def main(argv: list[str] | None = None) -> int:
 
         keep = ("task", "episode", "variation", "seed", "instruction", "success", "steps")
         figures = {"meta": meta, **summary, "episodes": [{k: e[k] for k in keep} for e in episodes]}
-        print(f"recorded {write_record(args.record, 'eval', figures, command)}")
+        threads = 1 if args.workers > 1 else None  # each worker process runs one torch thread
+        print(f"recorded {write_record(args.record, 'eval', figures, command, threads=threads)}")
     if recorders is not None and log is not None:
         record_rrd, export_html = recorders
         if args.record_rrd:

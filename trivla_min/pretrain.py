@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vlm-steps", type=int, help="override System 2's steps")
     p.add_argument("--ship", nargs="?", const=str(ck.default_dir()), default=None, metavar="DIR",
                    help="copy the finished models into DIR (default: the repository's checkpoints/)")  # fmt: skip
+    p.add_argument("--record", type=Path, help="write a result record of the held-out evaluations (trivla_min.record)")
     a = p.parse_args(argv)
     systems = [s.strip() for s in a.systems.split(",") if s.strip()]
     if not systems or any(s not in ("2", "3") for s in systems):
@@ -107,6 +108,17 @@ def main(argv: list[str] | None = None) -> int:
     if "2" in systems:
         runs["system2"] = pretrain_vlm(a.corpus, a.out, a.threads, vlm_over)
         print(f"System 2: {runs['system2']}")
+    if a.record:
+        from trivla_min.record import write_record
+        from trivla_min.utils import read_json
+
+        figures = {"corpus": str(a.corpus), "corpus_fingerprint": ck.dataset_fingerprint(a.corpus)}
+        for name, run in runs.items():
+            held = run / ("eval.json" if name == "system3" else "retrieval.json")
+            model = read_json(run / "model.json", what="checkpoint")
+            figures[name] = {"heldout": read_json(held, what="held-out evaluation"), "config": model.get("config"),
+                             "extra": model.get("extra")}  # fmt: skip
+        print(f"recorded {write_record(a.record, 'pretrain', figures, command)}")
     if a.ship:
         for name, run in runs.items():
             files = VIDEO_FILES if name == "system3" else VLM_FILES

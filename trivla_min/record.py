@@ -40,17 +40,18 @@ def _git(*args: str) -> str | None:
     return r.stdout.strip() if r.returncode == 0 else None
 
 
-def provenance(command: str | None = None) -> dict:
+def provenance(command: str | None = None, threads: int | None = None) -> dict:
     """The command line, commit (and whether the tree had uncommitted changes), UTC date, machine,
     torch threads and load average at the moment of writing."""
     from trivla_min.bench import machine_info
 
-    try:
-        import torch
+    if threads is None:  # the torch threads of this process (a command with workers passes theirs)
+        try:
+            import torch
 
-        threads = torch.get_num_threads()
-    except ImportError:  # pragma: no cover
-        threads = None
+            threads = torch.get_num_threads()
+        except ImportError:  # pragma: no cover
+            threads = None
     status = _git("status", "--porcelain", "--untracked-files=no")
     return {
         "command": command or " ".join(shlex.quote(a) for a in ["trivla-min", *sys.argv[1:]]),
@@ -63,7 +64,9 @@ def provenance(command: str | None = None) -> dict:
     }
 
 
-def write_record(path: str | os.PathLike, kind: str, figures: dict, command: str | None = None) -> Path:
+def write_record(
+    path: str | os.PathLike, kind: str, figures: dict, command: str | None = None, threads: int | None = None
+) -> Path:
     """Write a result record atomically; returns its path."""
     from trivla_min.utils import atomic_write_json
 
@@ -73,7 +76,9 @@ def write_record(path: str | os.PathLike, kind: str, figures: dict, command: str
     if path.suffix != ".json":
         raise ValueError(f"--record takes a .json path, got {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(path, {"schema": SCHEMA, "kind": kind, "provenance": provenance(command), "figures": figures})
+    atomic_write_json(
+        path, {"schema": SCHEMA, "kind": kind, "provenance": provenance(command, threads), "figures": figures}
+    )
     return path
 
 
