@@ -115,14 +115,23 @@ class VideoData:
         return out
 
     @torch.no_grad()
-    def encode_all(self, model: VideoModel, batch: int = 256) -> None:
-        """Cache standardised latents of every frame: latents[ep][view] (L, 4, h, w), on the model's device."""
+    def encode_all(self, model: VideoModel, batch: int = 256, verbose: bool = True) -> None:
+        """Cache standardised latents of every frame: latents[ep][view] (L, 4, h, w), on the model's
+        device; on a large corpus this takes minutes, so it reports its progress."""
         self.latents = []
         dev = model.feature_noise.device
+        total = sum(len(fr[VIEWS[0]]) for fr in self.frames)
+        t0, done, next_report = time.perf_counter(), 0, 0.1
+        if verbose:
+            print(f"encoding {2 * total} frames ({len(self.frames)} episodes) into latents", flush=True)
         for fr in self.frames:
             self.latents.append(
                 {v: torch.cat([model.autoencoder.encode(x.to(dev)) for x in fr[v].split(batch)]) for v in VIEWS}
             )
+            done += len(fr[VIEWS[0]])
+            if verbose and done / total >= next_report:
+                print(f"  latents {done}/{total} steps ({time.perf_counter() - t0:.0f} s)", flush=True)
+                next_report += 0.1
 
     def latent_batch(self, wins) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
         """x_0 (B, T, 4, h, w), z_0 (B, 4, h, w) and instructions of windows."""
@@ -333,7 +342,7 @@ def train_video(
 
     # --- stage 2: UNet on cached latents ----------------------------------------------------
     model.autoencoder.eval()
-    data.encode_all(model)
+    data.encode_all(model, verbose=verbose and world.is_main)
     instructions = sorted(set(data.instructions))
     for s in instructions:
         model.text_tokens(s)  # cache l_emb once per instruction
