@@ -3,7 +3,8 @@
 #
 # **What this reproduces from the paper.** The paper's success rates come from closed-loop
 # rollouts: the policy sees a frame, predicts a 10-step action chunk, executes part of it, sees
-# again. This chapter runs such rollouts on MetaWorld's *held-out* variations (40-49, never in a
+# again. This chapter runs such rollouts on *held-out* scenes (MetaWorld's variations 40-49 and fresh
+# seeded placements checked disjoint from training, docs/EVALUATION.md; never in a
 # demonstration) and looks at them the way people in this field debug policies: both camera
 # views, every predicted chunk drawn as an end-effector path next to the path the arm really took.
 #
