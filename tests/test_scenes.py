@@ -109,3 +109,20 @@ def test_load_run_averages_repeats_of_a_scene(tmp_path):
     (tmp_path / "episodes.jsonl").write_text("{not json\n")
     with pytest.raises(ValueError, match="episodes.jsonl:1"):
         stats.load_run(tmp_path)
+
+
+def test_compare_command_on_eval_records(tmp_path, capsys):
+    """`trivla-min compare A --vs B --record R` from two eval records: prints and records A - B."""
+    from trivla_min.record import read_record, write_record
+
+    def rec(name, successes):
+        eps = [{"task": "reach", "episode": i, "variation": 40 + i, "seed": i, "instruction": "x", "success": s,
+                "steps": 10} for i, s in enumerate(successes)]  # fmt: skip
+        return write_record(tmp_path / f"{name}.json", "eval", {"meta": {"train_seed": 0}, "episodes": eps})
+
+    a, b = rec("a", [True, True, False, True]), rec("b", [True, False, False, True])
+    assert stats.main([str(a), "--vs", str(b), "--n-boot", "200", "--record", str(tmp_path / "c.json")]) == 0
+    out = capsys.readouterr().out
+    assert "A - B, paired on the same scenes: +0.250" in out
+    c = read_record(tmp_path / "c.json", "compare")["figures"]
+    assert c["paired"]["difference"] == pytest.approx(0.25) and c["success_a"]["success"] == 0.75
