@@ -59,6 +59,24 @@ def min_distance(task: str) -> float:
 
 
 @lru_cache(maxsize=64)
+def _heldout_kept(task: str) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
+    """MetaWorld's held-out variations of ``task`` that are disjoint from training (in order), and
+    the placements taken so far: every training one plus those kept."""
+    from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS, _mt1
+
+    mt1 = _mt1(task)
+    d_min = min_distance(task)
+    taken = [_rand_vec(mt1.train_tasks[v]) for v in TRAIN_VARIATIONS]
+    kept = []
+    for v in EVAL_VARIATIONS:
+        vec = _rand_vec(mt1.train_tasks[v])
+        if min(np.linalg.norm(vec - t) for t in taken) >= d_min:
+            taken.append(vec)
+            kept.append(int(v))
+    return tuple(kept), tuple(taken)
+
+
+@lru_cache(maxsize=64)
 def fresh_tasks(task: str) -> tuple:
     """MetaWorld ``Task`` objects of the fresh scenes 50..99 of ``task`` (cached; about 1 s).
 
@@ -67,16 +85,12 @@ def fresh_tasks(task: str) -> tuple:
     variations that pass come first)."""
     from metaworld import Task
 
-    from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS, _mt1, _quiet_metaworld
+    from trivla_min.env import _mt1, _quiet_metaworld
 
     _quiet_metaworld()
     mt1 = _mt1(task)
     d_min = min_distance(task)
-    taken = [_rand_vec(mt1.train_tasks[v]) for v in TRAIN_VARIATIONS]
-    for v in EVAL_VARIATIONS:
-        vec = _rand_vec(mt1.train_tasks[v])
-        if min(np.linalg.norm(vec - t) for t in taken) >= d_min:
-            taken.append(vec)
+    taken = list(_heldout_kept(task)[1])
     env = mt1.train_classes[f"{task}-v3"]()
     env.set_task(mt1.train_tasks[0])
     data = pickle.loads(mt1.train_tasks[0].data)
@@ -119,17 +133,7 @@ def scene_task(task: str, scene: int):
 def eval_scenes(task: str) -> tuple[int, ...]:
     """The task's evaluation scene ids, in order: MetaWorld's held-out variations (40-49) that are
     disjoint from training, then fresh ones, :data:`N_EVAL_SCENES` in all."""
-    from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS, _mt1
-
-    mt1 = _mt1(task)
-    d_min = min_distance(task)
-    taken = [_rand_vec(mt1.train_tasks[v]) for v in TRAIN_VARIATIONS]
-    kept = []
-    for v in EVAL_VARIATIONS:
-        vec = _rand_vec(mt1.train_tasks[v])
-        if min(np.linalg.norm(vec - t) for t in taken) >= d_min:
-            taken.append(vec)
-            kept.append(int(v))
+    kept = list(_heldout_kept(task)[0])
     fresh = list(range(FIRST_FRESH, FIRST_FRESH + N_EVAL_SCENES - len(kept)))
     return tuple(kept + fresh)
 

@@ -104,7 +104,7 @@ def _check_seeds(runs: list[dict], what: str) -> None:
         raise ValueError(f"{what}: training seed repeated ({seeds}); give one evaluation per trained policy")
 
 
-def _replicate(mats: list[np.ndarray], rng, seed_idx=None, scene_idx=None) -> float:
+def _replicate(mats: list[np.ndarray], seed_idx=None, scene_idx=None) -> float:
     """Mean over tasks of mean over (drawn seeds, drawn scenes)."""
     vals = []
     for k, m in enumerate(mats):
@@ -124,10 +124,10 @@ def success(runs: list[dict], n_boot: int = N_BOOT, seed: int = 0, tasks: list[s
     for b in range(n_boot):
         sidx = rng.integers(0, n_seeds, n_seeds)
         scidx = [rng.integers(0, m.shape[1], m.shape[1]) for m in mats]
-        boots[b] = _replicate(mats, rng, sidx, scidx)
+        boots[b] = _replicate(mats, sidx, scidx)
     lo, hi = np.percentile(boots, [2.5, 97.5])
     return {
-        "success": _replicate(mats, rng),
+        "success": _replicate(mats),
         "ci95": [float(lo), float(hi)],
         "n_seeds": n_seeds,
         "scenes_per_task": {t: len(s) for t, s in scenes.items()},
@@ -150,11 +150,11 @@ def paired_difference(runs_a: list[dict], runs_b: list[dict], n_boot: int = N_BO
     diffs = np.empty(n_boot)
     for b in range(n_boot):
         scidx = [rng.integers(0, m.shape[1], m.shape[1]) for m in mats_a]
-        a = _replicate(mats_a, rng, rng.integers(0, na, na), scidx)
-        diffs[b] = a - _replicate(mats_b, rng, rng.integers(0, nb, nb), scidx)
+        a = _replicate(mats_a, rng.integers(0, na, na), scidx)
+        diffs[b] = a - _replicate(mats_b, rng.integers(0, nb, nb), scidx)
     lo, hi = np.percentile(diffs, [2.5, 97.5])
     return {
-        "difference": _replicate(mats_a, rng) - _replicate(mats_b, rng),
+        "difference": _replicate(mats_a) - _replicate(mats_b),
         "ci95": [float(lo), float(hi)],
         "p_a_better": float(np.mean(diffs > 0)),
         "n_seeds": [na, nb],
