@@ -90,6 +90,31 @@ def test_eval_is_deterministic_in_process(tiny_ckpt):
     assert strip == [{k: v for k, v in e.items() if k != "seconds"} for e in eps_b]
 
 
+def test_a_killed_evaluation_resumes_the_tasks_it_had_not_finished(tiny_ckpt, tmp_path, capsys, monkeypatch):
+    tasks, resume = ["reach", "button-press-topdown"], tmp_path / "tasks"
+    full, eps_full, _ = ev.evaluate(tiny_ckpt, tasks, 2, seed=3, max_steps=8, workers=1, resume=resume)
+    assert sorted(f.name for f in resume.iterdir()) == ["button-press-topdown.json", "reach.json"]
+    (resume / "button-press-topdown.json").unlink()  # killed while the second task ran
+    ran = []
+    real = ev._worker
+    monkeypatch.setattr(ev, "_worker", lambda job: ran.append(job["task"]) or real(job))
+    again, eps_again, _ = ev.evaluate(tiny_ckpt, tasks, 2, seed=3, max_steps=8, workers=1, resume=resume)
+    assert ran == ["button-press-topdown"]
+    assert "resuming: 1 of 2 tasks" in capsys.readouterr().out
+    strip = lambda eps: [{k: v for k, v in e.items() if k != "seconds"} for e in eps]  # noqa: E731
+    assert strip(eps_again) == strip(eps_full) and again["overall"] == full["overall"]
+    # another evaluation seed is another set of plans: nothing is reused
+    ran.clear()
+    ev.evaluate(tiny_ckpt, tasks, 2, seed=4, max_steps=8, workers=1, resume=resume)
+    assert ran == tasks
+    assert "holds another evaluation of reach" in capsys.readouterr().out
+    # a damaged file is run again, not trusted
+    (resume / "reach.json").write_text("{not json")
+    ran.clear()
+    ev.evaluate(tiny_ckpt, tasks, 2, seed=4, max_steps=8, workers=1, resume=resume)
+    assert ran == ["reach"]
+
+
 def test_bad_inputs_give_clear_errors(tiny_ckpt, tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"push": ["x"]}))

@@ -43,6 +43,7 @@ import sys
 import time
 from pathlib import Path
 
+from trivla_min.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.utils import atomic_write_bytes, atomic_write_json, read_json
 
 ROWS = ("policy_only", "s3", "s2s3", "full")
@@ -88,10 +89,13 @@ def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: in
             return res
         raise ValueError(f"{out} holds an evaluation with another protocol; move it away or choose a new --out")
     t0 = time.perf_counter()
-    summary, episodes_, _ = evaluate(run, tasks, episodes, seed, None, max_steps, workers, n_action_steps)
+    summary, episodes_, _ = evaluate(
+        run, tasks, episodes, seed, None, max_steps, workers, n_action_steps, resume=out / "tasks"
+    )  # a killed evaluation continues where it stopped
     meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes),
             "wall_seconds": time.perf_counter() - t0, "workers": workers, "train_seed": train_seed,
-            "scene_protocol": "trivla_min.scenes v1"}  # fmt: skip
+            "episode_seconds": sum(e["seconds"] for e in episodes_),
+            "scene_protocol": SCENE_PROTOCOL}  # fmt: skip
     write_results(out, summary, episodes_, meta)
     return {"meta": meta, **summary}
 

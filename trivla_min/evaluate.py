@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from trivla_min.checkpoints import verify_if_shipped
+from trivla_min.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.tasks import DIFFICULTY, canonical_task_name, resolve_tasks
 from trivla_min.utils import (
     default_out_dir,
@@ -164,7 +165,50 @@ def _worker(job: dict) -> dict:
         env.close()
     timings = {k: list(v) for k, v in policy.timer.samples.items()}
     policy.timer.enabled = False
-    return {"task": job["task"], "episodes": records, "timings": timings, "log": log}
+    return {"task": job["task"], "episodes": records, "timings": timings, "log": log,
+            "seconds": sum(r["seconds"] for r in records)}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# Resume: one finished task per file, so a killed evaluation restarted by the same command
+# runs only the tasks it had not finished
+# ---------------------------------------------------------------------------------------------
+
+
+def task_key(job: dict) -> dict:
+    """What makes a task's finished episodes valid for a rerun: the policy's weights (hash), the
+    System 2/3 overrides, the episode plans (scenes, seeds, phrasings) and the run settings."""
+    from trivla_min.utils import sha256_file
+
+    return {"model_sha256": sha256_file(Path(job["ckpt"]) / "model.safetensors"), "plans": job["plans"],
+            **{k: job.get(k) for k in ("max_steps", "n_action_steps", "video", "vlm", "dtype")},
+            "scene_protocol": SCENE_PROTOCOL}  # fmt: skip
+
+
+def _load_done(resume: Path, job: dict) -> dict | None:
+    """The task's finished result under ``resume`` if it is this job's, else None (it reruns)."""
+    f = resume / f"{job['task']}.json"
+    if not f.is_file():
+        return None
+    try:
+        r = read_json(f, what="finished evaluation task")
+    except ValueError as e:
+        print(f"  {f}: unreadable ({e}); running the task again", flush=True)
+        return None
+    if r.get("key") != task_key(job):
+        print(f"  {f} holds another evaluation of {job['task']} (other weights, scenes or settings); "
+              "running the task again", flush=True)  # fmt: skip
+        return None
+    return {"task": job["task"], "episodes": r["episodes"], "timings": r["timings"], "log": None,
+            "seconds": r["seconds"], "resumed": True}  # fmt: skip
+
+
+def _save_done(resume: Path, job: dict, r: dict) -> None:
+    from trivla_min.utils import atomic_write_json
+
+    resume.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(resume / f"{job['task']}.json", {"key": task_key(job), "episodes": r["episodes"],
+                                                        "timings": r["timings"], "seconds": r["seconds"]})  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -248,11 +292,15 @@ def evaluate(
     vlm: str | Path | None = None,
     device: str = "cpu",
     dtype: str = "float32",
+    resume: str | Path | None = None,
 ) -> tuple[dict, list[dict], object]:
     """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None).
 
     ``video`` / ``vlm``: System 3 / 2 run directories overriding those recorded in an s3 / s2s3
-    checkpoint (by default the recorded ones are re-attached)."""
+    checkpoint (by default the recorded ones are re-attached). ``resume``: a directory where each
+    finished task is written (``<task>.json``, atomically) and from which a rerun takes the tasks
+    already done with the same weights, scenes and settings (``task_key``); the summary then
+    mixes latencies measured in both runs."""
     if episodes_per_task < 1:
         raise ValueError(f"episodes per task must be >= 1, got {episodes_per_task}")
     if not 1 <= max_steps <= 500:
@@ -271,19 +319,31 @@ def evaluate(
                      "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm,
                      "device": device, "dtype": dtype})  # fmt: skip
     t0 = time.perf_counter()
+    done = {}
+    if resume is not None:
+        resume = Path(resume)
+        done = {j["task"]: r for j in jobs if not j["record"] and (r := _load_done(resume, j)) is not None}
+        if done:
+            print(f"  resuming: {len(done)} of {len(jobs)} tasks already evaluated in {resume}", flush=True)
+    todo = [j for j in jobs if j["task"] not in done]
+    by_task = {j["task"]: j for j in jobs}
 
     def report(r: dict) -> dict:
+        if resume is not None:
+            _save_done(resume, by_task[r["task"]], r)
         k = sum(e["success"] for e in r["episodes"])
         print(f"  {r['task']:<24} {k}/{len(r['episodes'])} successes  ({time.perf_counter() - t0:.0f} s)", flush=True)
         return r
 
-    if workers <= 1 or len(jobs) == 1:
-        results = [report(_worker(job)) for job in jobs]
+    if workers <= 1 or len(todo) <= 1:
+        ran = [report(_worker(job)) for job in todo]
     else:
-        with spawn_pool(min(workers, len(jobs))) as pool:  # also safe when called from a chapter script
-            results = [report(r) for r in pool.imap(_worker, jobs)]
+        with spawn_pool(min(workers, len(todo))) as pool:  # also safe when called from a chapter script
+            ran = [report(r) for r in pool.imap(_worker, todo)]
             pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
             pool.join()
+    finished = {**done, **{r["task"]: r for r in ran}}
+    results = [finished[j["task"]] for j in jobs]
     episodes = [e for r in results for e in r["episodes"]]
     timings: dict[str, list[float]] = {}
     for r in results:
@@ -430,7 +490,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
                                           args.max_steps, args.workers, args.n_action_steps, recorders is not None,
-                                          video=args.video, vlm=args.vlm, device=device, dtype=args.dtype)  # fmt: skip
+                                          video=args.video, vlm=args.vlm, device=device, dtype=args.dtype,
+                                          resume=out / "tasks")  # fmt: skip
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -443,8 +504,9 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"ckpt": str(args.ckpt), "command": command,
             "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
             "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
+            "episode_seconds": sum(e["seconds"] for e in episodes),
             "instructions": str(args.instructions) if args.instructions else "canonical",
-            "train_seed": _train_seed(args.ckpt), "scene_protocol": "trivla_min.scenes v1",
+            "train_seed": _train_seed(args.ckpt), "scene_protocol": SCENE_PROTOCOL,
             "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip
     md = write_results(out, summary, episodes, meta)
     print(md)

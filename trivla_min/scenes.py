@@ -38,6 +38,7 @@ import numpy as np
 from trivla_min.utils import derive_seed
 
 SCENE_SEED = 0  # fixes which fresh scenes exist, everywhere
+PROTOCOL = "trivla_min.scenes v1"  # recorded with every evaluation; bump when the scenes change
 N_FRESH = 50  # fresh scene ids 50..99
 FIRST_FRESH = 50
 N_EVAL_SCENES = 50  # evaluation scenes per task (MetaWorld's held-out that pass + fresh)
