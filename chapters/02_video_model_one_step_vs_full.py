@@ -42,8 +42,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from trivla_min.core.images import to_uint8
 from trivla_min.utils import read_jsonl, seed_everything
-from trivla_min.video import count_parameters, preset, psnr, to_uint8
+from trivla_min.video import count_parameters, preset, psnr
 from trivla_min.video_train import VideoData, log_figure_inputs, train_or_load_video
 
 QUICK = os.environ.get("TRIVLA_QUICK") == "1"

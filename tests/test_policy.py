@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from trivla_min.core.images import random_shift
 from trivla_min.dataset import Normalizer
 from trivla_min.policy import (
     PolicyConfig,
@@ -14,7 +15,6 @@ from trivla_min.policy import (
     TriVLAPolicy,
     policy_config,
     policy_from_checkpoint,
-    random_shift,
 )
 from trivla_min.policy_train import build_condition_cache, read_json_roundtrip, train, train_config
 from trivla_min.utils import read_jsonl, torch_threads
@@ -191,6 +191,15 @@ def test_random_shift_keeps_shape_and_moves_content():
     assert y.shape == x.shape
     assert not torch.equal(x, y)
     assert torch.equal(random_shift(x, 0), x)
+    # uint8 images stay exact uint8 and move like their float copy under the same draws
+    u = torch.randint(0, 256, (3, 3, 8, 8), dtype=torch.uint8)
+    yu = random_shift(u, 2, torch.Generator().manual_seed(1))
+    assert yu.dtype == torch.uint8
+    assert torch.equal(yu.float(), random_shift(u.float(), 2, torch.Generator().manual_seed(1)))
+    # an offset of (pad, pad) is the identity; (0, 0) moves the image down-right by pad (edge-padded)
+    off = torch.tensor([[2, 2], [0, 0], [4, 4]])
+    z = random_shift(u, 2, offsets=off)
+    assert torch.equal(z[0], u[0]) and torch.equal(z[1, :, 2:, 2:], u[1, :, :-2, :-2])
 
 
 def test_train_resume_and_load(tiny_dataset, tmp_path):

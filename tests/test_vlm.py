@@ -157,6 +157,27 @@ def test_frozen_vlm_bit_identical_after_policy_step(tiny_vlm):
 # -- state encoder --------------------------------------------------------------------------------
 
 
+def test_checkpoint_keeps_a_fine_tuned_pretrained_lm():
+    """A frozen MiniLM is reloaded from its package, so a checkpoint leaves it out; a MiniLM that
+    was trained (freeze_lm=False) is part of the model and must be saved and restored."""
+    torch.manual_seed(0)
+    small = dict(vit_width=32, vit_layers=1, vit_heads=2, select_layer=1)  # MiniLM (cpu preset), small tower
+    frozen = VLM(VLMConfig.preset("cpu", **small))
+    assert not any(k.startswith("lm.") for k in frozen.trainable_state_dict())
+    assert any(k.startswith("lm.") for k in VLM(VLMConfig.preset("tiny")).trainable_state_dict())  # random LM: kept
+    tuned = VLM(VLMConfig.preset("cpu", freeze_lm=False, **small))
+    with torch.no_grad():
+        tuned.lm.encoder.layer[0].attention.self.query.weight.add_(0.5)  # as if fine-tuned
+    sd = tuned.trainable_state_dict()
+    assert any(k.startswith("lm.") for k in sd)
+    fresh = VLM(VLMConfig.preset("cpu", freeze_lm=False, **small))
+    fresh.load_trainable_state_dict(sd)
+    for k, v in tuned.state_dict().items():
+        assert torch.equal(fresh.state_dict()[k], v), k
+    with pytest.raises(ValueError, match="missing"):  # the LM's weights are required when it was trained
+        VLM(VLMConfig.preset("cpu", freeze_lm=False, **small)).load_trainable_state_dict(frozen.trainable_state_dict())
+
+
 def test_state_encoder_by_embodiment():
     enc = StateEncoder(width=32, embodiments={"sawyer": 4, "panda": 9})
     assert enc(torch.randn(3, 4), "sawyer").shape == (3, 1, 32)

@@ -21,7 +21,6 @@ times are computed together in one matmul too).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trivla_min import flow
+from trivla_min.core.embeddings import timestep_embedding
 
 # embodiment name -> (state_dim, action_dim). trivla_min.env.EMBODIMENTS["sawyer"] has 4 and 4;
 # "toy2d" is the 2-D toy problem of chapters/03_flow_matching_head.py.
@@ -77,15 +77,6 @@ def dit_config(preset: str = "cpu", **overrides) -> DiTConfig:
     if preset not in DIT_PRESETS:
         raise KeyError(f"unknown DiT preset {preset!r}; presets: {sorted(DIT_PRESETS)}")
     return DiTConfig(**{**DIT_PRESETS[preset], **overrides})
-
-
-def timestep_embedding(tau: torch.Tensor, dim: int, scale: float = 1000.0) -> torch.Tensor:
-    """(B,) -> (B, dim) sinusoidal features of scale * tau (transformer positions, DDPM)."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=tau.device) / half)
-    args = scale * tau.float()[:, None] * freqs[None]  # (B, half)
-    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
-    return F.pad(emb, (0, dim % 2))
 
 
 class Attention(nn.Module):
@@ -276,7 +267,3 @@ def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
     the same noise on every device), then moved to ``device``; a few hundred numbers per chunk."""
     gen_device = generator.device if generator is not None else device
     return torch.randn(shape, generator=generator, device=gen_device).to(device)
-
-
-def count_params(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())

@@ -129,9 +129,3 @@ def variants(f: dict, fact: str) -> list[str]:
     if fact not in FACTS:
         raise KeyError(f"unknown fact {fact!r}; facts: {list(FACTS)}")
     return [render({**f, fact: v}) for v in FACTS[fact]]
-
-
-def episode_captions(task: str, privileged: np.ndarray) -> list[str]:
-    """Captions of every frame of one episode: privileged (L, 39) -> L strings."""
-    n = len(privileged)
-    return [caption(task, privileged[t], t / max(1, n - 1)) for t in range(n)]

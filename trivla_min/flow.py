@@ -22,8 +22,8 @@ from collections.abc import Callable
 
 import torch
 
-BETA_ALPHA = 1.5  # GR00T N1: Beta(1.5, 1) over u, so tau leans to the noisy end
-BETA_BETA = 1.0
+BETA_ALPHA = 1.5  # GR00T N1: Beta(1.5, 1) over u, so tau leans to the noisy end (the second parameter is
+# fixed at 1: sample_tau draws Beta(a, 1) by inversion, which needs it)
 NOISE_S = 0.999  # GR00T N1's ``noise_s``: tau never reaches exactly 1 in training
 
 

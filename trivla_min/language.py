@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import difflib
 
+from trivla_min.tasks import normalize_task_name
+
 TRAIN_PARAPHRASES = 2  # paraphrases[:2] may be used for training demos; paraphrases[2:] are held out
 
 _SUFFIX = "-v3"
@@ -489,7 +491,7 @@ INSTRUCTIONS: dict[str, dict[str, object]] = {
 
 def _normalize(task: str) -> str:
     """Map ``"drawer-open-v3"`` or ``"drawer-open"`` to the table key, raising ``KeyError`` if unknown."""
-    name = task.strip().removesuffix(_SUFFIX)
+    name = normalize_task_name(task)
     if name not in INSTRUCTIONS:
         matches = difflib.get_close_matches(name, list(INSTRUCTIONS), n=3)
         hint = f"; did you mean {', '.join(repr(m) for m in matches)}?" if matches else ""

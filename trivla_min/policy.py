@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trivla_min.action_head import DiTActionHead, DiTConfig, dit_config
+from trivla_min.core.images import random_shift, to_unit_range
 from trivla_min.state_encoder import StateEncoder
 from trivla_min.video_former import VideoFormer, VideoFormerConfig, video_former_config
 
@@ -136,31 +137,6 @@ def policy_config(preset: str = "cpu", **overrides) -> PolicyConfig:
 # ---------------------------------------------------------------------------------------------
 
 
-def images_to_float(x: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, 3, H, W) -> float in [-1, 1] (the repo's image convention)."""
-    if x.dtype != torch.uint8:
-        raise TypeError(f"images must be uint8 (B, 3, H, W), got {x.dtype}")
-    return x.float() / 127.5 - 1
-
-
-def random_shift(
-    x: torch.Tensor, pad: int, generator: torch.Generator | None = None, offsets: torch.Tensor | None = None
-) -> torch.Tensor:
-    """Shift each image (B, C, H, W) by a random integer offset in [-pad, pad] (edge padding).
-
-    ``offsets`` (B, 2) in [0, 2 pad]: given instead of drawn (data-parallel ranks take their
-    slice of the global batch's draws); drawn on the CPU generator, then moved to x's device."""
-    if pad == 0:
-        return x
-    b, _, h, w = x.shape
-    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
-    off = offsets if offsets is not None else torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
-    off = off.to(x.device)
-    rows = (off[:, 0:1] + torch.arange(h, device=x.device)).view(b, 1, h, 1).expand(b, x.shape[1], h, w + 2 * pad)
-    cols = (off[:, 1:2] + torch.arange(w, device=x.device)).view(b, 1, 1, w).expand(b, x.shape[1], h, w)
-    return padded.gather(2, rows).gather(3, cols)
-
-
 class ConvImageEncoder(nn.Module):
     """Both views through one small CNN: (B, 3, H, W) x 2 -> (B, 2 (H/8)(W/8), D) tokens."""
 
@@ -222,7 +198,7 @@ class RandomVideoFeatures(nn.Module):
 
     @torch.no_grad()
     def features(self, image: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        x = F.adaptive_avg_pool2d(images_to_float(image), self.size)  # (B, 3, H_p, W_p)
+        x = F.adaptive_avg_pool2d(to_unit_range(image), self.size)  # (B, 3, H_p, W_p)
         f = F.conv2d(x, self.weight)  # (B, T C, H_p, W_p)
         return f.view(image.shape[0], self.frames, self.channels, self.size, self.size)
 
@@ -238,7 +214,7 @@ class RandomVLM(nn.Module):
 
     @torch.no_grad()
     def forward(self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        x = torch.cat([F.adaptive_avg_pool2d(images_to_float(v), 4).flatten(1) for v in (static, wrist)], 1)
+        x = torch.cat([F.adaptive_avg_pool2d(to_unit_range(v), 4).flatten(1) for v in (static, wrist)], 1)
         q_vl = (x @ self.weight).view(static.shape[0], self.tokens, self.width)
         return q_vl, torch.ones(q_vl.shape[:2], dtype=torch.bool, device=q_vl.device)
 
@@ -349,7 +325,7 @@ class TriVLAPolicy(nn.Module):
         dev = static.device
         if "images" in cfg.encoders:
             with tm.section("image_encoder"):
-                s, w = images_to_float(static), images_to_float(wrist)
+                s, w = to_unit_range(static), to_unit_range(wrist)
                 if train and cfg.shift_augment:
                     shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
                     s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from trivla_min import distributed
+from trivla_min.core.images import random_shift
 from trivla_min.dataset import DemoDataset, DemoWindows, WindowConfig, check_trainable
 from trivla_min.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.policy import (
@@ -52,7 +53,6 @@ from trivla_min.policy import (
     TriVLAPolicy,
     policy_config,
     policy_from_checkpoint,
-    random_shift,
     video_features,
 )
 from trivla_min.utils import (
@@ -204,7 +204,7 @@ def _cache_pass(windows, policy, out: Path, batch_size: int, n_vl, arrays: dict,
         noise = None
         if d > 0:  # an augmented draw: shifted views, fresh System 3 noise
             gen = torch.Generator().manual_seed(derive_seed(seed, "cache-draw", d, start))
-            static, wrist = (_shift_uint8(x, shift, gen) for x in (static, wrist))
+            static, wrist = (random_shift(x, shift, gen) for x in (static, wrist))
             noise = gen
         static, wrist = static.to(dev), wrist.to(dev)
         outs = {}
@@ -233,11 +233,6 @@ def _cache_pass(windows, policy, out: Path, batch_size: int, n_vl, arrays: dict,
                 arrays[k][start : start + len(items)] = vals
             else:
                 arrays[k][start : start + len(items), d] = vals
-
-
-def _shift_uint8(x: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
-    """random_shift on uint8 images (B, 3, H, W): integer offsets, so the result is exact uint8."""
-    return random_shift(x.float(), pad, gen).round().clamp(0, 255).to(torch.uint8)
 
 
 def cache_matches(cache_dir: str | Path, windows: DemoWindows, meta: dict) -> bool:

@@ -40,6 +40,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.embeddings import timestep_embedding
+from trivla_min.core.images import to_unit_range
+
 # ---------------------------------------------------------------------------------------------
 # Configs and presets
 # ---------------------------------------------------------------------------------------------
@@ -332,14 +335,6 @@ class TemporalAttention(nn.Module):
         return x + y
 
 
-def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
-    """Sinusoidal embedding of the continuous noise time t in [0, 1] (scaled to 0..1000). (B,) -> (B, dim)"""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
-    a = 1000.0 * t.float()[:, None] * freqs[None]
-    return torch.cat([torch.cos(a), torch.sin(a)], dim=-1)
-
-
 # ---------------------------------------------------------------------------------------------
 # Autoencoder
 # ---------------------------------------------------------------------------------------------
@@ -377,9 +372,8 @@ class Autoencoder(nn.Module):
 
     @staticmethod
     def to_float(images: torch.Tensor) -> torch.Tensor:
-        if images.dtype != torch.uint8:
-            raise TypeError(f"images must be uint8 (B, 3, H, W), got {images.dtype}")
-        return images.float() / 127.5 - 1
+        """uint8 (B, 3, H, W) -> float in [-1, 1] (trivla_min.core.images)."""
+        return to_unit_range(images)
 
     def encode_raw(self, x: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) float -> (B, 4, h, w)
         h = self.enc(x)
@@ -408,11 +402,6 @@ class Autoencoder(nn.Module):
         z = z * self.latent_std[:, None, None] + self.latent_mean[:, None, None]
         x = self.decode_raw(z).clamp(-1, 1)
         return x.view(*lead, *x.shape[1:])
-
-
-def to_uint8(x: torch.Tensor) -> torch.Tensor:
-    """float [-1, 1] -> uint8 [0, 255] (same layout)."""
-    return ((x.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -560,12 +549,19 @@ def add_noise(x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Ten
     return ab.sqrt() * x0 + (1 - ab).sqrt() * eps
 
 
-def diffusion_loss(unet: VideoUNet, x0, z0, ctx, ctx_mask, generator: torch.Generator | None = None):
-    """Paper eq. 1: E || V(x_t, l_emb, s_0) - x_0 ||^2 with t ~ U(0, 1) and eps ~ N(0, I)."""
+def diffusion_loss(
+    unet: VideoUNet, x0, z0, ctx, ctx_mask, generator: torch.Generator | None = None, *, t=None, eps=None
+) -> torch.Tensor:
+    """Paper eq. 1: E || V(x_t, l_emb, s_0) - x_0 ||^2 with t ~ U(0, 1) and eps ~ N(0, I).
+
+    ``t`` (B,) and ``eps`` (like x0) are drawn from ``generator`` unless given (the trainer draws
+    a global batch's and passes each rank its rows). The squared error is taken in float32."""
     g_dev = generator.device if generator is not None else x0.device  # draws on the generator's device
-    t = torch.rand(x0.shape[0], generator=generator, device=g_dev).to(x0.device)
-    eps = torch.randn(x0.shape, generator=generator, device=g_dev).to(x0.device)
-    return F.mse_loss(unet(add_noise(x0, t, eps), t, z0, ctx, ctx_mask), x0)
+    if t is None:
+        t = torch.rand(x0.shape[0], generator=generator, device=g_dev).to(x0.device)
+    if eps is None:
+        eps = torch.randn(x0.shape, generator=generator, device=g_dev).to(x0.device)
+    return F.mse_loss(unet(add_noise(x0, t, eps), t, z0, ctx, ctx_mask).float(), x0)
 
 
 @torch.no_grad()

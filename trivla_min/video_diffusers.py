@@ -42,6 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.images import to_unit_range
 from trivla_min.video import interpolate_features
 
 
@@ -157,7 +158,7 @@ class DiffusersVideoFeatures(nn.Module):
             raise ValueError("no VAE loaded: pass latents (B, 4, h, w) float instead of uint8 images")
         _check_images(images)
         p = self._param(self.vae)
-        x = images.to(p.device).float() / 127.5 - 1
+        x = to_unit_range(images.to(p.device))
         if self.resolution:
             x = self._resize(x, self.resolution)
         return self.vae.encode(x.to(p.dtype)).latent_dist.mode()

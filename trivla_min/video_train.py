@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from trivla_min.checkpoints import verify_if_shipped
+from trivla_min.core.images import to_uint8
 from trivla_min.dataset import VIEWS, DemoDataset, check_trainable
 from trivla_min.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.utils import (
@@ -53,7 +54,7 @@ from trivla_min.utils import (
     save_checkpoint,
     seed_everything,
 )
-from trivla_min.video import VideoConfig, VideoModel, alpha_bar, psnr, to_uint8
+from trivla_min.video import VideoConfig, VideoModel, diffusion_loss, psnr
 from trivla_min.video import preset as video_preset
 
 KIND = "trivla-video"
@@ -361,10 +362,8 @@ def train_video(
         ctx, mask = _null_language(model, ctx, mask, drop)
         t = torch.rand(n, generator=gen)[unet_rows].to(dev)  # drawn on the CPU generator, then moved
         eps = torch.randn((n, *x0.shape[1:]), generator=gen)[unet_rows].to(dev)
-        ab = alpha_bar(t).view(-1, 1, 1, 1, 1)
-        x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * eps  # q(x_t | x_0)
         with autocast(dev, dtype):
-            loss = F.mse_loss(unet(x_t, t, z0, ctx, mask).float(), x0)  # paper eq. 1 (x0-prediction)
+            loss = diffusion_loss(unet, x0, z0, ctx, mask, t=t, eps=eps)  # paper eq. 1 (x0-prediction)
         un_opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.unet.parameters(), 1.0)

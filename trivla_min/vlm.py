@@ -30,11 +30,12 @@ SmolLM2, which is causal (docs/SYSTEM2.md).
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+from trivla_min.core.images import to_unit_range
 
 LM_KINDS = ("minilm", "tiny", "scratch")
 
@@ -325,7 +326,7 @@ class VLM(nn.Module):
                     f"got {v.dtype} {tuple(v.shape)}"
                 )
         b = views[0].shape[0]
-        x = torch.cat(views, 0).float() / 127.5 - 1  # (V B, 3, H, W) in [-1, 1]
+        x = to_unit_range(torch.cat(views, 0))  # (V B, 3, H, W) in [-1, 1]
         x = x.to(self.vit.patch.weight.dtype)  # bf16 after vlm.to(torch.bfloat16) (faster inference, measured)
         tokens = self.connector(pixel_shuffle(self.vit(x), cfg.shuffle))  # (V B, n_img, D)
         return tokens.reshape(len(views), b, -1, cfg.lm_width).transpose(0, 1)  # (B, V, n_img, D)
@@ -397,15 +398,20 @@ class VLM(nn.Module):
         return self.run_lm(e, mask, select_layer).float(), mask
 
     def trainable_state_dict(self) -> dict:
-        """Weights a checkpoint must hold: everything except a frozen pretrained LM (reloaded from its package)."""
+        """Weights a checkpoint must hold: everything except a frozen pretrained LM (reloaded from its
+        package); a pretrained LM that was fine-tuned (``freeze_lm=False``) is kept."""
         sd = self.state_dict()
-        if self.cfg.lm == "minilm":
+        if self._lm_from_package():
             sd = {k: v for k, v in sd.items() if not k.startswith("lm.")}
         return sd
 
+    def _lm_from_package(self) -> bool:
+        """True when the LM's weights are the package's, unchanged: pretrained and frozen."""
+        return self.cfg.lm == "minilm" and self.cfg.freeze_lm
+
     def load_trainable_state_dict(self, sd: dict) -> None:
         missing, unexpected = self.load_state_dict(sd, strict=False)
-        missing = [k for k in missing if not (self.cfg.lm == "minilm" and k.startswith("lm."))]
+        missing = [k for k in missing if not (self._lm_from_package() and k.startswith("lm."))]
         if missing or unexpected:
             raise ValueError(f"VLM checkpoint does not match the model: missing {missing}, unexpected {unexpected}")
 
@@ -418,7 +424,3 @@ def pool(q: torch.Tensor, mask: torch.Tensor, positions: slice | None = None) ->
         keep[:, positions] = 1
         m = m * keep
     return (q * m[..., None]).sum(1) / m.sum(1, keepdim=True).clamp_min(1.0)
-
-
-def config_dict(cfg: VLMConfig) -> dict:
-    return dataclasses.asdict(cfg)

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.images import to_unit_range
 from trivla_min.vlm import TokenLayout
 
 
@@ -142,7 +143,7 @@ class Idefics3VLM(nn.Module):
             ids[i, t0 : t0 + lay.text_lengths[i]] = torch.tensor(self._ids(text), dtype=torch.long)
         mask = torch.arange(lay.length)[None] < (t0 + torch.tensor(lay.text_lengths))[:, None]  # right padding
         ids, mask = ids.to(dev), mask.to(dev)
-        x = torch.stack((static, wrist), 1).to(dev).float() / 127.5 - 1  # (B, V, 3, H, W); SigLIP: mean = std = 0.5
+        x = to_unit_range(torch.stack((static, wrist), 1).to(dev))  # (B, V, 3, H, W); SigLIP: mean = std = 0.5
         if x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
             x = F.interpolate(x.flatten(0, 1), size=(self.image_size,) * 2, mode="bilinear", align_corners=False)
             x = x.view(b, len(self.views), 3, self.image_size, self.image_size)

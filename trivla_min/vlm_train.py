@@ -39,6 +39,7 @@ from torch import nn
 
 from trivla_min import captions as C
 from trivla_min.checkpoints import verify_if_shipped
+from trivla_min.core.images import random_shift
 from trivla_min.dataset import check_trainable, read_spec
 from trivla_min.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.utils import (
@@ -248,33 +249,19 @@ def load_frames(data_dir, heldout_fraction: float = 0.2, image_size: int | None 
     return frames.subset(np.flatnonzero(~held)), frames.subset(np.flatnonzero(held))
 
 
-def random_shift(x: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
-    """DrQ's augmentation on uint8 (B, 3, H, W): replicate-pad by ``pad`` and crop back at a random offset."""
+def random_shift_vlm(x: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """trivla_min.core.images.random_shift on uint8 (B, 3, H, W), with this trainer's order of draws
+    (all column offsets, then all row offsets), which its shipped checkpoint was trained with."""
     if pad == 0:
         return x
-    b, _, h, w = x.shape
-    xp = F.pad(x.float(), (pad,) * 4, mode="replicate")
-    ox = torch.randint(0, 2 * pad + 1, (b,), generator=gen)
-    oy = torch.randint(0, 2 * pad + 1, (b,), generator=gen)
-    rows = (oy[:, None] + torch.arange(h)[None])[:, None, :, None].expand(b, 3, h, w + 2 * pad)
-    xp = xp.gather(2, rows)
-    cols = (ox[:, None] + torch.arange(w)[None])[:, None, None, :].expand(b, 3, h, w)
-    return xp.gather(3, cols).to(torch.uint8)
+    ox = torch.randint(0, 2 * pad + 1, (len(x),), generator=gen)
+    oy = torch.randint(0, 2 * pad + 1, (len(x),), generator=gen)
+    return random_shift(x, pad, offsets=torch.stack([oy, ox], 1))
 
 
 # ---------------------------------------------------------------------------------------------
 # Evaluation: image-to-text retrieval on held-out episodes
 # ---------------------------------------------------------------------------------------------
-
-
-@torch.no_grad()
-def image_embeddings(vlm: VLM, head: SigLIPHead, frames: Frames, batch: int = 128) -> torch.Tensor:
-    was = vlm.training
-    vlm.eval()
-    z = [head.image_embedding(vlm, frames.static[i : i + batch], frames.wrist[i : i + batch])
-         for i in range(0, len(frames), batch)]  # fmt: skip
-    vlm.train(was)
-    return torch.cat(z)
 
 
 @torch.no_grad()
@@ -465,8 +452,8 @@ def train(
                    disable=None if world.is_main else True)  # fmt: skip
     for step in bar:
         idx = torch.as_tensor(rng.choice(len(train_f), cfg.batch_size, replace=False))
-        s = random_shift(train_f.static[idx], cfg.shift, gen)[rows]  # the global batch's draws, this rank's rows
-        w = random_shift(train_f.wrist[idx], cfg.shift, gen)[rows]
+        s = random_shift_vlm(train_f.static[idx], cfg.shift, gen)[rows]  # the global batch's draws, this rank's rows
+        w = random_shift_vlm(train_f.wrist[idx], cfg.shift, gen)[rows]
         idx = idx[rows]
         with autocast(dev, dtype):
             task = torch.as_tensor(train_f.task)[idx].to(dev)
