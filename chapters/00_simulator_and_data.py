@@ -7,7 +7,7 @@
 # demonstrations. The paper's MetaWorld results (its Table 3) come from exactly such data.
 #
 # **Goals.**
-# 1. Open a MetaWorld task through `trivla_min.env` and see what a policy may observe (two
+# 1. Open a MetaWorld task through `trivla_min.sim.env` and see what a policy may observe (two
 #    images, four numbers of robot state, the instruction) and what it may not (object poses).
 # 2. See why the corner cameras need a 180-degree turn, and how fast our renderer is.
 # 3. Run a scripted expert and record a small demonstration dataset, then inspect it.
@@ -28,9 +28,10 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min import dataset as ds
-from trivla_min.env import CAMERAS, ROTATED_CAMERAS, MetaWorldEnv
-from trivla_min.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup
+from trivla_min.data import dataset as ds
+from trivla_min.sim.embodiment import CAMERAS, ROTATED_CAMERAS
+from trivla_min.sim.env import MetaWorldEnv
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 
@@ -149,15 +150,13 @@ print("wrote", FIG / "00_expert_episode.png")
 # `python -m data_tools.make_demos` runs the experts on training variations, keeps successful
 # episodes only and writes them as memory-mappable `.npy` arrays, one directory per episode,
 # each renamed into place in one atomic step: kill it at any moment and rerun the same command.
-# The same function is called here.
+# The same function (`generate`) is called here through `chapter_dataset`, the one data helper
+# every chapter uses: it makes the dataset under `runs/` on first use and finds it afterwards.
 
 # %%
-from data_tools.make_demos import main as make_demos  # noqa: E402
+from data_tools.make_demos import chapter_dataset  # noqa: E402
 
-data_dir = OUT / ("ch00_quick" if QUICK else "ch00_mt10")
-args = ["--tasks", "reach,drawer-open", "--episodes-per-task", "2"] if QUICK else ["--suite", "mt10",
-        "--episodes-per-task", "3"]  # fmt: skip
-assert make_demos([*args, "--out", str(data_dir), "--workers", "2"]) == 0
+data_dir = chapter_dataset("reach,drawer-open", 2, OUT) if QUICK else chapter_dataset("mt10", 3, OUT)
 
 # %%
 from data_tools.inspect import main as inspect_dataset  # noqa: E402

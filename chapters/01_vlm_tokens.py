@@ -20,8 +20,8 @@
 # 4. Check whether Q_vl of two *held-out* paraphrases of a task are closer to each other than to
 #    any other task's instruction.
 #
-# **Prerequisites.** Chapter 00 (a dataset; this chapter uses `data/mt10_dev` if it exists, else
-# chapter 00's `runs/ch00_mt10`, or `runs/ch00_quick` in quick mode). `pip install -e .[hf]`.
+# **Prerequisites.** Chapter 00 (what a dataset is). The chapter makes its own (MT10, 10 episodes
+# per task, about 4 minutes the first time; two tasks in quick mode), or uses `$TRIVLA_DATA`.
 #
 # **Runtime on a 2-core CPU.** Quick mode (`TRIVLA_QUICK=1`): about 1 minute on an idle machine,
 # with an almost untrained vision tower (4 steps), so its numbers mean nothing. Default: the
@@ -34,9 +34,7 @@
 # tokens; paraphrase pass rates per layer.
 
 # %%
-import os
 import time
-from pathlib import Path
 
 import matplotlib
 
@@ -45,21 +43,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from trivla_min import captions as C
-from trivla_min.utils import seed_everything
+from data_tools.make_demos import chapter_dataset
+from trivla_min.core.utils import chapter_setup
+from trivla_min.data import captions as C
 
-QUICK = os.environ.get("TRIVLA_QUICK", "0") == "1"
-OUT = Path(os.environ.get("TRIVLA_OUT", "runs"))
-FIG = Path("figures/out")
-FIG.mkdir(parents=True, exist_ok=True)
-candidates = [Path(os.environ["TRIVLA_DATA"])] if "TRIVLA_DATA" in os.environ else []
-candidates += [OUT / "ch00_quick"] if QUICK else []
-candidates += [Path("data/mt10_dev"), OUT / "ch00_mt10", OUT / "ch00_quick"]
-DATA = next((p for p in candidates if (p / "index.json").is_file()), None)
-assert DATA is not None, f"no dataset found in {[str(p) for p in candidates]}: run chapter 00 first"
-torch.set_num_threads(1)  # latencies below are for one thread, the policy's budget
-seed_everything(0)
-print(f"quick mode: {QUICK}; data {DATA}; runs in {OUT}/; torch threads {torch.get_num_threads()}")
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+DATA = chapter_dataset("reach,drawer-open", 2, OUT) if QUICK else chapter_dataset("mt10", 10, OUT)  # or $TRIVLA_DATA
+print("data:", DATA)
 
 # %% [markdown]
 # ## 1. Pixel shuffle, from scratch
@@ -70,7 +60,7 @@ print(f"quick mode: {QUICK}; data {DATA}; runs in {OUT}/; torch threads {torch.g
 # no information thrown away. Written by hand with a loop, then checked against the package:
 
 # %%
-from trivla_min.vlm import VLM, VLMConfig, pixel_shuffle, pixel_unshuffle
+from trivla_min.system2.vlm import VLM, VLMConfig, pixel_shuffle, pixel_unshuffle
 
 patches = torch.randn(1, 64, 128)  # (B, 8*8 patches, C)
 grid = patches.view(1, 8, 8, 128)
@@ -80,7 +70,7 @@ by_hand = torch.stack(
 )  # fmt: skip
 torch.testing.assert_close(pixel_shuffle(patches, 2), by_hand)
 torch.testing.assert_close(pixel_unshuffle(by_hand, 2), patches)
-print("patch tokens", tuple(patches.shape), "-> shuffled", tuple(by_hand.shape), "(matches trivla_min.vlm)")
+print("patch tokens", tuple(patches.shape), "-> shuffled", tuple(by_hand.shape), "(matches trivla_min.system2.vlm)")
 
 # %% [markdown]
 # The paper's 64 tokens per 224-pixel image come from patch 14 (16 x 16 patches) and the same
@@ -103,7 +93,7 @@ for name in ("cpu", "cpu64", "paper"):
 # each frame gets a caption of five facts read from its privileged state (never a policy input).
 
 # %%
-from trivla_min.vlm_train import load_frames, train_or_load_vlm
+from trivla_min.system2.train import load_frames, train_or_load_vlm
 
 train_f, held_f = load_frames(DATA)
 print(len(train_f), "training frames,", len(held_f), "held-out frames from",
@@ -111,7 +101,7 @@ print(len(train_f), "training frames,", len(held_f), "held-out frames from",
 print("caption of a held-out frame:\n ", held_f.captions[len(held_f) // 2])
 
 # %% [markdown]
-# The objective (SigLIP's sigmoid loss, per clause; `trivla_min.vlm_train`): the views alone go
+# The objective (SigLIP's sigmoid loss, per clause; `trivla_min.system2.train`): the views alone go
 # through the VLM, the pooled layer-k states are projected once per fact, and each projection must
 # score the frame's true clause above the clauses of the other values of that fact, all embedded
 # by the same frozen MiniLM at the same layer k. In quick mode only a few steps are run.
@@ -139,8 +129,8 @@ for f in C.CLAUSE_FACTS:
 # held-out frames, scored by both:
 
 # %%
-from trivla_min import checkpoints as ck
-from trivla_min.vlm_train import load_vlm, retrieval
+from trivla_min.core import checkpoints as ck
+from trivla_min.system2.train import load_vlm, retrieval
 
 SHIPPED = ck.default_dir() / "system2"
 if (SHIPPED / "model.json").is_file():
@@ -219,7 +209,7 @@ print("wrote", FIG / "01_token_similarity.png")
 # model's own cost.
 
 # %%
-from trivla_min.bench_system2 import measure
+from trivla_min.bench.system2 import measure
 
 lat = {r["select_layer"]: r for r in measure(full, range(0, 7), n=3 if QUICK else 20, warmup=1 if QUICK else 3)}
 for k in range(0, 7):
@@ -238,7 +228,7 @@ print(f"  vision tower + connector alone: wall p50 {lat[None]['p50_ms']:.1f} ms,
 # training episodes, lambda picked on a validation split of them, scored once on held-out episodes.
 
 # %%
-from trivla_min.probes_vlm import paraphrase_similarity, paraphrase_test, pooled_layers, probe
+from trivla_min.system2.probes import paraphrase_similarity, paraphrase_test, pooled_layers, probe
 
 rng = np.random.default_rng(0)
 n_tr, n_te = (240, 160) if QUICK else (1500, 1000)
@@ -358,14 +348,14 @@ for layer, res in fair.items():
 # %% [markdown]
 # ## 8. Language understanding: held-out paraphrases
 #
-# `trivla_min.language` keeps two paraphrases of every task out of all training. For each task we
+# `trivla_min.sim.language` keeps two paraphrases of every task out of all training. For each task we
 # embed both (with the same pair of views) and pool Q_vl over the instruction's tokens; the task
 # passes if the two are closer to each other than either is to any of the five instructions of any
 # other task. Over MT10 (the tasks in our data) and over all 50 tasks (not in quick mode). The
 # same tests on MiniLM alone (text only, no images) are the reference.
 
 # %%
-from trivla_min.tasks import MT10, MT50
+from trivla_min.sim.tasks import MT10, MT50
 
 para = {}
 for name, tasks in (("MT10", list(MT10)),) + ((("MT50", list(MT50)),) if not QUICK else ()):

@@ -14,8 +14,8 @@
 # F_p of the current frame predicts where the hand will be k steps later better than the clean
 # current frame does.
 #
-# **Prerequisites.** Chapter 1 (the data); a dataset at `$TRIVLA_DATA` (default `data/mt10_dev`:
-# `python -m data_tools.make_demos --suite mt10 --episodes-per-task 10 --out data/mt10_dev`).
+# **Prerequisites.** Chapter 1. The chapter makes its dataset (MT10, 10 episodes per task, about
+# 4 minutes the first time; the same one chapter 1 uses), or uses `$TRIVLA_DATA`.
 #
 # **Runtime on the 2-core CPU.** Default (`cpu` preset): training about 20-55 min the first
 # time (600 autoencoder + 1000 UNet steps; 54 min was measured on a heavily shared machine),
@@ -31,9 +31,7 @@
 
 # %%
 import dataclasses
-import os
 import time
-from pathlib import Path
 
 import matplotlib
 
@@ -42,27 +40,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from data_tools.make_demos import chapter_dataset
 from trivla_min.core.images import to_uint8
-from trivla_min.utils import read_jsonl, seed_everything
-from trivla_min.video import count_parameters, preset, psnr
-from trivla_min.video_train import VideoData, log_figure_inputs, train_or_load_video
+from trivla_min.core.utils import chapter_setup, read_jsonl
+from trivla_min.system3.train import VideoData, log_figure_inputs, train_or_load_video
+from trivla_min.system3.video import count_parameters, preset, psnr
 
-QUICK = os.environ.get("TRIVLA_QUICK") == "1"
-DATA = Path(os.environ.get("TRIVLA_DATA", "data/mt10_dev"))
-RUNS = Path(os.environ.get("TRIVLA_OUT", "runs"))
-FIG = Path("figures/out")
-FIG.mkdir(parents=True, exist_ok=True)
-torch.set_num_threads(1)  # one thread: the latency budget of the policy is per thread
-seed_everything(0)
-if QUICK and not (DATA / "index.json").is_file():
-    from data_tools.make_demos import main as make_demos
-
-    DATA = RUNS / "data_quick"
-    if not (DATA / "index.json").is_file():
-        make_demos(["--tasks", "reach,drawer-close", "--episodes-per-task", "3", "--out", str(DATA), "--workers", "1"])
-if not (DATA / "index.json").is_file():
-    raise SystemExit(f"no dataset at {DATA}: python -m data_tools.make_demos --suite mt10 --episodes-per-task 10 "
-                     f"--out {DATA}  (or set TRIVLA_DATA)")  # fmt: skip
+QUICK, RUNS, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+DATA = chapter_dataset("reach,drawer-close", 3, RUNS) if QUICK else chapter_dataset("mt10", 10, RUNS)  # or $TRIVLA_DATA
 cfg = preset("tiny") if QUICK else preset("cpu")
 if QUICK:
     # two tasks x 3 episodes (1 held out per task), 60 + 60 steps: checks that everything runs
@@ -143,10 +128,10 @@ print({v: tuple(f.shape) for v, f in fp.items()}, "= (B, T, sum C_m, H_p, W_p); 
 info = log_figure_inputs(model, data, RUN, quick=QUICK, train_seconds=train_s)  # vp_examples, evaluate, timing, probes
 ev, flat, probe = info["eval"], info["timing"], info["probe"]
 ex = dict(np.load(RUN / "fig_video_one_step.npz"))  # current, truth, full, one_step (uint8), F_p
-from runpy import run_path
+from figures.fig_video_one_step import figure_from_run  # noqa: E402
 
-out_png = FIG / ("video_one_step_quick.png" if QUICK else "video_one_step.png")
-run_path("figures/fig_video_one_step.py", run_name="fig")["main"](["--run", str(RUN), "--out", str(out_png)])
+out_png = figure_from_run(RUN, FIG / ("video_one_step_quick.png" if QUICK else "video_one_step.png"))
+print("wrote", out_png)
 
 # %% [markdown]
 # ## 5. Future-frame error against copying the current frame
@@ -197,9 +182,9 @@ for r in probe["results"]:
 # latent grid. Should its F_p predict the hand better or worse than the chapter's own model?
 
 # %%
-from trivla_min import checkpoints as ck
-from trivla_min.probes_video import run_probes
-from trivla_min.video_train import load_video_model
+from trivla_min.core import checkpoints as ck
+from trivla_min.system3.probes import run_probes
+from trivla_min.system3.train import load_video_model
 
 SHIPPED = ck.default_dir() / "system3"
 if (SHIPPED / "model.json").is_file():

@@ -11,7 +11,7 @@
 # **Goals.**
 # 1. Write flow matching in plain PyTorch: the path x_tau = (1 - tau) eps + tau a, the target
 #    velocity a - eps, the loss, and the Euler sampler from tau = 0 (noise) to tau = 1 (data).
-# 2. Check `trivla_min.flow` and the DiT head `trivla_min.action_head` against it
+# 2. Check `trivla_min.system1.flow` and the DiT head `trivla_min.system1.action_head` against it
 #    (`torch.testing.assert_close`, same seed and weights).
 # 3. See a flow head keep two modes of a bimodal demonstration apart where a regression (MSE)
 #    head averages them into an action that no demonstrator took.
@@ -27,18 +27,16 @@
 # the demonstrated one.
 
 # %%
-import os
 import time
-from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from torch import nn
 
-from trivla_min import flow
-from trivla_min.action_head import DiTActionHead, dit_config
-from trivla_min.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup
+from trivla_min.system1 import flow
+from trivla_min.system1.action_head import DiTActionHead, dit_config
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 TOY_STEPS = 600 if QUICK else 2000
@@ -117,7 +115,7 @@ print(f"trained in {time.time() - t0:.1f} s, last loss {loss.item():.3f}; sample
 # %% [markdown]
 # ## 3. The package says the same thing
 #
-# `trivla_min.flow` holds the one time convention of the package. With the same inputs and the
+# `trivla_min.system1.flow` holds the one time convention of the package. With the same inputs and the
 # same network, its path, loss and Euler integrator must give exactly what we wrote above.
 
 # %%
@@ -217,24 +215,18 @@ print("saved", FIG / "03_flow_vs_mse.png")
 #
 # The policy's head does the same on chunks of H = 10 MetaWorld actions (4 numbers each,
 # min-max normalised to [-1, 1]), conditioned on the views, the instruction and the state. We
-# train the "policy only" variant of `trivla_min.policy` for a few hundred steps with
-# `trivla_min.policy_train` (train-or-load: a second run loads the checkpoint) and sample
+# train the "policy only" variant of `trivla_min.system1.policy` for a few hundred steps with
+# `trivla_min.system1.train` (train-or-load: a second run loads the checkpoint) and sample
 # several chunks for one demonstration window with different flow noise. In quick mode the
 # policy is the tiny preset after 60 steps: its chunks are still mostly noise (that is what an
 # untrained flow head samples); the default run trains the cpu preset for 400 steps.
 
 # %%
-from trivla_min.dataset import DemoWindows, WindowConfig  # noqa: E402
-from trivla_min.policy_train import train, train_config  # noqa: E402
+from data_tools.make_demos import chapter_dataset  # noqa: E402
+from trivla_min.data.dataset import DemoWindows, WindowConfig  # noqa: E402
+from trivla_min.system1.train import train, train_config  # noqa: E402
 
-DATA = Path(os.environ.get("TRIVLA_DATA", "data/mt10_dev"))
-if QUICK or not (DATA / "index.json").is_file():
-    from data_tools.make_demos import main as make_demos
-
-    DATA = OUT / "ch03_demos"
-    if not (DATA / "index.json").is_file():
-        assert make_demos(["--tasks", "reach,drawer-open", "--episodes-per-task", "2", "--out", str(DATA),
-                           "--workers", "1"]) == 0, "demo generation failed"  # fmt: skip
+DATA = chapter_dataset("reach,drawer-open", 2, OUT) if QUICK else chapter_dataset("mt10", 10, OUT)  # or $TRIVLA_DATA
 preset, steps = ("tiny", 60) if QUICK else ("cpu", 400)
 t0 = time.time()
 policy = train(DATA, OUT / f"ch03_policy_{preset}", train_config(preset, steps=steps, log_every=20), quiet=True)
@@ -273,7 +265,7 @@ print("saved", FIG / "03_chunks.png")
 # ## Summary
 #
 # - Flow matching regresses a velocity field onto the straight path from noise to data; with
-#   tau = 1 as data (GR00T's convention, fixed once in `trivla_min.flow`) the target is a - eps
+#   tau = 1 as data (GR00T's convention, fixed once in `trivla_min.system1.flow`) the target is a - eps
 #   and K Euler steps from tau = 0 sample an action chunk.
 # - The package's flow functions and DiT head reproduce the from-scratch code exactly; the head
 #   caches the conditioning's keys/values and the time modulations across its K steps.

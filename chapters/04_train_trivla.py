@@ -37,7 +37,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from trivla_min.utils import chapter_setup, read_jsonl
+from trivla_min.core.utils import chapter_setup, read_jsonl
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 
@@ -48,21 +48,19 @@ QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch th
 # same functions as `trivla-min train-video` and `trivla-min train-vlm`); each is train-or-load.
 
 # %%
-from data_tools.make_demos import main as make_demos  # noqa: E402
-from trivla_min.video import preset as video_preset  # noqa: E402
-from trivla_min.video_train import train_or_load_video  # noqa: E402
-from trivla_min.vlm_train import train_or_load_vlm  # noqa: E402
+from data_tools.make_demos import chapter_dataset  # noqa: E402
+from trivla_min.system2.train import train_or_load_vlm  # noqa: E402
+from trivla_min.system3.train import train_or_load_video  # noqa: E402
+from trivla_min.system3.video import preset as video_preset  # noqa: E402
 
 TASKS = ["reach", "drawer-close"] if QUICK else ["reach", "drawer-close", "button-press-topdown"]
-DATA = OUT / ("ch04_data_quick" if QUICK else "ch04_data")
-assert make_demos(["--tasks", ",".join(TASKS), "--episodes-per-task", "3" if QUICK else "10",
-                   "--out", str(DATA), "--workers", "2"]) == 0  # fmt: skip
+DATA = chapter_dataset(TASKS, 3 if QUICK else 10, OUT)  # or $TRIVLA_DATA
 
 
 def frozen_run(kind: str) -> Path:
     """The System 2/3 run to use: $TRIVLA_VLM / $TRIVLA_VIDEO, the shipped checkpoint, or (with
     TRIVLA_RETRAIN=1) a chapter 01/02 run or a new small one."""
-    from trivla_min import checkpoints as ck
+    from trivla_min.core import checkpoints as ck
 
     env = os.environ.get({"video": "TRIVLA_VIDEO", "vlm": "TRIVLA_VLM"}[kind])
     if env:
@@ -100,7 +98,7 @@ print("System 3 run:", VIDEO, "| System 2 run:", VLM_RUN)
 # live pass before trusting it.
 
 # %%
-from trivla_min.policy import load_source, source_overrides  # noqa: E402
+from trivla_min.system1.policy import load_source, source_overrides  # noqa: E402
 
 video = load_source("video", VIDEO)
 vlm = load_source("vlm", VLM_RUN)
@@ -109,7 +107,7 @@ frozen_before = {k: {n: p.detach().clone() for n, p in m.state_dict().items()}
                  for k, m in (("video", video), ("vlm", vlm))}  # fmt: skip
 
 # %%
-from trivla_min.policy_train import CachedWindows, _collate, train, train_config, train_with_sources  # noqa: E402
+from trivla_min.system1.train import CachedWindows, _collate, train, train_config, train_with_sources  # noqa: E402
 
 PRESET = "tiny" if QUICK else "cpu"
 STEPS = 20 if QUICK else 300
@@ -131,7 +129,7 @@ for variant in ("policy_only", "s3", "s2s3"):
 # Differences are float16 rounding (about 1e-3 of the features' scale), nothing more.
 
 # %%
-from trivla_min.dataset import DemoDataset, DemoWindows, WindowConfig  # noqa: E402
+from trivla_min.data.dataset import DemoDataset, DemoWindows, WindowConfig  # noqa: E402
 
 windows = DemoWindows(DemoDataset(DATA), WindowConfig(chunk=10, with_video=False))
 cached = CachedWindows(windows, runs["s2s3"] / "condition_cache")
@@ -196,7 +194,7 @@ for k, m in (("video", video), ("vlm", vlm)):
 # run that was never interrupted. `stop_at` plays the kill; the second call resumes.
 
 # %%
-from trivla_min.policy import policy_from_checkpoint  # noqa: E402
+from trivla_min.system1.policy import policy_from_checkpoint  # noqa: E402
 
 small = train_config("tiny", variant="policy_only", steps=12, save_every=4, seed=3)
 whole, split = OUT / "ch04_resume_whole", OUT / "ch04_resume_split"
@@ -220,8 +218,8 @@ print(f"train-or-load took {time.perf_counter() - t0:.1f} s")
 # `predict_action_chunk` (every encoder, the Video Former, K = 4 Euler steps of the head).
 
 # %%
-from trivla_min.bench_policy import time_policy  # noqa: E402
-from trivla_min.policy import load_policy_with_sources  # noqa: E402
+from trivla_min.system1.latency import time_policy  # noqa: E402
+from trivla_min.system1.policy import load_policy_with_sources  # noqa: E402
 
 for variant, run in runs.items():
     r = time_policy(load_policy_with_sources(run), threads=1, n=10 if QUICK else 30)

@@ -9,7 +9,7 @@
 # views, every predicted chunk drawn as an end-effector path next to the path the arm really took.
 #
 # **Goals.**
-# 1. Load (or train) a policy and run it closed-loop with `trivla_min.evaluate`.
+# 1. Load (or train) a policy and run it closed-loop with `trivla_min.experiments.evaluate`.
 # 2. Read the result the way the evaluation reports it: success with a 95% interval, lengths,
 #    per-system latency.
 # 3. Record an episode for rerun (`.rrd`) and as a self-contained viser page (`.html`), and check
@@ -38,7 +38,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 
@@ -49,9 +49,9 @@ QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch th
 # configuration, it is loaded and nothing is trained.
 
 # %%
-from data_tools.make_demos import main as make_demos  # noqa: E402
-from trivla_min import checkpoints as ck  # noqa: E402
-from trivla_min.policy_train import train, train_config  # noqa: E402
+from data_tools.make_demos import chapter_dataset  # noqa: E402
+from trivla_min.core import checkpoints as ck  # noqa: E402
+from trivla_min.system1.train import train, train_config  # noqa: E402
 
 TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
 policy_dir = os.environ.get("TRIVLA_POLICY")
@@ -66,9 +66,7 @@ elif not policy_dir and not QUICK and (full_system / "model.json").is_file():
 if policy_dir and (Path(policy_dir) / "model.json").is_file():
     print("using the trained policy in", policy_dir)
 else:
-    data_dir = OUT / ("ch05_data_quick" if QUICK else "ch05_data")
-    n_eps = 2 if QUICK else 15
-    assert make_demos(["--tasks", ",".join(TASKS), "--episodes-per-task", str(n_eps), "--out", str(data_dir)]) == 0
+    data_dir = chapter_dataset(TASKS, 2 if QUICK else 15, OUT)  # or $TRIVLA_DATA
     cfg = train_config("tiny", steps=30) if QUICK else train_config("cpu", steps=1500)
     policy_dir = OUT / ("ch05_policy_quick" if QUICK else "ch05_policy")
     train(data_dir, policy_dir, cfg)
@@ -82,7 +80,7 @@ else:
 # first step MetaWorld reports it.
 
 # %%
-from trivla_min.evaluate import evaluate, markdown  # noqa: E402
+from trivla_min.experiments.evaluate import evaluate, markdown  # noqa: E402
 
 episodes = 2 if QUICK else 10
 max_steps = 150 if QUICK else 300  # the shipped policy needs 70-120 steps on these tasks
@@ -136,7 +134,7 @@ print("wrote", FIG / "05_paths.png", "|", len(log.predicted_paths), "chunks pred
 # viewer. Open it later with `rerun FILE.rrd`.
 
 # %%
-from trivla_min.viz_rerun import read_rrd_summary, record_rrd  # noqa: E402
+from trivla_min.viz.rerun_log import read_rrd_summary, record_rrd  # noqa: E402
 
 rrd = record_rrd(log, OUT / "ch05_episode.rrd")
 ok = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)], capture_output=True)
@@ -151,16 +149,16 @@ print(len(entities), "entity paths, e.g.", sorted(entities)[:6])
 # `export_html` rebuilds the MuJoCo scene (every geom as a mesh), poses it at every step from the
 # recorded simulator state, draws the paths and the camera frustums with their images, and writes
 # one self-contained page. For a live server instead (on 127.0.0.1 unless you say otherwise):
-# `from trivla_min.viz_viser import serve; serve(log, port=8080, block=True)`.
+# `from trivla_min.viz.viser_app import serve; serve(log, port=8080, block=True)`.
 
 # %%
-from trivla_min.viz_viser import export_html  # noqa: E402
+from trivla_min.viz.viser_app import export_html  # noqa: E402
 
 html = export_html(log, OUT / "ch05_episode.html")
 print(html, f"{html.stat().st_size / 1e6:.1f} MB")
 
 # %%
-from trivla_min.screenshot import find_chromium, screenshot_html  # noqa: E402
+from trivla_min.viz.screenshot import find_chromium, screenshot_html  # noqa: E402
 
 if not QUICK and find_chromium():
     png = screenshot_html(html, FIG / "05_viser.png", size=(900, 640), wait_s=25)
@@ -182,7 +180,7 @@ else:
 # 1. Rerun the evaluation with `n_action_steps=5` (re-plan twice per chunk). Does success change?
 #    What does it cost in latency per executed action?
 # 2. Evaluate with held-out phrasings: `evaluate(..., instructions={t: list(heldout_instructions(t))
-#    for t in TASKS})` (`trivla_min.language`). Which tasks does a rephrasing break?
+#    for t in TASKS})` (`trivla_min.sim.language`). Which tasks does a rephrasing break?
 # 3. Fill in `path_error` below: the mean distance (m) between each predicted path's *second*
 #    point and the executed hand position one step later. The cell checks your answer.
 

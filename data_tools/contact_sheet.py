@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min import dataset as ds
+from trivla_min.data import dataset as ds
 
 
 def sheet_array(data: ds.DemoDataset, frames: int = 6, slot: int = 0, gap: int = 2) -> tuple[np.ndarray, list]:

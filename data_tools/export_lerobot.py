@@ -6,7 +6,7 @@
 The export is resumable and atomic like make_demos: every data/video file is written to a
 temporary name and renamed into place, a record per file says it is complete, and
 meta/info.json is written last. Kill it at any moment and rerun the same command to finish it.
-Layout, feature names and codecs: trivla_min/lerobot_format.py and docs/LEROBOT.md.
+Layout, feature names and codecs: trivla_min/data/lerobot_format.py and docs/LEROBOT.md.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from trivla_min import lerobot_format as lf
-from trivla_min.dataset import DatasetError
+from trivla_min.data import lerobot_format as lf
+from trivla_min.data.dataset import DatasetError
 
 
 def dir_size(path: Path) -> int:

@@ -5,7 +5,7 @@
 
 The mapping (JSON, every key optional; docs/LEROBOT.md) names the camera keys used as the static
 and wrist views, the state and action keys, and how task strings become task names. The result
-is checked like any of our datasets (trivla_min.dataset.build_index, then verify). Arrays that
+is checked like any of our datasets (trivla_min.data.dataset.build_index, then verify). Arrays that
 LeRobot datasets lack (privileged, sim_state) are zeros, listed under "absent" in episode.json.
 Resumable: rerun the same command after a kill.
 """
@@ -16,8 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from trivla_min import lerobot_format as lf
-from trivla_min.dataset import DatasetError
+from trivla_min.data import lerobot_format as lf
+from trivla_min.data.dataset import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:

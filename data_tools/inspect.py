@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min import dataset as ds
+from trivla_min.data import dataset as ds
 
 
 def _behaviours(index: dict) -> dict:

@@ -3,7 +3,7 @@
     python -m data_tools.make_chain_demos --out data/chains --chains 200
     python -m data_tools.make_chain_demos --out data/chains_noisy --chains 200 --action-noise 0.1
 
-Format: the crash-safe ``trivla-min-demos`` v1 of trivla_min.dataset, so the existing trainers
+Format: the crash-safe ``trivla-min-demos`` v1 of trivla_min.data.dataset, so the existing trainers
 read it unchanged. The dataset has one task, ``chains``; each chain is 5 consecutive episodes,
 one per subtask segment: slot ``5 i + k`` holds subtask k of chain i, from its first step to the
 step its success was judged (the next segment starts from the state it left, as in evaluation,
@@ -33,16 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min import dataset as ds
-from trivla_min.utils import atomic_write_json, derive_seed, read_json
+from trivla_min.core.utils import atomic_write_json, derive_seed, read_json
+from trivla_min.data import dataset as ds
 
 TASK = "chains"
 _RESUME_NEUTRAL: set[str] = set()
 
 
 def make_spec(args: argparse.Namespace) -> dict:
-    from trivla_min.chain_scene import ChainConfig
-    from trivla_min.chain_tasks import SUBTASK_NAMES
+    from trivla_min.sim.chain_scene import ChainConfig
+    from trivla_min.sim.chain_tasks import SUBTASK_NAMES
 
     cfg = ChainConfig(image_size=args.image_size)  # validates
     return {
@@ -67,14 +67,14 @@ def make_spec(args: argparse.Namespace) -> dict:
 
 
 def plan_chain(spec: dict, i: int, attempt: int) -> dict:
-    from trivla_min.chain_tasks import chain_from_seed
+    from trivla_min.sim.chain_tasks import chain_from_seed
 
     scene_seed = derive_seed(spec["seed"], "chains", "train", i, attempt)
     return chain_from_seed(scene_seed, i, "train", spec["chain_length"])
 
 
 def pick_instructions(chain: dict) -> list[str]:
-    from trivla_min.chain_tasks import train_instructions
+    from trivla_min.sim.chain_tasks import train_instructions
 
     rng = np.random.default_rng(derive_seed(chain["scene_seed"], "instructions"))
     return [train_instructions(s)[int(rng.integers(len(train_instructions(s))))] for s in chain["subtasks"]]
@@ -82,7 +82,7 @@ def pick_instructions(chain: dict) -> list[str]:
 
 def record_chain(env, spec: dict, chain: dict) -> tuple[dict, list[dict]]:
     """Run the expert on one chain, recording every segment. Returns (chain record, segments)."""
-    from trivla_min.chain_eval import ExpertAgent, run_chain
+    from trivla_min.experiments.chain_eval import ExpertAgent, run_chain
 
     agent = ExpertAgent(spec["action_noise"])
     texts = pick_instructions(chain)
@@ -109,7 +109,7 @@ def record_chain(env, spec: dict, chain: dict) -> tuple[dict, list[dict]]:
 
 def generate(root: Path, spec: dict, log=print) -> dict:
     """Complete the dataset at ``root`` (resuming), then write chains.json and index.json."""
-    from trivla_min.chain_scene import ChainEnv
+    from trivla_min.sim.chain_scene import ChainEnv
 
     _prepare_root(root, spec)
     removed = ds.clean_staging(root)
@@ -192,8 +192,8 @@ def _prepare_root(root: Path, spec: dict) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from trivla_min.chain_eval import DEFAULT_BUDGET
-    from trivla_min.chain_tasks import CHAIN_LENGTH
+    from trivla_min.experiments.chain_eval import DEFAULT_BUDGET
+    from trivla_min.sim.chain_tasks import CHAIN_LENGTH
 
     p = argparse.ArgumentParser(prog="python -m data_tools.make_chain_demos", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, required=True, help="dataset directory (created or resumed)")

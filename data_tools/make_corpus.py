@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from data_tools import make_demos as md
-from trivla_min import dataset as ds
-from trivla_min.tasks import MT10, MT50
-from trivla_min.utils import derive_seed
+from trivla_min.core.utils import derive_seed
+from trivla_min.data import dataset as ds
+from trivla_min.sim.tasks import MT10, MT50
 
 TRANSFER_TASKS = ("dial-turn", "hammer", "shelf-place")  # kept out of the corpus entirely
 CORPUS_TASKS = tuple(t for t in MT50 if t not in TRANSFER_TASKS)
@@ -61,7 +61,7 @@ def behaviour_of(slot: int) -> str:
 
 def plan(spec: dict, task: str, slot: int) -> tuple[int, int]:
     """(training variation, episode seed) of a slot: a pure function of the spec."""
-    from trivla_min.env import TRAIN_VARIATIONS
+    from trivla_min.sim.variations import TRAIN_VARIATIONS
 
     perm = np.random.default_rng(derive_seed(spec["seed"], task, "variations")).permutation(TRAIN_VARIATIONS)
     return int(perm[slot % len(perm)]), derive_seed(spec["seed"], task, slot)
@@ -140,7 +140,7 @@ def run_corpus_episode(env, spec: dict, task: str, slot: int, instruction: str) 
 def make_corpus_episode(job: tuple[str, dict, str, int]) -> dict:
     """Worker: produce and commit one corpus slot (kept whether or not it succeeds)."""
     root, spec, task, slot = job
-    from trivla_min.language import train_instructions
+    from trivla_min.sim.language import train_instructions
 
     env = md._env_for(task, spec)
     t0 = time.perf_counter()
@@ -166,7 +166,7 @@ def make_corpus_episode(job: tuple[str, dict, str, int]) -> dict:
 
 
 def make_spec(args: argparse.Namespace, tasks: list[str]) -> dict:
-    from trivla_min.env import EnvConfig
+    from trivla_min.sim.env import EnvConfig
 
     cfg = EnvConfig(image_size=args.image_size, max_steps=args.max_steps)  # validates
     return {
@@ -237,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from trivla_min.tasks import resolve_tasks
+    from trivla_min.sim.tasks import resolve_tasks
 
     if args.subset_of:
         try:

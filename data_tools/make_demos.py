@@ -26,8 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min import dataset as ds
-from trivla_min.utils import (
+from trivla_min.core.utils import (
     LOCK_NAME,
     DirLock,
     atomic_write_json,
@@ -36,13 +35,14 @@ from trivla_min.utils import (
     read_json_object,
     spawn_pool,
 )
+from trivla_min.data import dataset as ds
 
 DEFAULTS = {"max_steps": 300, "post_success_steps": 5, "max_attempts": 8}
 
 
 def plan_attempt(spec: dict, task: str, slot: int, attempt: int) -> tuple[int, int]:
     """(variation, episode seed) of attempt ``attempt`` of ``slot``; pure function of the spec."""
-    from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS
+    from trivla_min.sim.variations import EVAL_VARIATIONS, TRAIN_VARIATIONS
 
     pool = EVAL_VARIATIONS if spec.get("evaluation_only") else TRAIN_VARIATIONS
     perm = np.random.default_rng(derive_seed(spec["seed"], task, "variations")).permutation(pool)
@@ -86,7 +86,7 @@ _ENVS: dict = {}
 
 
 def _env_for(task: str, spec: dict):
-    from trivla_min.env import EnvConfig, make_env
+    from trivla_min.sim.env import EnvConfig, make_env
 
     if task not in _ENVS:
         for other in list(_ENVS):
@@ -104,7 +104,7 @@ def _env_for(task: str, spec: dict):
 def make_episode(job: tuple[str, dict, str, int]) -> dict:
     """Worker: produce and commit one episode slot. Returns a summary row."""
     root, spec, task, slot = job
-    from trivla_min.language import train_instructions
+    from trivla_min.sim.language import train_instructions
 
     env = _env_for(task, spec)
     failed = []
@@ -153,27 +153,46 @@ def _worker_init(parent_pid: int | None = None):
 
 
 def make_spec(args: argparse.Namespace, tasks: list[str]) -> dict:
-    from trivla_min.env import EnvConfig
+    """The dataset spec of a command line (its parsed ``args``)."""
+    return dataset_spec(tasks, args.episodes_per_task, image_size=args.image_size, seed=args.seed,
+                        action_noise=args.action_noise, max_steps=args.max_steps,
+                        post_success_steps=args.post_success_steps, max_attempts=args.max_attempts,
+                        probe_set=getattr(args, "probe_set", False))  # fmt: skip
 
-    cfg = EnvConfig(image_size=args.image_size, max_steps=args.max_steps)  # validates
+
+def dataset_spec(
+    tasks: list[str],
+    episodes_per_task: int,
+    image_size: int = 64,
+    seed: int = 0,
+    action_noise: float = 0.0,
+    max_steps: int = DEFAULTS["max_steps"],
+    post_success_steps: int = DEFAULTS["post_success_steps"],
+    max_attempts: int = DEFAULTS["max_attempts"],
+    probe_set: bool = False,
+) -> dict:
+    """What a dataset holds, written to its spec.json and checked on every resume and load."""
+    from trivla_min.sim.env import EnvConfig
+
+    cfg = EnvConfig(image_size=image_size, max_steps=max_steps)  # validates
     spec = {
         "format": ds.FORMAT,
         "version": ds.VERSION,
         "family": "metaworld",
         "embodiment": "sawyer",
-        "tasks": tasks,
-        "episodes_per_task": args.episodes_per_task,
+        "tasks": list(tasks),
+        "episodes_per_task": episodes_per_task,
         "image_size": cfg.image_size,
         "static_camera": cfg.static_camera,
         "wrist_camera": cfg.wrist_camera,
-        "seed": args.seed,
-        "action_noise": args.action_noise,
-        "max_steps": args.max_steps,
-        "post_success_steps": args.post_success_steps,
-        "max_attempts": args.max_attempts,
+        "seed": seed,
+        "action_noise": action_noise,
+        "max_steps": max_steps,
+        "post_success_steps": post_success_steps,
+        "max_attempts": max_attempts,
         "variation_split": "train (0-39); 40-49 are held out for evaluation",
     }
-    if getattr(args, "probe_set", False):
+    if probe_set:
         # held-out scenes for probes (System 2/3 prior tests): NEVER a training set; the trainers refuse it
         spec["evaluation_only"] = True
         spec["variation_split"] = "held-out variations 40-49 only: an evaluation/probe set, never train on it"
@@ -326,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from trivla_min.tasks import resolve_tasks
+    from trivla_min.sim.tasks import resolve_tasks
 
     try:
         tasks = resolve_tasks(args.suite, args.tasks)
@@ -367,6 +386,30 @@ def main(argv: list[str] | None = None) -> int:
         f"expert success {index['expert_success']:.1%} over the episodes tried"
     )
     return 0
+
+
+def chapter_dataset(tasks: list[str] | str, episodes_per_task: int, out: str | os.PathLike, workers: int = 2) -> Path:
+    """The demonstrations a chapter works on, found or made in one call (every chapter uses this).
+
+    ``$TRIVLA_DATA``, when set, names a dataset to use instead (it must be complete: its
+    index.json present). Otherwise ``OUT/demos_<tasks or suite>_e<episodes>``, generated here by the same function as
+    ``python -m data_tools.make_demos --tasks ... --episodes-per-task ... --out ...``
+    (:func:`generate`), which returns at once when the dataset is already complete and resumes one
+    that a kill left half made; a chapter therefore never depends on another chapter having run.
+    ``tasks``: names or a suite (``"mt10"``)."""
+    given = os.environ.get("TRIVLA_DATA")
+    if given:
+        if not (Path(given) / "index.json").is_file():
+            raise SystemExit(f"TRIVLA_DATA={given}: not a complete dataset (index.json missing)")
+        return Path(given)
+    from trivla_min.sim.tasks import SUITES, resolve_tasks
+
+    suite = isinstance(tasks, str) and tasks.strip().lower() in SUITES
+    task_list = resolve_tasks(suite=tasks) if suite else resolve_tasks(tasks=tasks)
+    label = tasks.strip().lower() if suite else "-".join(task_list) if len(task_list) <= 3 else f"{len(task_list)}tasks"
+    data = Path(out) / f"demos_{label}_e{episodes_per_task}"
+    generate(data, dataset_spec(task_list, episodes_per_task), workers=workers)
+    return data
 
 
 if __name__ == "__main__":

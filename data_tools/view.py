@@ -36,8 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.rrd or args.html or args.serve):
         print("error: nothing to do: give --rrd FILE, --html FILE and/or --serve", file=sys.stderr)
         return 2
-    from trivla_min.dataset import DatasetError, DemoDataset
-    from trivla_min.episode_log import EpisodeLog
+    from trivla_min.data.dataset import DatasetError, DemoDataset
+    from trivla_min.data.episode_log import EpisodeLog
 
     try:
         data = DemoDataset(args.root, tasks=[args.task] if args.task else None)
@@ -55,15 +55,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"{log!r}: '{log.instruction}', variation {log.variation}")
     if args.rrd:
-        from trivla_min.viz_rerun import record_rrd
+        from trivla_min.viz.rerun_log import record_rrd
 
         print(f"rerun recording: {record_rrd(log, args.rrd, scene=not args.no_scene)} (open: rerun {args.rrd})")
     if args.html:
-        from trivla_min.viz_viser import export_html
+        from trivla_min.viz.viser_app import export_html
 
         print(f"viser page: {export_html(log, args.html, fps=args.fps)} (open it in a browser)")
     if args.serve:
-        from trivla_min.viz_viser import serve
+        from trivla_min.viz.viser_app import serve
 
         serve(log, host=args.host, port=args.port, fps=args.fps, block=True, verbose=False)
     return 0

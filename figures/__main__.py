@@ -6,7 +6,7 @@
     python -m figures --results DIR     # draw from other records (e.g. a fresh run's --record files)
 
 Nothing is trained or evaluated: every number comes from a record in ``results/`` written by the
-command that measured it (``--record``, trivla_min.record). Figures: success per task of every
+command that measured it (``--record``, trivla_min.core.record). Figures: success per task of every
 MT10 evaluation record, System 3's probe R^2 of every prior-probe record, the latency per chunk
 split by system of every bench record, and Table 4 of every ablation record.
 """
@@ -24,8 +24,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from figures import results_tables as rt  # noqa: E402
-from trivla_min.record import read_record  # noqa: E402
-from trivla_min.utils import atomic_write_bytes  # noqa: E402
+from trivla_min.core.record import read_record  # noqa: E402
+from trivla_min.core.utils import atomic_write_bytes  # noqa: E402
 
 
 def records(results: Path) -> dict[str, dict]:
@@ -36,7 +36,7 @@ def records(results: Path) -> dict[str, dict]:
 
 
 def fig_eval(names: list[str], recs: dict, results: Path, out: Path) -> Path:
-    from trivla_min import stats
+    from trivla_min.experiments import stats
 
     tasks = recs[names[0]]["figures"]["meta"]["tasks"]
     fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(tasks) + 2), 3.4))

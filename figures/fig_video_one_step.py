@@ -127,16 +127,26 @@ def load_logged(run: str | Path) -> tuple[dict, dict]:
     return arrays, info
 
 
+def figure_from_run(run: str | Path, out: str | Path) -> Path:
+    """The figure of a run directory's logged inputs (``log_figure_inputs``); returns its path."""
+    if not (Path(run) / "fig_video_one_step.npz").is_file():
+        raise FileNotFoundError(
+            f"{run}/fig_video_one_step.npz missing: run chapters/02_video_model_one_step_vs_full.py"
+        )
+    arrays, info = load_logged(run)
+    return make_figure(arrays, info, out)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", default="runs/video_cpu")
     p.add_argument("--out", default="figures/out/video_one_step.png")
     a = p.parse_args(argv)
-    if not (Path(a.run) / "fig_video_one_step.npz").is_file():
-        print(f"error: {a.run}/fig_video_one_step.npz missing: run chapters/02_video_model_one_step_vs_full.py first")
+    try:
+        print(figure_from_run(a.run, a.out))
+    except FileNotFoundError as e:
+        print(f"error: {e}")
         return 2
-    arrays, info = load_logged(a.run)
-    print(make_figure(arrays, info, a.out))
     return 0
 
 

@@ -4,7 +4,8 @@
         --labels "n_action_steps 8" ... --out figures/out/policy_eval_mt10.png
 
 Reads only the results.json files that `trivla-min eval` wrote; the dashed line is the paper's
-MetaWorld mean (0.714 as printed in TriVLA's Table 3; SPEC.md notes its groups average 0.720).
+MetaWorld mean (0.714 as printed in TriVLA's Table 3;
+its groups weighted by task count give 0.720: trivla_min.experiments.paper).
 """
 
 from __future__ import annotations
@@ -19,19 +20,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-PAPER_MEAN = 0.714
+from trivla_min.experiments.paper import METAWORLD_MEAN as PAPER_MEAN  # noqa: E402
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("results", nargs="+", type=Path)
-    p.add_argument("--labels", nargs="*")
-    p.add_argument("--out", type=Path, default=Path("figures/out/policy_eval.png"))
-    args = p.parse_args(argv)
-    runs = [json.loads(r.read_text()) for r in args.results]
-    labels = args.labels or [r.parent.name for r in args.results]
+def plot_results(results: list[str | Path], out: str | Path, labels: list[str] | None = None) -> Path:
+    """Success per task (Wilson CIs) of several ``trivla-min eval`` results.json files side by side,
+    the paper's MetaWorld mean dashed; writes PNG and PDF, returns the PNG's path."""
+    results, out = [Path(r) for r in results], Path(out)
+    runs = [json.loads(r.read_text()) for r in results]
+    labels = list(labels) if labels else [r.parent.name for r in results]
     if len(labels) != len(runs):
-        raise SystemExit(f"{len(runs)} result files but {len(labels)} labels")
+        raise ValueError(f"{len(runs)} result files but {len(labels)} labels")
     tasks = list(runs[0]["per_task"])
     x = np.arange(len(tasks) + 1)
     w = 0.8 / len(runs)
@@ -49,10 +48,23 @@ def main(argv: list[str] | None = None) -> int:
     ax.set_title(f"closed loop on held-out variations, {n} episodes per task")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=120)
-    fig.savefig(args.out.with_suffix(".pdf"))
-    print("saved", args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    fig.savefig(out.with_suffix(".pdf"))
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("results", nargs="+", type=Path)
+    p.add_argument("--labels", nargs="*")
+    p.add_argument("--out", type=Path, default=Path("figures/out/policy_eval.png"))
+    args = p.parse_args(argv)
+    try:
+        print("saved", plot_results(args.results, args.out, args.labels))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Tables drawn from result records (``results/*.json``, trivla_min.record) and nothing else.
+"""Tables drawn from result records (``results/*.json``, trivla_min.core.record) and nothing else.
 
 Each generator takes record names (file stems under ``results/``) and returns Markdown. The docs
 hold generated tables between markers that name the generator and its arguments::
@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from trivla_min.record import read_record
+from trivla_min.core.record import current_command, read_record
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "results"
@@ -45,9 +45,9 @@ def _machine(rec: dict) -> str:
 
 def eval_table(*names: str, results: Path = RESULTS) -> str:
     """Per-task success of evaluation records side by side, difficulty means, the mean over tasks
-    with its bootstrap interval over scenes (trivla_min.stats), and each record's command."""
-    from trivla_min import stats
-    from trivla_min.tasks import DIFFICULTY
+    with its bootstrap interval over scenes (trivla_min.experiments.stats), and each record's command."""
+    from trivla_min.experiments import stats
+    from trivla_min.sim.tasks import DIFFICULTY
 
     recs = [load(n, results, "eval") for n in names]
     runs = [stats.load_run(results / f"{n}.json") for n in names]
@@ -76,7 +76,7 @@ def eval_table(*names: str, results: Path = RESULTS) -> str:
     lines.append("| chunk p50 ms in the evaluation (1 thread) | | " + " | ".join(cells) + " |")
     lines.append("")
     for r, n in zip(recs, names):
-        lines.append(f"- {_label(r, n)} (`results/{n}.json`): `{r['provenance']['command']}`; {_machine(r)}")
+        lines.append(f"- {_label(r, n)} (`results/{n}.json`): `{current_command(r)}`; {_machine(r)}")
     return "\n".join(lines) + "\n"
 
 
@@ -125,7 +125,7 @@ def probes_video(*names: str, results: Path = RESULTS) -> str:
                 lines.append(f"| {probe_set} | {target} | {k} | " + " | ".join(cells) + " |")
     lines.append("")
     for r, n in zip(recs, names):
-        lines.append(f"- `results/{n}.json`: `{r['provenance']['command']}`; {_machine(r)}")
+        lines.append(f"- `results/{n}.json`: `{current_command(r)}`; {_machine(r)}")
     return "\n".join(lines) + "\n"
 
 
@@ -158,13 +158,13 @@ def bench_policy(*names: str, results: Path = RESULTS) -> str:
             lines.append(f"| {n} | {r['variant']} | {r['threads']} | {r['chunk_p50_ms']:.1f} / "
                          f"{r['chunk_p90_ms']:.1f} | {r['chunk_min_ms']:.1f} | {parts} |")  # fmt: skip
         lines.append("")
-        lines.append(f"- `results/{n}.json`: `{rec['provenance']['command']}`; {_machine(rec)}; target "
+        lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}; target "
                      f"{rec['figures'].get('target_ms', 28):.0f} ms p50 for the full system")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
 def scenes_table(name: str, results: Path = RESULTS) -> str:
-    """The evaluation scenes per task (``python -m trivla_min.scenes --record``)."""
+    """The evaluation scenes per task (``trivla-min scenes --record``)."""
     rec = load(name, results, "scenes")
     f = rec["figures"]
     lines = ["| task | d_min (mm) | MetaWorld held-out 40-49 kept | fresh | nearest training placement, mm "
@@ -175,7 +175,7 @@ def scenes_table(name: str, results: Path = RESULTS) -> str:
         ok = r.get("expert_success")
         lines.append(f"| {r['task']} | {1000 * r['d_min']:.1f} | {len(r['scenes']) - fresh} | {fresh} | "
                      f"{d[0]:.1f} / {d[len(d) // 2]:.1f} | {f'{sum(ok)}/{len(ok)}' if ok else '-'} |")  # fmt: skip
-    lines += ["", f"- `results/{name}.json`: `{rec['provenance']['command']}`; {_machine(rec)}"]
+    lines += ["", f"- `results/{name}.json`: `{current_command(rec)}`; {_machine(rec)}"]
     return "\n".join(lines) + "\n"
 
 
@@ -199,7 +199,7 @@ def pretrain_table(*names: str, results: Path = RESULTS) -> str:
     lines.append("")
     for n in names:
         rec = load(n, results, "pretrain")
-        lines.append(f"- `results/{n}.json`: `{rec['provenance']['command']}`; {_machine(rec)}")
+        lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}")
     return "\n".join(lines) + "\n"
 
 

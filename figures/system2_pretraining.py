@@ -14,8 +14,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from trivla_min.captions import CLAUSE_FACTS
-from trivla_min.utils import read_jsonl
+from trivla_min.core.utils import read_jsonl
+from trivla_min.data.captions import CLAUSE_FACTS
 
 
 def main(argv: list[str] | None = None) -> int:

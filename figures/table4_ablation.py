@@ -6,7 +6,7 @@
 Reads only what the ablation wrote (ablation.json, each variant's eval results.json,
 latency.json and model.json) and writes OUT.md (the table: ours for every directory, then the
 paper's rows) and OUT.png: success per variant with 95% bootstrap intervals over training seeds and scenes
-(trivla_min.stats), one group of bars per
+(trivla_min.experiments.stats), one group of bars per
 directory (e.g. all demonstrations and 10% of them), and the one-thread latency per chunk split
 into its parts. Nothing is trained or evaluated here.
 """
@@ -22,8 +22,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from trivla_min.ablation import ROWS, table  # noqa: E402
-from trivla_min.utils import atomic_write_bytes  # noqa: E402
+from trivla_min.core.utils import atomic_write_bytes  # noqa: E402
+from trivla_min.experiments.ablation import ROWS, table  # noqa: E402
 
 LABELS = {"policy_only": "S1 only", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3", "full": "full (no CNN)"}
 LABELS = [LABELS[v] for v in ROWS]

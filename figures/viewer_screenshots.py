@@ -2,12 +2,12 @@
 
     python figures/viewer_screenshots.py [--data data/mt10_dev] [--task pick-place] [--episode 0]
 
-One demonstration episode is recorded with trivla_min.viz_rerun and exported with
-trivla_min.viz_viser. There is no trained policy in these pictures: the orange "predicted" paths
+One demonstration episode is recorded with trivla_min.viz.rerun_log and exported with
+trivla_min.viz.viser_app. There is no trained policy in these pictures: the orange "predicted" paths
 are the expert's own next 10 actions, taken every 10 steps (what a perfect chunk predictor would
 show). Needs Debian's chromium; the rerun web viewer (``rerun --web-viewer``) and the viser page
 are both rendered with software WebGL in headless Chromium and captured with the DevTools
-protocol (trivla_min.screenshot.screenshot_url). Takes about 2 minutes.
+protocol (trivla_min.viz.screenshot.screenshot_url). Takes about 2 minutes.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from trivla_min.dataset import DemoDataset
-from trivla_min.episode_log import EpisodeLog, chunk_to_ee_path
-from trivla_min.screenshot import screenshot_html, screenshot_url
-from trivla_min.viz_rerun import record_rrd
-from trivla_min.viz_viser import export_html, free_port
+from trivla_min.data.dataset import DemoDataset
+from trivla_min.data.episode_log import EpisodeLog, chunk_to_ee_path
+from trivla_min.viz.rerun_log import record_rrd
+from trivla_min.viz.screenshot import screenshot_html, screenshot_url
+from trivla_min.viz.viser_app import export_html, free_port
 
 MAX_BYTES = 200_000
 

@@ -50,8 +50,8 @@ $T train-policy --data "$OUT/data" --preset tiny --out "$OUT/policy_bf16" --devi
 
 step "full-size source path: tiny random SVD (diffusers) and SmolVLM (transformers) directories"
 $PY -c "
-from trivla_min.video_diffusers import save_tiny_random as svd
-from trivla_min.vlm_hf import save_tiny_random as vlm
+from trivla_min.system3.video_diffusers import save_tiny_random as svd
+from trivla_min.system2.vlm_hf import save_tiny_random as vlm
 svd('$OUT/hf/svd'); vlm('$OUT/hf/smolvlm')"
 $T train-policy --data "$OUT/data" --preset tiny --variant s2s3 --out "$OUT/policy_hf" --steps 10 \
     --video "$OUT/hf/svd" --vlm "$OUT/hf/smolvlm" --source-option video.feature_size=4 \
@@ -62,10 +62,10 @@ $T eval --ckpt "$OUT/policy_hf" --tasks reach --episodes-per-task 2 --max-steps 
 
 if [ "$NGPU" -ge 2 ]; then
     step "data parallel: torchrun on 2 GPUs (NCCL) vs the same run on one"
-    $PY -m torch.distributed.run --standalone --nproc_per_node 2 -m trivla_min.policy_train \
+    $PY -m torch.distributed.run --standalone --nproc_per_node 2 -m trivla_min.system1.train \
         --data "$OUT/data" --preset tiny --out "$OUT/policy_ddp2" --device cuda
     $PY - <<EOF
-from trivla_min.policy import policy_from_checkpoint
+from trivla_min.system1.policy import policy_from_checkpoint
 a, b = (policy_from_checkpoint("$OUT/" + r).state_dict() for r in ("policy_fp32", "policy_ddp2"))
 print("max |w_1gpu - w_2gpu| =", max(float((a[k] - b[k]).abs().max()) for k in a if a[k].is_floating_point()))
 EOF

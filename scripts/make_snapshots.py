@@ -55,20 +55,20 @@ import torch.nn.functional as F
 # ---------------------------------------------------------------------------------------------
 import trivla_min
 from data_tools.make_demos import main as make_demos
-from trivla_min.captions import CLAUSE_FACTS
-from trivla_min.dataset import Normalizer
-from trivla_min.env import MetaWorldEnv
-from trivla_min.evaluate import plan_episodes, run_episode
-from trivla_min.policy import TriVLAPolicy, policy_config, policy_from_checkpoint, source_overrides
-from trivla_min.policy_train import step_draws, train_config
-from trivla_min.policy_train import train as train_policy
-from trivla_min.utils import read_jsonl
-from trivla_min.video import VideoModel, diffusion_loss
-from trivla_min.video import preset as video_preset
-from trivla_min.video_train import train_video
-from trivla_min.vlm import VLM, VLMConfig
-from trivla_min.vlm_train import ClauseBank, SigLIPHead, VLMTrainConfig, load_frames, siglip_loss
-from trivla_min.vlm_train import train as train_vlm
+from trivla_min.core.utils import read_jsonl
+from trivla_min.data.captions import CLAUSE_FACTS
+from trivla_min.data.dataset import Normalizer
+from trivla_min.experiments.evaluate import plan_episodes, run_episode
+from trivla_min.sim.env import MetaWorldEnv
+from trivla_min.system1.policy import TriVLAPolicy, policy_config, policy_from_checkpoint, source_overrides
+from trivla_min.system1.train import step_draws, train_config
+from trivla_min.system1.train import train as train_policy
+from trivla_min.system2.train import ClauseBank, SigLIPHead, VLMTrainConfig, load_frames, siglip_loss
+from trivla_min.system2.train import train as train_vlm
+from trivla_min.system2.vlm import VLM, VLMConfig
+from trivla_min.system3.train import train_video
+from trivla_min.system3.video import VideoModel, diffusion_loss
+from trivla_min.system3.video import preset as video_preset
 
 # ---------------------------------------------------------------------------------------------
 

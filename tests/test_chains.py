@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from trivla_min import chain_tasks as ct
-from trivla_min.chain_eval import ExpertAgent, bootstrap_ci, run_chain, summarize
-from trivla_min.chain_scene import FIXTURES, INITIAL, PARTS, ChainEnv
+from trivla_min.experiments.chain_eval import ExpertAgent, bootstrap_ci, run_chain, summarize
+from trivla_min.sim import chain_tasks as ct
+from trivla_min.sim.chain_layout import FIXTURES, INITIAL, PARTS
+from trivla_min.sim.chain_scene import ChainEnv
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +139,7 @@ def test_summary_average_length_and_intervals():
 
 def test_chain_demos_are_a_dataset_and_resume(tmp_path):
     from data_tools import make_chain_demos as mcd
-    from trivla_min import dataset as ds
+    from trivla_min.data import dataset as ds
 
     out = tmp_path / "chains"
     argv = ["--out", str(out), "--chains", "1", "--length", "2"]
@@ -165,12 +166,12 @@ def test_chain_demos_are_a_dataset_and_resume(tmp_path):
 def test_cli_registers_eval_chains():
     from trivla_min.cli import COMMANDS
 
-    assert COMMANDS["eval-chains"][0] == "trivla_min.chain_eval"
+    assert COMMANDS["eval-chains"][0] == "trivla_min.experiments.chain_eval"
 
 
 def test_chain_recording_shows_instruction_changes(tmp_path):
-    from trivla_min.chain_viz import ChainRecorder, record_rrd
-    from trivla_min.viz_rerun import read_rrd_summary
+    from trivla_min.viz.chain import ChainRecorder, record_rrd
+    from trivla_min.viz.rerun_log import read_rrd_summary
 
     chain = dict(ct.sample_chains(1, seed=0)[0])
     chain["subtasks"] = chain["subtasks"][:2]

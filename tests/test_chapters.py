@@ -1,5 +1,5 @@
 """Every chapter runs top to bottom in quick mode, as a plain script, and has the house shape as
-percent-format cells (read by trivla_min.percent, no notebook package)."""
+percent-format cells (read by trivla_min.core.percent, no notebook package)."""
 
 import os
 import subprocess
@@ -18,7 +18,7 @@ def test_there_are_chapters():
 
 @pytest.mark.parametrize("chapter", CHAPTERS, ids=lambda p: p.stem)
 def test_chapter_has_the_house_format(chapter):
-    from trivla_min.percent import read_cells
+    from trivla_min.core.percent import read_cells
 
     cells = read_cells(chapter)
     kinds = [c.kind for c in cells]
@@ -34,17 +34,13 @@ def test_chapter_has_the_house_format(chapter):
     assert kinds.count("code") >= 5 and kinds.count("markdown") >= kinds.count("code") // 2
 
 
-@pytest.fixture(scope="module")
-def runs_dir(tmp_path_factory):
-    """One artefact directory for all chapters, run in order, as a reader runs them (a chapter may
-    use what an earlier one made, e.g. chapter 00's dataset)."""
-    return tmp_path_factory.mktemp("chapter_runs")
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("chapter", CHAPTERS, ids=lambda p: p.stem)
-def test_chapter_runs_in_quick_mode(chapter, runs_dir):
-    env = dict(os.environ, TRIVLA_QUICK="1", TRIVLA_OUT=str(runs_dir), MPLBACKEND="Agg")
+def test_chapter_runs_in_quick_mode(chapter, tmp_path):
+    """Each chapter alone, in an empty artefact directory: none depends on another having run
+    (each finds or makes its data with data_tools.make_demos.chapter_dataset)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRIVLA_DATA"}
+    env.update(TRIVLA_QUICK="1", TRIVLA_OUT=str(tmp_path), MPLBACKEND="Agg")
     r = subprocess.run([sys.executable, str(chapter)], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=600)  # fmt: skip
     assert r.returncode == 0, f"{chapter.name} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"

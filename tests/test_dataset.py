@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from data_tools import inspect as inspect_tool
-from trivla_min import dataset as ds
-from trivla_min.env import TRAIN_VARIATIONS, MetaWorldEnv
+from trivla_min.data import dataset as ds
+from trivla_min.sim.env import MetaWorldEnv
+from trivla_min.sim.variations import TRAIN_VARIATIONS
 
 
 def test_index_counts_and_stats(tiny_dataset):

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from trivla_min.dataset import Normalizer
-from trivla_min.policy import RandomVideoFeatures, RandomVLM, TriVLAPolicy, policy_config
+from trivla_min.data.dataset import Normalizer
+from trivla_min.system1.policy import RandomVideoFeatures, RandomVLM, TriVLAPolicy, policy_config
 
 META = torch.device("meta")
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
@@ -112,7 +112,7 @@ def test_predict_action_chunk_on_meta_returns_numpy(meta_copies):
 
 def test_flow_noise_is_the_same_on_every_device():
     """The policy's generator stays on the CPU: one seed, the same draws wherever the model is."""
-    from trivla_min import flow
+    from trivla_min.system1 import flow
 
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
     t_cpu = flow.sample_tau(5, generator=g1)
@@ -122,7 +122,7 @@ def test_flow_noise_is_the_same_on_every_device():
 
 
 def test_training_runs_on_meta(tiny_dataset, tmp_path, meta_copies):
-    from trivla_min.policy_train import train, train_config
+    from trivla_min.system1.train import train, train_config
 
     cfg = train_config("tiny", steps=3, save_every=2, log_every=1, batch_size=4)
     policy = train(tiny_dataset, tmp_path / "run", cfg, quiet=True, device="meta")
@@ -133,8 +133,8 @@ def test_training_runs_on_meta(tiny_dataset, tmp_path, meta_copies):
 def test_system3_training_and_features_on_meta(tiny_dataset, tmp_path, meta_copies):
     import dataclasses
 
-    from trivla_min import video
-    from trivla_min.video_train import train_video
+    from trivla_min.system3 import video
+    from trivla_min.system3.train import train_video
 
     cfg = dataclasses.replace(video.preset("tiny"), ae_steps=2, unet_steps=2)
     model = train_video(tiny_dataset, cfg, tmp_path / "video", verbose=False, device="meta")
@@ -145,7 +145,7 @@ def test_system3_training_and_features_on_meta(tiny_dataset, tmp_path, meta_copi
 
 
 def test_system2_pretraining_on_meta(tiny_dataset, tmp_path, meta_copies):
-    from trivla_min.vlm_train import VLMTrainConfig, train
+    from trivla_min.system2.train import VLMTrainConfig, train
 
     cfg = VLMTrainConfig.preset("tiny", steps=2, save_every=1, eval_every=1)
     vlm, head, metrics = train(tiny_dataset, cfg, tmp_path / "vlm", device="meta")  # retrieval eval included
@@ -154,7 +154,7 @@ def test_system2_pretraining_on_meta(tiny_dataset, tmp_path, meta_copies):
 
 
 def test_diffusers_features_on_meta(tmp_path):
-    from trivla_min.video_diffusers import DiffusersVideoFeatures, save_tiny_random
+    from trivla_min.system3.video_diffusers import DiffusersVideoFeatures, save_tiny_random
 
     fx = DiffusersVideoFeatures.from_pretrained(save_tiny_random(tmp_path / "svd")).to(META)
     img = torch.zeros(2, 3, 16, 16, dtype=torch.uint8, device=META)
@@ -163,7 +163,7 @@ def test_diffusers_features_on_meta(tmp_path):
 
 
 def test_device_flags_resolve_and_fail_clearly():
-    from trivla_min.distributed import autocast, resolve_device, resolve_dtype
+    from trivla_min.core.distributed import autocast, resolve_device, resolve_dtype
 
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto").type in ("cpu", "cuda", "mps")
@@ -180,7 +180,7 @@ def test_device_flags_resolve_and_fail_clearly():
 
 
 def test_bfloat16_training_keeps_float32_weights(tiny_dataset, tmp_path):
-    from trivla_min.policy_train import train, train_config
+    from trivla_min.system1.train import train, train_config
 
     cfg = train_config("tiny", steps=2, batch_size=4, log_every=1)
     policy = train(tiny_dataset, tmp_path / "bf16", cfg, quiet=True, dtype="bfloat16")
@@ -190,7 +190,7 @@ def test_bfloat16_training_keeps_float32_weights(tiny_dataset, tmp_path):
 
 @CUDA
 def test_tiny_policy_trains_and_acts_on_cuda(tiny_dataset, tmp_path):
-    from trivla_min.policy_train import train, train_config
+    from trivla_min.system1.train import train, train_config
 
     cfg = train_config("tiny", steps=4, batch_size=4)
     policy = train(tiny_dataset, tmp_path / "cuda", cfg, quiet=True, device="cuda", dtype="bfloat16")
@@ -211,15 +211,15 @@ def test_tiny_policy_trains_and_acts_on_cuda(tiny_dataset, tmp_path):
 def hf_dirs(tmp_path_factory):
     """A diffusers SVD directory (unet/, vae/, image_encoder/, feature_extractor/) and a SmolVLM /
     Idefics3 directory with its tokenizer, random and tiny, in the layouts real weights come in."""
-    from trivla_min.video_diffusers import save_tiny_random as svd
-    from trivla_min.vlm_hf import save_tiny_random as smolvlm
+    from trivla_min.system2.vlm_hf import save_tiny_random as smolvlm
+    from trivla_min.system3.video_diffusers import save_tiny_random as svd
 
     root = tmp_path_factory.mktemp("hf")
     return svd(root / "svd"), smolvlm(root / "smolvlm")
 
 
 def test_sources_detect_formats_and_fail_clearly(hf_dirs, tmp_path):
-    from trivla_min.sources import detect_format, load_source, source_identity, source_overrides
+    from trivla_min.system1.sources import detect_format, load_source, source_identity, source_overrides
 
     svd, vlm = hf_dirs
     assert detect_format("video", svd) == "diffusers-svd" and detect_format("vlm", vlm) == "transformers-idefics3"
@@ -241,14 +241,14 @@ def test_sources_detect_formats_and_fail_clearly(hf_dirs, tmp_path):
     assert source_overrides(video, model) == {
         "video_former": {"frames": 3, "feature_channels": 96, "feature_size": 4}, "vl_dim": 64}  # fmt: skip
     assert not any(p.requires_grad for p in model.parameters())
-    from trivla_min.vlm_hf import save_tiny_random
+    from trivla_min.system2.vlm_hf import save_tiny_random
 
     smolvlm2 = load_source("vlm", save_tiny_random(tmp_path / "smolvlm2", model_type="smolvlm"))  # SmolVLM2 class
     assert type(smolvlm2.model).__name__ == "SmolVLMModel" and smolvlm2(img, img, ["reach"] * 2)[0].shape[-1] == 64
 
 
 def test_source_options_from_the_command_line():
-    from trivla_min.policy_train import parse_source_options
+    from trivla_min.system1.train import parse_source_options
 
     got = parse_source_options(["vlm.select_layer=12", "video.feature_blocks=[0,1]", "video.condition=image"])
     assert got == {"vlm": {"select_layer": 12}, "video": {"feature_blocks": [0, 1], "condition": "image"}}
@@ -261,8 +261,8 @@ def test_train_and_eval_with_full_size_sources(tiny_dataset, hf_dirs, tmp_path):
     and one closed-loop episode through each full-size source, re-attached from the checkpoint."""
     import json
 
-    from trivla_min.evaluate import main as eval_main
-    from trivla_min.policy_train import main as train_main
+    from trivla_min.experiments.evaluate import main as eval_main
+    from trivla_min.system1.train import main as train_main
 
     svd, vlm = hf_dirs
     run = tmp_path / "full"

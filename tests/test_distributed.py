@@ -20,7 +20,7 @@ OVERRIDES = {"encoders": ("images",)}
 
 
 def _cfg():
-    from trivla_min.policy_train import train_config
+    from trivla_min.system1.train import train_config
 
     return train_config("tiny", steps=6, batch_size=8, save_every=3, log_every=2, warmup=2)
 
@@ -38,7 +38,7 @@ def _worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     torch.set_num_threads(1)
     from pathlib import Path
 
-    import trivla_min.policy_train as pt
+    import trivla_min.system1.train as pt
 
     writes = []
     save = pt.save_checkpoint
@@ -62,9 +62,9 @@ def _worker(rank: int, world: int, port: int, data: str, out: str) -> None:
 def test_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
     import torch.multiprocessing as mp
 
-    from trivla_min.distributed import World
-    from trivla_min.policy import TriVLAPolicy, policy_config, policy_from_checkpoint
-    from trivla_min.policy_train import train
+    from trivla_min.core.distributed import World
+    from trivla_min.system1.policy import TriVLAPolicy, policy_config, policy_from_checkpoint
+    from trivla_min.system1.train import train
 
     mp.spawn(_worker, args=(2, _free_port(), str(tiny_dataset), str(tmp_path / "ddp")), nprocs=2, join=True)
     one = train(tiny_dataset, tmp_path / "one", _cfg(), OVERRIDES, quiet=True)
@@ -94,16 +94,16 @@ def test_train_policy_command_under_torchrun(tiny_dataset, tmp_path):
     by rank 0, with the weights of the same command run as one process."""
     import subprocess
 
-    from trivla_min.policy import policy_from_checkpoint
+    from trivla_min.system1.policy import policy_from_checkpoint
 
     args = ["--data", str(tiny_dataset), "--preset", "tiny", "--steps", "3", "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "trivla_min.policy_train", *args, "--out", str(tmp_path / "two")]  # fmt: skip
+           "-m", "trivla_min.system1.train", *args, "--out", str(tmp_path / "two")]  # fmt: skip
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.count("saved ") == 1  # rank 0 prints, rank 1 is quiet
-    single = [sys.executable, "-m", "trivla_min.policy_train", *args, "--out", str(tmp_path / "one")]
+    single = [sys.executable, "-m", "trivla_min.system1.train", *args, "--out", str(tmp_path / "one")]
     assert subprocess.run(single, env=env, capture_output=True, timeout=300).returncode == 0
     a, b = (policy_from_checkpoint(tmp_path / r).state_dict() for r in ("one", "two"))
     for k, v in a.items():

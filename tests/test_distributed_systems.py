@@ -29,26 +29,26 @@ class _StubText:
     """MiniLM's place in System 3 (no 90 MB model per process): fixed random states per text."""
 
     def token_states(self, texts):
-        from trivla_min.utils import derive_seed
+        from trivla_min.core.utils import derive_seed
 
         g = torch.Generator().manual_seed(derive_seed("stub-text", texts[0]) % 2**31)
         return torch.randn(1, 5, 384, generator=g), torch.ones(1, 5, dtype=torch.bool)
 
 
 def _stub_minilm() -> None:
-    import trivla_min.video as video
+    import trivla_min.system3.video as video
 
     video.shared_text_encoder = lambda max_length: _StubText()
 
 
 def _video_cfg():
-    from trivla_min.video import preset
+    from trivla_min.system3.video import preset
 
     return dataclasses.replace(preset("tiny"), ae_steps=4, unet_steps=4, save_every=3)  # batches 8 and 4
 
 
 def _vlm_cfg():
-    from trivla_min.vlm_train import VLMTrainConfig
+    from trivla_min.system2.train import VLMTrainConfig
 
     return VLMTrainConfig.preset("tiny")  # 6 steps of batch 8, partial checkpoints at 3
 
@@ -76,15 +76,15 @@ def _worker(rank: int, world: int, port: int, which: str, data: str, out: str) -
     try:
         if which == "video":
             _stub_minilm()
-            import trivla_min.video_train as vt
+            import trivla_min.system3.train as vt
 
             _record_writes(vt, writes)
-            full = vt.train_video(data, _video_cfg(), Path(out) / "full", verbose=False).state_dict()
+            full = vt.train_video(data, _video_cfg(), Path(out) / "full", verbose=False, log_every=1).state_dict()
             # stopped in the UNet stage (4 autoencoder + 2 UNet steps), then resumed
-            assert vt.train_video(data, _video_cfg(), Path(out) / "resumed", verbose=False, stop_after=6) is None
+            assert vt.train_video(data, _video_cfg(), Path(out) / "resumed", verbose=False, stop_at=6) is None
             resumed = vt.train_video(data, _video_cfg(), Path(out) / "resumed", verbose=False).state_dict()
         else:
-            import trivla_min.vlm_train as vt
+            import trivla_min.system2.train as vt
 
             _record_writes(vt, writes)
             full = vt._state(*vt.train(data, _vlm_cfg(), Path(out) / "full", log_every=2)[:2])
@@ -130,12 +130,12 @@ def _assert_same_losses(one, two) -> None:
 
 
 def test_train_video_two_gloo_processes_match_one_process(tiny_dataset, tmp_path, monkeypatch):
-    from trivla_min.video import VideoModel
-    from trivla_min.video_train import load_video_model, train_video
+    from trivla_min.system3.train import load_video_model, train_video
+    from trivla_min.system3.video import VideoModel
 
     r0, r1 = _spawn("video", tiny_dataset, tmp_path / "ddp")
-    monkeypatch.setattr("trivla_min.video.shared_text_encoder", lambda max_length: _StubText())
-    one = train_video(tiny_dataset, _video_cfg(), tmp_path / "one", verbose=False).state_dict()
+    monkeypatch.setattr("trivla_min.system3.video.shared_text_encoder", lambda max_length: _StubText())
+    one = train_video(tiny_dataset, _video_cfg(), tmp_path / "one", verbose=False, log_every=1).state_dict()
     two = load_video_model(tmp_path / "ddp" / "full").state_dict()
     torch.manual_seed(_video_cfg().seed)
     _assert_same_trained_weights(one, two, VideoModel(_video_cfg()).state_dict())
@@ -146,13 +146,13 @@ def test_train_video_two_gloo_processes_match_one_process(tiny_dataset, tmp_path
     assert any(w.startswith("save_checkpoint:") and w.endswith("resumed") for w in r0["writes"])
     assert r0["resume_identical"] and r1["resume_identical"]  # an interrupted 2-process run resumes exactly
     rows = [json.loads(line) for line in (tmp_path / "ddp" / "full" / "metrics.jsonl").read_text().splitlines()]
-    assert [(r["stage"], r.get("step")) for r in rows] == [("autoencoder", 0), ("autoencoder", 3), ("unet", 0),
-                                                           ("unet", 3), ("done", None)]  # fmt: skip
+    logged = [(r["stage"], r.get("step")) for r in rows]  # log_every 1: every step of both stages, then done
+    assert logged == [*(("autoencoder", i) for i in range(4)), *(("unet", i) for i in range(4)), ("done", None)]
 
 
 def test_train_vlm_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
-    from trivla_min.vlm import VLM
-    from trivla_min.vlm_train import SigLIPHead, _state, load_vlm, train
+    from trivla_min.system2.train import SigLIPHead, _state, load_vlm, train
+    from trivla_min.system2.vlm import VLM
 
     r0, r1 = _spawn("vlm", tiny_dataset, tmp_path / "ddp")
     vlm, head, metrics = train(tiny_dataset, _vlm_cfg(), tmp_path / "one", log_every=2)
@@ -172,10 +172,10 @@ def test_train_vlm_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
 
 def test_train_vlm_resume_is_exact_in_one_process(tiny_dataset, tmp_path):
     """A partial checkpoint keeps the batch and shift streams: a stopped one-process run resumes
-    to the weights of an uninterrupted one. A partial written before that (no streams) still
-    resumes, reseeded as it always was."""
-    from trivla_min.utils import read_json
-    from trivla_min.vlm_train import _state, train
+    to the weights of an uninterrupted one. A partial written before that (no streams) cannot
+    resume exactly, so it is refused with a clear error rather than reseeded."""
+    from trivla_min.core.utils import read_json
+    from trivla_min.system2.train import _state, train
 
     full = _state(*train(tiny_dataset, _vlm_cfg(), tmp_path / "full")[:2])
     assert train(tiny_dataset, _vlm_cfg(), tmp_path / "resumed", stop_at=4) is None
@@ -186,14 +186,15 @@ def test_train_vlm_resume_is_exact_in_one_process(tiny_dataset, tmp_path):
     meta = read_json(tmp_path / "old" / "partial.json")
     del meta["extra"]["rng"]  # as written before the streams were saved
     (tmp_path / "old" / "partial.json").write_text(json.dumps(meta))
-    old = _state(*train(tiny_dataset, _vlm_cfg(), tmp_path / "old")[:2])
-    assert not all(torch.equal(v, old[k]) for k, v in full.items())  # reseeded at step 3: other draws
+    with pytest.raises(ValueError, match="without its random streams"):
+        train(tiny_dataset, _vlm_cfg(), tmp_path / "old")
 
 
 def test_benches_of_system2_and_system3_take_device_and_dtype(monkeypatch, capsys):
-    from trivla_min import bench_system2, bench_system3
+    from trivla_min.bench import system2 as bench_system2
+    from trivla_min.bench import system3 as bench_system3
 
-    monkeypatch.setattr("trivla_min.video.shared_text_encoder", lambda max_length: _StubText())
+    monkeypatch.setattr("trivla_min.system3.video.shared_text_encoder", lambda max_length: _StubText())
     for device, dtype in (("meta", "float32"), ("cpu", "bfloat16")):  # meta: any CPU-only tensor would raise
         argv = ["--preset", "tiny", "--n", "1", "--run", "/nonexistent", "--device", device, "--dtype", dtype]
         assert bench_system3.main(argv) == 0
@@ -208,7 +209,7 @@ def test_benches_of_system2_and_system3_take_device_and_dtype(monkeypatch, capsy
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module", ["video_train", "vlm_train"])
+@pytest.mark.parametrize("module", ["system3.train", "system2.train"])
 def test_train_video_and_vlm_commands_under_torchrun(module, tiny_dataset, tmp_path):
     """The command lines themselves under torchrun (2 CPU processes, gloo): rank 0 alone prints
     and writes, with the weights of the same command run as one process."""
@@ -217,15 +218,15 @@ def test_train_video_and_vlm_commands_under_torchrun(module, tiny_dataset, tmp_p
     from safetensors.torch import load_file
 
     args = ["--data", str(tiny_dataset), "--preset", "tiny", "--device", "cpu"]
-    args += ["--ae-steps", "4", "--unet-steps", "4", "--eval-windows", "4"] if module == "video_train" else []
+    args += ["--ae-steps", "4", "--unet-steps", "4", "--eval-windows", "4"] if module == "system3.train" else []
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", f"trivla_min.{module}", *args, "--out", str(tmp_path / "two")]  # fmt: skip
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    final = "trained in" if module == "video_train" else "held-out retrieval"
+    final = "trained in" if module == "system3.train" else "held-out retrieval"
     assert done.stdout.count(final) == 1  # rank 0 prints, rank 1 is quiet
-    assert (tmp_path / "two" / ("eval.json" if module == "video_train" else "retrieval.json")).is_file()
+    assert (tmp_path / "two" / ("eval.json" if module == "system3.train" else "retrieval.json")).is_file()
     single = [sys.executable, "-m", f"trivla_min.{module}", *args, "--out", str(tmp_path / "one")]
     assert subprocess.run(single, env=env, capture_output=True, timeout=300).returncode == 0
     a, b = (load_file(tmp_path / r / "model.safetensors") for r in ("one", "two"))

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from figures import results_tables as rt
-from trivla_min.record import SCHEMA, read_record, write_record
+from trivla_min.core.record import SCHEMA, read_record, write_record
 
 
 def test_every_record_in_results_parses():

@@ -5,7 +5,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS, EnvConfig, MetaWorldEnv, camera_pixel, make_env
+from trivla_min.sim.env import EnvConfig, MetaWorldEnv, camera_pixel, make_env
+from trivla_min.sim.variations import EVAL_VARIATIONS, TRAIN_VARIATIONS
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +139,7 @@ def test_expert_succeeds_on_held_out_variations(task):
 def test_clean_exit_without_close():
     """An env left open at interpreter exit prints no EGL errors."""
     code = (
-        "from trivla_min.env import MetaWorldEnv\n"
+        "from trivla_min.sim.env import MetaWorldEnv\n"
         "e = MetaWorldEnv('reach'); e.reset(); e.step([0, 0, 0, 0])\n"
         "e2 = MetaWorldEnv('push'); e2.reset()\n"
         "print('done')\n"

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from trivla_min import evaluate as ev
-from trivla_min.env import EVAL_VARIATIONS
+from trivla_min.experiments import evaluate as ev
+from trivla_min.sim.variations import EVAL_VARIATIONS
 
 
 def test_wilson_interval_known_values():
@@ -21,7 +21,7 @@ def test_wilson_interval_known_values():
 
 
 def test_plan_walks_distinct_held_out_scenes_and_cycles_phrasings():
-    from trivla_min.scenes import N_EVAL_SCENES, eval_scenes
+    from trivla_min.sim.scenes import N_EVAL_SCENES, eval_scenes
 
     plan = ev.plan_episodes("reach", 12, seed=3, phrasings=["a", "b", "c"])
     # reach's 10 MetaWorld held-out variations are all disjoint from training: they come first
@@ -52,8 +52,8 @@ def test_summary_groups_and_means():
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tiny_dataset, tmp_path_factory):
-    from trivla_min.policy_train import train, train_config
-    from trivla_min.utils import torch_threads
+    from trivla_min.core.utils import torch_threads
+    from trivla_min.system1.train import train, train_config
 
     out = tmp_path_factory.mktemp("runs") / "tiny"
     with torch_threads(1):
@@ -127,7 +127,7 @@ def test_bad_inputs_give_clear_errors(tiny_ckpt, tmp_path, capsys):
 
 
 def test_record_flags(tiny_ckpt, tmp_path, capsys):
-    have = importlib.util.find_spec("trivla_min.viz_rerun") and importlib.util.find_spec("trivla_min.viz_viser")
+    have = importlib.util.find_spec("trivla_min.viz.rerun_log") and importlib.util.find_spec("trivla_min.viz.viser_app")
     rrd = tmp_path / "ep.rrd"
     args = ["--ckpt", str(tiny_ckpt), "--tasks", "reach", "--episodes-per-task", "1", "--max-steps", "6",
             "--record-rrd", str(rrd), "--out", str(tmp_path / "e"), "--workers", "1"]  # fmt: skip
@@ -148,10 +148,10 @@ def tiny_sources(tiny_dataset, tmp_path_factory):
     """Tiny System 3 and System 2 runs trained here for a few steps (seconds)."""
     import dataclasses
 
-    from trivla_min.utils import torch_threads
-    from trivla_min.video import preset
-    from trivla_min.video_train import train_or_load_video
-    from trivla_min.vlm_train import train_or_load_vlm
+    from trivla_min.core.utils import torch_threads
+    from trivla_min.system2.train import train_or_load_vlm
+    from trivla_min.system3.train import train_or_load_video
+    from trivla_min.system3.video import preset
 
     root = tmp_path_factory.mktemp("sources")
     with torch_threads(1):
@@ -162,9 +162,9 @@ def tiny_sources(tiny_dataset, tmp_path_factory):
 
 
 def test_s2s3_train_and_eval_reattach_sources(tiny_dataset, tiny_sources, tmp_path, capsys):
-    from trivla_min.policy import load_policy_with_sources
-    from trivla_min.policy_train import main as train_main
-    from trivla_min.utils import load_checkpoint
+    from trivla_min.core.utils import load_checkpoint
+    from trivla_min.system1.policy import load_policy_with_sources
+    from trivla_min.system1.train import main as train_main
 
     video, vlm = tiny_sources
     run = tmp_path / "s2s3"
@@ -211,7 +211,7 @@ def test_s2s3_train_and_eval_reattach_sources(tiny_dataset, tiny_sources, tmp_pa
 @pytest.mark.slow
 def test_eval_suite_chains_runs_a_policy_on_the_chain_set(tiny_ckpt, tmp_path):
     """`trivla-min eval --suite chains`: the first N evaluation chains of the long-horizon set,
-    the policy acting in the chain scene, scored by average length (trivla_min.chain_eval)."""
+    the policy acting in the chain scene, scored by average length (trivla_min.experiments.chain_eval)."""
     out = tmp_path / "chains"
     assert ev.main(["--ckpt", str(tiny_ckpt), "--suite", "chains", "--episodes-per-task", "1", "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())

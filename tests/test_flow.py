@@ -1,14 +1,14 @@
-"""The flow-matching convention (trivla_min.flow) and the DiT head / Video Former contracts."""
+"""The flow-matching convention (trivla_min.system1.flow) and the DiT head / Video Former contracts."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from trivla_min import flow
-from trivla_min.action_head import DiTActionHead, DiTConfig, dit_config
-from trivla_min.utils import torch_threads
-from trivla_min.video_former import VideoFormer, video_former_config
+from trivla_min.core.utils import torch_threads
+from trivla_min.system1 import flow
+from trivla_min.system1.action_head import DiTActionHead, DiTConfig, dit_config
+from trivla_min.system1.video_former import VideoFormer, video_former_config
 
 
 @pytest.fixture(autouse=True)

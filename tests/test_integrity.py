@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 
 from trivla_min import cli
-from trivla_min import dataset as ds
-from trivla_min.utils import LOCK_NAME, DirLock, LockedError, atomic_write_json, check_finite, read_json
+from trivla_min.core.utils import LOCK_NAME, DirLock, LockedError, atomic_write_json, check_finite, read_json
+from trivla_min.data import dataset as ds
 
 TASKS = "reach,button-press-topdown"
 DOC = Path(__file__).resolve().parent.parent / "docs" / "INTEGRITY.md"
@@ -152,7 +152,7 @@ def nan_loss_at(step: int, what: str = "loss"):
     def patch(monkeypatch) -> None:
         import torch
 
-        from trivla_min.policy import TriVLAPolicy
+        from trivla_min.system1.policy import TriVLAPolicy
 
         orig, calls = TriVLAPolicy.forward, [10]
 
@@ -179,7 +179,7 @@ def nan_video_loss(monkeypatch) -> None:
 
 
 def nan_vlm_loss(monkeypatch) -> None:
-    from trivla_min import vlm_train
+    from trivla_min.system2 import train as vlm_train
 
     orig = vlm_train.siglip_loss
     monkeypatch.setattr(vlm_train, "siglip_loss", lambda *a, **k: orig(*a, **k) * math.nan)
@@ -370,9 +370,9 @@ _RESULTS: dict[str, tuple[int, str, str]] = {}  # case id -> (exit code, line pr
 @pytest.fixture(scope="module")
 def tiny_run(tiny_dataset, tmp_path_factory):
     """A finished tiny policy (20 steps; train_state.* from step 10 kept beside model.*)."""
-    from trivla_min.policy_train import train as train_policy
-    from trivla_min.policy_train import train_config
-    from trivla_min.utils import torch_threads
+    from trivla_min.core.utils import torch_threads
+    from trivla_min.system1.train import train as train_policy
+    from trivla_min.system1.train import train_config
 
     out = tmp_path_factory.mktemp("runs") / "tiny"
     with torch_threads(1):
@@ -393,7 +393,7 @@ def _snapshot(root: Path) -> dict[str, str]:
 
 
 def _hold_lock(directory: Path, what: str) -> subprocess.Popen:
-    code = "import sys, time; from trivla_min.utils import DirLock; l = DirLock(sys.argv[1], sys.argv[2]); "
+    code = "import sys, time; from trivla_min.core.utils import DirLock; l = DirLock(sys.argv[1], sys.argv[2]); "
     code += "print('held', flush=True); time.sleep(120)"
     proc = subprocess.Popen([sys.executable, "-c", code, str(directory), what], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "held"
@@ -527,8 +527,8 @@ def test_fast_mode_hashes_large_arrays_lazily_once(tiny_dataset, tmp_path, monke
 
 
 def test_task_names_normalise_the_same_everywhere(tiny_dataset, tmp_path):
-    from trivla_min.evaluate import _load_instructions
-    from trivla_min.tasks import normalize_task_name, resolve_tasks
+    from trivla_min.experiments.evaluate import _load_instructions
+    from trivla_min.sim.tasks import normalize_task_name, resolve_tasks
 
     assert normalize_task_name(" Reach-V3 ") == "reach" and resolve_tasks(None, "reach-v3,push") == ["reach", "push"]
     assert len(ds.DemoDataset(tiny_dataset, tasks=["reach-v3"])) == 2
@@ -553,7 +553,7 @@ def test_files_follow_the_umask(tmp_path):
 
 
 def test_json_is_always_valid(tmp_path):
-    from trivla_min.utils import JsonlLogger
+    from trivla_min.core.utils import JsonlLogger
 
     atomic_write_json(tmp_path / "a.json", {"x": math.nan, "y": [math.inf, 1.5], "z": np.float32(2)})
     strict = json.loads((tmp_path / "a.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
@@ -599,7 +599,7 @@ def test_closed_pipe_ends_quietly(tiny_dataset):
 
 
 def test_closed_pipe_ends_training_quietly(tiny_dataset, tmp_path):
-    cmd = [sys.executable, "-m", "trivla_min.policy_train", "--data", str(tiny_dataset), "--out", str(tmp_path / "r"),
+    cmd = [sys.executable, "-m", "trivla_min.system1.train", "--data", str(tiny_dataset), "--out", str(tmp_path / "r"),
            "--preset", "tiny"]  # fmt: skip
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     p.stdout.close()

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 import torch
 
-from trivla_min import dataset as ds
-from trivla_min import lerobot_format as lf
-from trivla_min.utils import atomic_write_json
+from trivla_min.core.utils import atomic_write_json
+from trivla_min.data import dataset as ds
+from trivla_min.data import lerobot_format as lf
 
 if os.environ.get("CI") != "true":  # CI installs the lerobot extra: a missing package fails there
     pytest.importorskip("av")

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from data_tools import make_demos
-from trivla_min import dataset as ds
+from trivla_min.data import dataset as ds
 
 
 def test_bad_arguments_are_clear_errors(tmp_path, capsys):
@@ -72,10 +72,24 @@ def test_worker_pools_start_from_a_plain_script(tmp_path):
     script = tmp_path / "chapter_like.py"
     script.write_text(
         "import math\n"
-        "from trivla_min.utils import spawn_pool\n"
+        "from trivla_min.core.utils import spawn_pool\n"
         "with spawn_pool(2) as pool:\n"
         "    print(sum(pool.map(math.isqrt, range(100))))\n"
     )
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(sum(math.isqrt(i) for i in range(100)))
+
+
+def test_chapter_dataset_is_made_once_found_after_and_overridable(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("TRIVLA_DATA", raising=False)
+    data = make_demos.chapter_dataset("reach", 1, tmp_path, workers=1)
+    assert data == tmp_path / "demos_reach_e1" and (data / "index.json").is_file()
+    capsys.readouterr()
+    assert make_demos.chapter_dataset(["reach"], 1, tmp_path, workers=1) == data  # found: nothing generated
+    assert "generating 0" in capsys.readouterr().out
+    monkeypatch.setenv("TRIVLA_DATA", str(data))
+    assert make_demos.chapter_dataset("mt10", 10, tmp_path / "elsewhere") == data  # the reader's own dataset
+    monkeypatch.setenv("TRIVLA_DATA", str(tmp_path / "missing"))
+    with pytest.raises(SystemExit, match="not a complete dataset"):
+        make_demos.chapter_dataset("reach", 1, tmp_path)

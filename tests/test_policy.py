@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from trivla_min.core.images import random_shift
-from trivla_min.dataset import Normalizer
-from trivla_min.policy import (
+from trivla_min.core.utils import read_jsonl, torch_threads
+from trivla_min.data.dataset import Normalizer
+from trivla_min.system1.policy import (
     PolicyConfig,
     RandomVideoFeatures,
     RandomVLM,
@@ -16,8 +17,7 @@ from trivla_min.policy import (
     policy_config,
     policy_from_checkpoint,
 )
-from trivla_min.policy_train import build_condition_cache, read_json_roundtrip, train, train_config
-from trivla_min.utils import read_jsonl, torch_threads
+from trivla_min.system1.train import build_condition_cache, read_json_roundtrip, train, train_config
 
 INSTR = "reach the red goal"
 
@@ -230,8 +230,8 @@ def test_train_resume_and_load(tiny_dataset, tmp_path):
 
 
 def test_condition_cache_round_trip(tiny_dataset, tmp_path):
-    from trivla_min.dataset import DemoWindows, WindowConfig
-    from trivla_min.policy_train import CachedWindows
+    from trivla_min.data.dataset import DemoWindows, WindowConfig
+    from trivla_min.system1.train import CachedWindows
 
     p = _policy("s2s3")
     windows = DemoWindows(tiny_dataset, WindowConfig(with_video=False), episodes_per_task=1)
@@ -263,8 +263,8 @@ class _VarLengthVLM(torch.nn.Module):
 def test_condition_cache_pads_variable_length_q_vl(tiny_dataset, tmp_path):
     from types import SimpleNamespace
 
-    from trivla_min.dataset import DemoWindows, WindowConfig
-    from trivla_min.policy_train import CachedWindows, cache_matches
+    from trivla_min.data.dataset import DemoWindows, WindowConfig
+    from trivla_min.system1.train import CachedWindows, cache_matches
 
     windows = DemoWindows(tiny_dataset, WindowConfig(with_video=False), episodes_per_task=1)
     texts = sorted({e["instruction"] for e in windows.data.episodes})
@@ -282,8 +282,8 @@ def test_condition_cache_pads_variable_length_q_vl(tiny_dataset, tmp_path):
 
 
 def test_source_errors_name_what_is_missing(tiny_dataset, tmp_path):
-    from trivla_min.policy import load_policy_with_sources, source_identity
-    from trivla_min.policy_train import main, train_with_sources
+    from trivla_min.system1.policy import load_policy_with_sources, source_identity
+    from trivla_min.system1.train import main, train_with_sources
 
     with pytest.raises(ValueError, match="pass --video RUN"):
         train_with_sources(tiny_dataset, tmp_path / "r", train_config("tiny", variant="s3"))

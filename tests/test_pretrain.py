@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from trivla_min import checkpoints as ck
-from trivla_min import dataset as ds
+from trivla_min.core import checkpoints as ck
+from trivla_min.data import dataset as ds
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def tiny_corpus(tmp_path_factory):
 
 def test_corpus_records_behaviour_success_and_training_variations_only(tiny_corpus):
     from data_tools.make_corpus import BEHAVIOURS
-    from trivla_min.env import TRAIN_VARIATIONS
+    from trivla_min.sim.variations import TRAIN_VARIATIONS
 
     index = ds.verify(tiny_corpus, checksums=True)
     assert [e["behaviour"] for e in index["episodes"]] == list(BEHAVIOURS)
@@ -54,8 +54,8 @@ def test_corpus_refuses_transfer_tasks_and_subsets_link(tiny_corpus, tmp_path):
 def test_probe_set_uses_heldout_variations_and_trainers_refuse_it(tmp_path):
     from conftest import make_tiny_dataset
 
-    from trivla_min.env import EVAL_VARIATIONS
-    from trivla_min.policy_train import train, train_config
+    from trivla_min.sim.variations import EVAL_VARIATIONS
+    from trivla_min.system1.train import train, train_config
 
     root = make_tiny_dataset(tmp_path / "probe", tasks="reach", episodes=1, extra=("--probe-set",))
     index = ds.verify(root)
@@ -65,15 +65,15 @@ def test_probe_set_uses_heldout_variations_and_trainers_refuse_it(tmp_path):
 
 
 def test_full_variant_is_the_papers_figure():
-    from trivla_min.policy import policy_config
+    from trivla_min.system1.policy import policy_config
 
     cfg = policy_config("tiny", variant="full")
     assert cfg.encoders == ("video", "vlm")  # no image CNN, no sentence token: Q_s, Q_vl, Q_p only
 
 
 def _tiny_sources():
-    from trivla_min import video
-    from trivla_min.vlm import VLM, VLMConfig
+    from trivla_min.system2.vlm import VLM, VLMConfig
+    from trivla_min.system3 import video
 
     torch.manual_seed(0)
     return {"video": video.VideoModel(video.preset("tiny")).eval(), "vlm": VLM(VLMConfig.preset("tiny")).eval()}
@@ -82,9 +82,9 @@ def _tiny_sources():
 def test_cache_draws_differ_draw0_is_inference_and_batches_match_items(tiny_dataset, tmp_path):
     from types import SimpleNamespace
 
-    from trivla_min.dataset import DemoWindows, WindowConfig
-    from trivla_min.policy import video_features
-    from trivla_min.policy_train import CachedWindows, build_condition_cache
+    from trivla_min.data.dataset import DemoWindows, WindowConfig
+    from trivla_min.system1.policy import video_features
+    from trivla_min.system1.train import CachedWindows, build_condition_cache
 
     src = _tiny_sources()
     windows = DemoWindows(tiny_dataset, WindowConfig(with_video=False), episodes_per_task=1)
@@ -105,7 +105,7 @@ def test_cache_draws_differ_draw0_is_inference_and_batches_match_items(tiny_data
 
 
 def test_full_variant_trains_on_a_cache_with_draws(tiny_dataset, tmp_path):
-    from trivla_min.policy_train import train_config, train_with_sources
+    from trivla_min.system1.train import train_config, train_with_sources
 
     runs = _pretrain_tiny(tiny_dataset, tmp_path)
     cfg = train_config("tiny", variant="full", steps=4, cache_draws=2)
@@ -122,9 +122,9 @@ def _pretrain_tiny(data, tmp_path) -> dict:
     """Tiny System 3 / System 2 runs of the test presets (seconds)."""
     import dataclasses
 
-    from trivla_min.video import preset
-    from trivla_min.video_train import train_or_load_video
-    from trivla_min.vlm_train import train_or_load_vlm
+    from trivla_min.system2.train import train_or_load_vlm
+    from trivla_min.system3.train import train_or_load_video
+    from trivla_min.system3.video import preset
 
     cfg = dataclasses.replace(preset("tiny"), ae_steps=2, unet_steps=2)
     train_or_load_video(data, cfg, tmp_path / "v", verbose=False)
@@ -134,9 +134,9 @@ def _pretrain_tiny(data, tmp_path) -> dict:
 
 @pytest.mark.slow
 def test_pretrain_ships_verified_checkpoints_and_refuses_tampering(tiny_corpus, tmp_path):
-    from trivla_min.pretrain import main
-    from trivla_min.video_train import load_video_model
-    from trivla_min.vlm_train import load_vlm
+    from trivla_min.experiments.pretrain import main
+    from trivla_min.system2.train import load_vlm
+    from trivla_min.system3.train import load_video_model
 
     ship = tmp_path / "checkpoints"
     argv = ["--corpus", str(tiny_corpus), "--out", str(tmp_path / "runs"), "--ae-steps", "2", "--unet-steps", "2",
@@ -173,9 +173,9 @@ def test_pretrain_ships_verified_checkpoints_and_refuses_tampering(tiny_corpus, 
 def test_shipped_policy_finds_its_shipped_sources_after_the_folder_moves(tiny_dataset, tmp_path):
     import shutil
 
-    from trivla_min.policy import load_policy_with_sources
-    from trivla_min.policy_train import train_config, train_with_sources
-    from trivla_min.pretrain import VIDEO_FILES, VLM_FILES
+    from trivla_min.experiments.pretrain import VIDEO_FILES, VLM_FILES
+    from trivla_min.system1.policy import load_policy_with_sources
+    from trivla_min.system1.train import train_config, train_with_sources
 
     runs = _pretrain_tiny(tiny_dataset, tmp_path)
     root = tmp_path / "checkpoints"
@@ -196,13 +196,15 @@ def test_shipped_policy_finds_its_shipped_sources_after_the_folder_moves(tiny_da
 
 def test_every_shipped_checkpoint_verifies_and_loads():
     """The repository's own checkpoints/: every file's sha256, the 40 MB limit, and each model loads."""
-    from trivla_min.policy import load_policy_with_sources
-    from trivla_min.video_train import load_video_model
-    from trivla_min.vlm_train import load_vlm
+    from trivla_min.core.utils import repo_root
+    from trivla_min.system1.policy import load_policy_with_sources
+    from trivla_min.system2.train import load_vlm
+    from trivla_min.system3.train import load_video_model
 
     root = ck.default_dir()
-    if not (root / ck.MANIFEST).is_file():
-        pytest.skip("no shipped checkpoints in this checkout")
+    if not (repo_root() / "pyproject.toml").is_file():
+        pytest.skip("an installed package, not a checkout: no checkpoints/ beside it")
+    assert root == repo_root() / "checkpoints" and (root / ck.MANIFEST).is_file(), f"no shipped checkpoints in {root}"
     sizes = ck.verify_all(root)
     assert sum(sizes.values()) <= ck.LIMIT_BYTES
     loaders = {"trivla-video": load_video_model, "system2-vlm": load_vlm, "trivla-policy": load_policy_with_sources}

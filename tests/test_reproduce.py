@@ -10,7 +10,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def tiny_repro(tmp_path_factory):
-    from trivla_min.reproduce import main
+    from trivla_min.experiments.reproduce import main
 
     run = tmp_path_factory.mktemp("repro") / "tiny"
     assert main(["--preset", "tiny", "--out", str(run), "--workers", "1"]) == 0
@@ -38,7 +38,7 @@ def test_reproduce_runs_every_stage(tiny_repro):
     # same settings, same evaluation protocol: the policy is loaded and nothing is re-evaluated
     res = tiny_repro / "ablation" / "s3" / "seed0" / "eval_reach-drawer-close_e1_s0_T5" / "results.json"
     before = res.stat().st_mtime_ns
-    from trivla_min.reproduce import main
+    from trivla_min.experiments.reproduce import main
 
     assert main(["--preset", "tiny", "--out", str(tiny_repro), "--workers", "1"]) == 0
     assert res.stat().st_mtime_ns == before
@@ -46,7 +46,7 @@ def test_reproduce_runs_every_stage(tiny_repro):
 
 @pytest.mark.slow
 def test_ablation_rejects_other_settings_and_bad_variants(tiny_repro, capsys):
-    from trivla_min.ablation import main
+    from trivla_min.experiments.ablation import main
 
     base = ["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm", str(tiny_repro / "vlm"),
             "--out", str(tiny_repro / "ablation"), "--preset", "tiny", "--tasks", "reach,drawer-close",
@@ -60,7 +60,7 @@ def test_ablation_rejects_other_settings_and_bad_variants(tiny_repro, capsys):
 
 
 def test_table_lists_missing_rows(tmp_path):
-    from trivla_min.ablation import table
+    from trivla_min.experiments.ablation import table
 
     (tmp_path / "ablation.json").write_text(json.dumps({"variants": ["policy_only"], "suite": "mt10",
                                                         "episodes_per_task": 20, "seeds": [0, 1], "eval_seed": 0,
@@ -75,7 +75,7 @@ def test_moved_run_is_loaded_not_retrained(tiny_repro, tmp_path, capsys):
     """The condition cache's location is not part of what was trained: a moved run still loads."""
     import shutil
 
-    from trivla_min.policy_train import train_config, train_with_sources
+    from trivla_min.system1.train import train_config, train_with_sources
 
     moved = tmp_path / "s3_moved"
     shutil.copytree(tiny_repro / "ablation" / "s3" / "seed0", moved)
@@ -90,7 +90,7 @@ def test_policy_batches_both_views_through_system3(tiny_repro):
     import numpy as np
     import torch
 
-    from trivla_min.policy import load_policy_with_sources
+    from trivla_min.system1.policy import load_policy_with_sources
 
     policy = load_policy_with_sources(tiny_repro / "ablation" / "s3" / "seed0")
     video = policy.sources["video"]
@@ -113,8 +113,8 @@ def test_reproduce_uses_the_shipped_systems(tmp_path, monkeypatch):
     trains no System 2/3 and never writes into a shipped folder."""
     import dataclasses
 
-    from trivla_min import checkpoints as ck
-    from trivla_min import reproduce
+    from trivla_min.core import checkpoints as ck
+    from trivla_min.experiments import reproduce
 
     root = ck.default_dir()
     if not all((root / n / "model.json").is_file() for n in ("system2", "system3")):
@@ -138,8 +138,8 @@ def test_reproduce_uses_the_shipped_systems(tmp_path, monkeypatch):
 def test_ablation_with_seeds_bootstraps_and_pairs_rows(tiny_repro, tmp_path):
     """Two training seeds per row: one run each, one distinct scene per episode, the row's interval
     over seeds and scenes, and the paired difference with policy_only on the same scenes."""
-    from trivla_min.ablation import main, run_dir
-    from trivla_min.utils import read_json
+    from trivla_min.core.utils import read_json
+    from trivla_min.experiments.ablation import main, run_dir
 
     out = tmp_path / "abl"
     argv = ["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm", str(tiny_repro / "vlm"),

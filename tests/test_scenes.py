@@ -1,4 +1,4 @@
-"""Held-out evaluation scenes (trivla_min.scenes) and the statistics of trivla_min.stats."""
+"""Held-out evaluation scenes (trivla_min.sim.scenes) and the statistics of trivla_min.experiments.stats."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import pickle
 import numpy as np
 import pytest
 
-from trivla_min import scenes as sc
-from trivla_min import stats
-from trivla_min.env import EVAL_VARIATIONS, TRAIN_VARIATIONS, MetaWorldEnv, _mt1
+from trivla_min.experiments import stats
+from trivla_min.sim import scenes as sc
+from trivla_min.sim.env import MetaWorldEnv
+from trivla_min.sim.variations import EVAL_VARIATIONS, TRAIN_VARIATIONS, mt1
 
 
 @pytest.mark.parametrize("task", ["reach", "drawer-open"])
@@ -19,7 +20,7 @@ def test_eval_scenes_are_distinct_and_disjoint_from_training(task):
     assert len(ids) == sc.N_EVAL_SCENES == len(set(ids))
     assert not set(ids) & set(TRAIN_VARIATIONS)
     assert all(i in EVAL_VARIATIONS or i >= sc.FIRST_FRESH for i in ids)
-    train = np.stack([pickle.loads(_mt1(task).train_tasks[v].data)["rand_vec"] for v in TRAIN_VARIATIONS])
+    train = np.stack([pickle.loads(mt1(task).train_tasks[v].data)["rand_vec"] for v in TRAIN_VARIATIONS])
     vecs = np.stack([pickle.loads(sc.scene_task(task, i).data)["rand_vec"] for i in ids])
     d_min = sc.min_distance(task)
     assert np.linalg.norm(vecs[:, None] - train[None], axis=-1).min() >= d_min
@@ -113,7 +114,7 @@ def test_load_run_averages_repeats_of_a_scene(tmp_path):
 
 def test_compare_command_on_eval_records(tmp_path, capsys):
     """`trivla-min compare A --vs B --record R` from two eval records: prints and records A - B."""
-    from trivla_min.record import read_record, write_record
+    from trivla_min.core.record import read_record, write_record
 
     def rec(name, successes):
         eps = [{"task": "reach", "episode": i, "variation": 40 + i, "seed": i, "instruction": "x", "success": s,

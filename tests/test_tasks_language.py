@@ -1,6 +1,6 @@
 import pytest
 
-from trivla_min import language, tasks
+from trivla_min.sim import language, tasks
 
 
 def test_suites_have_the_sizes_of_spec():

@@ -1,4 +1,4 @@
-"""System 3 (trivla_min.video*): shapes, determinism, feature hooks, sampler, training, checkpoints."""
+"""System 3 (trivla_min.system3.video*): shapes, determinism, feature hooks, sampler, training, checkpoints."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from trivla_min.video import (
+from trivla_min.system3.video import (
     AutoencoderConfig,
     VideoConfig,
     VideoModel,
@@ -203,8 +203,8 @@ def test_loss_falls_when_overfitting_a_tiny_batch():
 
 
 def test_checkpoint_round_trip(tmp_path):
-    from trivla_min.utils import save_checkpoint
-    from trivla_min.video_train import KIND, load_video_model
+    from trivla_min.core.utils import save_checkpoint
+    from trivla_min.system3.train import KIND, load_video_model
 
     m = tiny_model(seed=5)
     m.autoencoder.latent_mean.fill_(0.3)
@@ -213,7 +213,7 @@ def test_checkpoint_round_trip(tmp_path):
     assert back.cfg == m.cfg
     ctx = lang(2)
     assert torch.equal(back.features(images(2), ctx), m.features(images(2), ctx))
-    from trivla_min.utils import load_checkpoint
+    from trivla_min.core.utils import load_checkpoint
 
     with pytest.raises(ValueError, match="holds a"):
         load_checkpoint(tmp_path, "something-else")
@@ -229,8 +229,8 @@ def _tiny_cfg():
 
 
 def test_train_cli_and_train_or_load(tiny_dataset, tmp_path):
-    from trivla_min.utils import read_jsonl
-    from trivla_min.video_train import main, train_or_load_video
+    from trivla_min.core.utils import read_jsonl
+    from trivla_min.system3.train import main, train_or_load_video
 
     run = tmp_path / "run"
     rc = main(["--data", str(tiny_dataset), "--preset", "tiny", "--out", str(run), "--ae-steps", "6",
@@ -252,13 +252,14 @@ def test_train_cli_and_train_or_load(tiny_dataset, tmp_path):
 
 
 def test_resume_matches_uninterrupted(tiny_dataset, tmp_path):
-    from trivla_min.video_train import train_video
+    from trivla_min.system3.train import train_video
 
     cfg = _tiny_cfg()
     ref = train_video(tiny_dataset, cfg, tmp_path / "a", verbose=False)
-    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_after=4) is None  # mid autoencoder
+    # killed after autoencoder step 4 (partial at 3), then after UNet step 5 (partial at UNet step 3)
+    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_at=4) is None
     assert not (tmp_path / "b" / "model.json").exists()
-    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_after=5) is None  # mid UNet
+    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_at=11) is None
     resumed = train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False)
     for (k, v), (k2, v2) in zip(ref.state_dict().items(), resumed.state_dict().items()):
         assert k == k2
@@ -296,7 +297,7 @@ def _tiny_svd():
 
 
 def test_diffusers_adapter_tiny_config(tmp_path):
-    from trivla_min.video_diffusers import DiffusersVideoFeatures
+    from trivla_min.system3.video_diffusers import DiffusersVideoFeatures
 
     unet, vae = _tiny_svd()
     fx = DiffusersVideoFeatures(unet, vae, feature_blocks=(0, 1), condition="none")
@@ -327,7 +328,7 @@ def test_svd_conditioning_is_the_clip_image_token(tmp_path):
     """What the SVD UNet's cross-attention gets: SVD's own conditioning, the CLIP image embedding
     of s_0 as ONE token (B, 1, cross_attention_dim); the instruction is not fed to an SVD UNet.
     condition="text" feeds a text encoder's tokens instead; "none" one zero token."""
-    from trivla_min.video_diffusers import DiffusersVideoFeatures, save_tiny_random
+    from trivla_min.system3.video_diffusers import DiffusersVideoFeatures, save_tiny_random
 
     path = save_tiny_random(tmp_path / "svd")
     fx = DiffusersVideoFeatures.from_pretrained(path)
@@ -366,7 +367,7 @@ def test_svd_conditioning_is_the_clip_image_token(tmp_path):
 def test_kernel_ridge_matches_primal_closed_form():
     import numpy as np
 
-    from trivla_min.probes_video import ridge_cv_predict
+    from trivla_min.system3.probes import ridge_cv_predict
 
     rng = np.random.default_rng(0)
     x, xte = rng.normal(size=(60, 5)), rng.normal(size=(20, 5))

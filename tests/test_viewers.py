@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trivla_min.episode_log import EpisodeLog, FeaturePCA, chunk_to_ee_path
+from trivla_min.data.episode_log import EpisodeLog, FeaturePCA, chunk_to_ee_path
 
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
@@ -34,7 +34,7 @@ def _rerun_cli() -> str:
 def _demo_log(root, episode: int = 0, chunk_every: int = 10) -> EpisodeLog:
     """A dataset episode with the expert's own future actions as 'predicted' chunks and a
     synthetic feature map, so every optional stream of the viewers is exercised."""
-    from trivla_min.dataset import DemoDataset
+    from trivla_min.data.dataset import DemoDataset
 
     log = EpisodeLog.from_dataset(DemoDataset(root), episode)
     actions = np.stack(log.action)
@@ -77,7 +77,7 @@ def test_chunk_to_ee_path_against_the_simulator():
     """MetaWorld moves a mocap target by a * 1 cm; the hand follows it through a weld and lags.
     So the tolerance is loose while the chunk runs (the hand trails by up to ~4 cm after 10 steps
     at full speed) and tight once the hand has settled on the commanded end point."""
-    from trivla_min.env import MetaWorldEnv
+    from trivla_min.sim.env import MetaWorldEnv
 
     rng = np.random.default_rng(0)
     with MetaWorldEnv("reach", render=False) as env:
@@ -106,7 +106,7 @@ def test_chunk_to_ee_path_against_the_simulator():
 
 
 def test_episode_log_from_dataset_matches_the_arrays(tiny_dataset):
-    from trivla_min.dataset import DemoDataset
+    from trivla_min.data.dataset import DemoDataset
 
     data = DemoDataset(tiny_dataset)
     log = EpisodeLog.from_dataset(data, 1)
@@ -157,7 +157,7 @@ def test_feature_pca_keeps_its_basis():
 
 
 def test_rrd_verifies_and_reads_back(tiny_dataset, tmp_path):
-    from trivla_min.viz_rerun import entity_paths, read_rrd_summary, record_rrd
+    from trivla_min.viz.rerun_log import entity_paths, read_rrd_summary, record_rrd
 
     log = _demo_log(tiny_dataset)
     path = record_rrd(log, tmp_path / "ep.rrd")
@@ -196,7 +196,7 @@ def test_view_cli(tiny_dataset, tmp_path, capsys):
 
 
 def _summary(path):
-    from trivla_min.viz_rerun import read_rrd_summary
+    from trivla_min.viz.rerun_log import read_rrd_summary
 
     return read_rrd_summary(path)
 
@@ -214,7 +214,7 @@ def _port_is_free(port: int) -> bool:
 
 
 def test_viser_server_answers_and_frees_its_port(tiny_dataset):
-    from trivla_min.viz_viser import free_port, serve
+    from trivla_min.viz.viser_app import free_port, serve
 
     log = _demo_log(tiny_dataset)
     port = free_port()
@@ -233,7 +233,7 @@ def test_viser_server_answers_and_frees_its_port(tiny_dataset):
 
 def test_scene_covers_the_model(tiny_dataset):
     """Every geom the renderer draws is a mesh, and the hand geoms move with the robot state."""
-    from trivla_min.viz_viser import EpisodeScene
+    from trivla_min.viz.viser_app import EpisodeScene
 
     log = _demo_log(tiny_dataset)
     sc = EpisodeScene(log)
@@ -250,8 +250,8 @@ def test_scene_covers_the_model(tiny_dataset):
 def test_html_export_renders_in_headless_chromium(tiny_dataset, tmp_path):
     from PIL import Image
 
-    from trivla_min.screenshot import find_chromium, screenshot_html
-    from trivla_min.viz_viser import export_html
+    from trivla_min.viz.screenshot import find_chromium, screenshot_html
+    from trivla_min.viz.viser_app import export_html
 
     log = _demo_log(tiny_dataset)
     html = export_html(log, tmp_path / "ep.html")

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from trivla_min import captions as C
-from trivla_min.state_encoder import StateEncoder
-from trivla_min.vlm import VLM, VLMConfig, pixel_shuffle, pixel_unshuffle, pool
+from trivla_min.data import captions as C
+from trivla_min.system1.state_encoder import StateEncoder
+from trivla_min.system2.vlm import VLM, VLMConfig, pixel_shuffle, pixel_unshuffle, pool
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +118,7 @@ def test_select_layer_is_output_of_layer_k(tiny_vlm):
 
 def test_minilm_cut_matches_pretrained_hidden_states():
     """The default LM: frozen MiniLM cut at 3 gives the pretrained model's layer-3 states."""
-    from trivla_min.text import load_minilm
+    from trivla_min.core.text import load_minilm
 
     vlm = VLM(VLMConfig.preset("cpu"))
     assert len(vlm.lm.encoder.layer) == 3 and not any(p.requires_grad for p in vlm.lm.parameters())
@@ -212,7 +212,7 @@ def test_captions_from_privileged_state():
 
 
 def test_idefics3_adapter_tiny_config():
-    from trivla_min.vlm_hf import tiny_random
+    from trivla_min.system2.vlm_hf import tiny_random
 
     full = tiny_random(select_layer=3)  # all 3 decoder layers kept
     s, w = _views(2, size=32)
@@ -260,8 +260,8 @@ def vlm_data(request, tmp_path_factory):
 
 
 def test_pretraining_tiny_and_train_or_load(vlm_data, tmp_path):
-    from trivla_min import vlm_train
-    from trivla_min.utils import read_json, read_jsonl
+    from trivla_min.core.utils import read_json, read_jsonl
+    from trivla_min.system2 import train as vlm_train
 
     out = tmp_path / "run"
     rc = vlm_train.main(["--data", str(vlm_data), "--preset", "tiny", "--out", str(out)])
@@ -282,7 +282,7 @@ def test_pretraining_tiny_and_train_or_load(vlm_data, tmp_path):
 
 
 def test_ridge_probes_recover_linear_structure():
-    from trivla_min.probes_vlm import probe
+    from trivla_min.system2.probes import probe
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(400, 16))
@@ -298,7 +298,7 @@ def test_ridge_probes_recover_linear_structure():
 
 
 def test_paraphrase_test_structure(tiny_vlm):
-    from trivla_min.probes_vlm import paraphrase_test
+    from trivla_min.system2.probes import paraphrase_test
 
     s, w = _views(1)
     res = paraphrase_test(tiny_vlm, ["reach", "drawer-open", "door-open"], s, w)
@@ -313,7 +313,7 @@ def test_paraphrase_test_structure(tiny_vlm):
 
 
 def test_scratch_lm_is_trained_with_the_tower(vlm_data, tmp_path):
-    from trivla_min import vlm_train
+    from trivla_min.system2 import train as vlm_train
 
     cfg = vlm_train.VLMTrainConfig.preset("tiny", steps=2, eval_every=5, save_every=5).resolve(
         lm="scratch", freeze_lm=False

@@ -1,11 +1,20 @@
 """trivla-min: TriVLA's three systems, small enough to train and evaluate on a laptop CPU.
 
-Modules, in the order the chapters teach them:
-    tasks, language   task names, suites, instructions and paraphrases
-    env               MetaWorld with two camera views and proprioceptive state only
-    dataset           the demonstration format and training windows
-    bench             benchmark scripts (python -m trivla_min.bench NAME)
+The package, by system (each subpackage's docstring lists its modules):
 
+    core/         what all share: image convention, timestep embedding, atomic files, records
+    sim/          MetaWorld with two views and state only, tasks, instructions, evaluation scenes
+    data/         demonstrations on disk (ours and LeRobot v3), captions, episode logs
+    system2/      the VLM: Q_vl, its pretraining and probes                   (paper: System 2)
+    system3/      the video diffusion model: F_p in one step, training, probes (paper: System 3)
+    system1/      the policy: Video Former, DiT action head, flow matching    (paper: System 1)
+    experiments/  evaluation, statistics, Table 4 ablation, chains, pretraining, reproduce
+    viz/          rerun and viser viewers
+    bench/        latency benchmarks (python -m trivla_min.bench NAME)
+    cli.py        the trivla-min command
+
+Dependencies point downwards in that list's spirit: core <- sim, data <- system2, system3 <-
+system1 <- experiments; viz and bench use any of them, nothing below imports them.
 Importing the package is cheap: submodules load torch or mujoco only when imported.
 """
 

@@ -1,2 +1,13 @@
-"""What every system shares: the image convention, the timestep embedding, the augmentation,
-files written atomically and read with validation, checkpoints, result records."""
+"""What every system shares.
+
+images       the image convention (uint8 <-> [-1, 1]) and DrQ's random shift
+embeddings   the sinusoidal timestep embedding (action head and video model)
+text         MiniLM, the pretrained language model that ships in a wheel
+training     the one training loop of the three trainers: schedule, resume, EMA, config check
+utils        atomic files, validated reads, seeds, locks, metrics logs, worker pools
+checkpoints  the shipped checkpoints/ and their manifest (trivla-min checkpoints)
+distributed  devices, number formats, data-parallel training
+record       result records under results/ (the docs' numbers)
+machine      what a measurement ran on (CPU, threads, torch)
+percent      percent-format (# %%) scripts read without a notebook package
+"""

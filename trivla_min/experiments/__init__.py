@@ -1,0 +1,11 @@
+"""The paper's measurements: closed-loop evaluation, statistics, Table 4, chains, pretraining, probes.
+
+evaluate      trivla-min eval: the held-out scene protocol, resumable per task
+stats         trivla-min compare: bootstrap over scenes and seeds, paired differences
+ablation      trivla-min ablation: Table 4 with seeds and intervals
+chain_eval    trivla-min eval-chains: CALVIN's average length on the chain set
+pretrain      trivla-min pretrain: System 2 and 3 on the 47-task corpus
+probes_prior  trivla-min probes: is the corpus prior real?
+reproduce     trivla-min reproduce: the README's main job
+paper         every number compared against: the paper's tables, baselines, our targets
+"""

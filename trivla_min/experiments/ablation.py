@@ -1,0 +1,358 @@
+"""``trivla-min ablation``: the paper's Table 4 on MetaWorld, by one command.
+
+    trivla-min ablation --data data/mt10_30n --video checkpoints/system3 --vlm checkpoints/system2 \\
+        --out runs/ablation_mt10_30n --steps 2400 --lr 5e-4 --seeds 0,1,2 --episodes-per-task 25
+    trivla-min ablation ... --fraction 0.1 --out runs/ablation_mt10_30n_f10     # 10% of the demos
+    python figures/table4_ablation.py runs/ablation_mt10_30n runs/ablation_mt10_30n_f10  # table only
+
+The three rows of the paper's sub-system ablation (its Table 4, on CALVIN there):
+
+- ``policy_only``: System 1 alone; a plain trainable image encoder and the instruction's MiniLM
+  embedding stand in for Q_vl and Q_p;
+- ``s3``: plus System 3 (the frozen video model's one-step features through the Video Former);
+- ``s2s3``: plus System 2 (the frozen VLM's middle-layer tokens): the whole TriVLA-min.
+
+Every row is trained on the same demonstrations (``--fraction`` of each task's episodes), with
+the same optimiser, schedule, batch and number of steps, once per training seed (``--seeds``),
+and evaluated with the same closed-loop protocol (``trivla-min eval``: the same held-out scenes
+of trivla_min.sim.scenes, one distinct scene per episode up to 50 per task, evaluation seed
+``--eval-seed``, re-planning interval). Each stage is skipped when its output is already
+complete, so a rerun only fills the gaps (and adding a seed adds only its runs):
+
+    OUT/<variant>/seed<k>/          a train-policy run (train-or-load; resumes after a kill)
+    OUT/<variant>/seed<k>/eval_<suite>_e<N>_s<eval seed>_T<n>/   results.{json,md}, episodes.jsonl
+    OUT/<variant>/seed<k>/latency.json   predict_action_chunk p50/p90 on one thread (bench policy)
+    OUT/table4.{md,json}            the table
+
+Success of a row is the mean over tasks of the mean over its seeds and scenes, with a 95%
+bootstrap interval over training seeds and scenes (trivla_min.experiments.stats: repeats of a scene are never
+counted as independent); each row after the first is also compared with ``policy_only``, paired
+on the same scenes (difference, interval, share of replicates in which it is better). Every
+number is a mean over checkpoints (seeds), never the best of them. Latency is measured with one
+torch thread on the first seed's checkpoint with its System 2/3 attached, after its evaluation;
+the load average at that moment is stored next to it, because a busy 2-core machine inflates it.
+A second budget per row is a second ablation directory (``--steps``; docs/POLICY.md says how it
+was chosen); ``table`` lays several directories side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from trivla_min.core.record import write_record
+from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, load_checkpoint, read_json
+from trivla_min.experiments import stats
+from trivla_min.experiments.evaluate import evaluate, repeats_note, write_results
+from trivla_min.experiments.paper import TABLE4, TABLE4_OVERHEAD
+from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
+from trivla_min.sim.tasks import DIFFICULTY, resolve_tasks
+from trivla_min.system1.latency import time_policy
+from trivla_min.system1.policy import CHECKPOINT_KIND, load_policy_with_sources
+from trivla_min.system1.train import train, train_config, train_with_sources
+
+ROWS = ("policy_only", "s3", "s2s3", "full")
+# s2s3 adds System 2 and 3 to the policy's own CNN and sentence token (additive rows); full is the
+# paper's own System 1, conditioned on Q_s, Q_vl and Q_p only (the paper's "+ EMP + EDP" row)
+SYSTEMS = {"policy_only": "S1", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3", "full": "S2 + S3 -> S1 (no CNN)"}
+PAPER = TABLE4  # the paper's Table 4 (CALVIN average length, one H100): trivla_min.experiments.paper
+PAPER_OVERHEAD = TABLE4_OVERHEAD
+PROTOCOL_KEYS = ("tasks", "episodes_per_task", "seed", "max_steps", "n_action_steps", "instructions")
+
+
+def eval_dir(run: Path, suite: str, episodes: int, seed: int, n_action_steps: int) -> Path:
+    return run / f"eval_{suite}_e{episodes}_s{seed}_T{n_action_steps}"
+
+
+def run_dir(out: Path, variant: str, seed: int) -> Path:
+    """Where the ablation trains ``variant`` with training seed ``seed``."""
+    return out / variant / f"seed{seed}"
+
+
+def spec_seeds(spec: dict) -> list[int]:
+    return list(spec.get("seeds", [spec.get("seed", 0)]))
+
+
+def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: int, n_action_steps: int,
+                 max_steps: int = 500, workers: int = 2, command: str = "",
+                 train_seed: int | None = None) -> dict:  # fmt: skip
+    """results.json of ``out`` if it holds this protocol's evaluation of ``run``, else run it."""
+
+    want = {"tasks": tasks, "episodes_per_task": episodes, "seed": seed, "max_steps": max_steps,
+            "n_action_steps": n_action_steps, "instructions": "canonical"}  # fmt: skip
+    f = out / "results.json"
+    if f.is_file():
+        res = read_json(f, what="evaluation results")
+        if {k: res["meta"].get(k) for k in PROTOCOL_KEYS} == want:
+            print(f"  {out} holds this evaluation: reusing it", flush=True)
+            return res
+        raise ValueError(f"{out} holds an evaluation with another protocol; move it away or choose a new --out")
+    t0 = time.perf_counter()
+    summary, episodes_, _ = evaluate(
+        run, tasks, episodes, seed, None, max_steps, workers, n_action_steps, resume=out / "tasks"
+    )  # a killed evaluation continues where it stopped
+    meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes),
+            "wall_seconds": time.perf_counter() - t0, "workers": workers, "train_seed": train_seed,
+            "episode_seconds": sum(e["seconds"] for e in episodes_),
+            "scene_protocol": SCENE_PROTOCOL}  # fmt: skip
+    write_results(out, summary, episodes_, meta)
+    return {"meta": meta, **summary}
+
+
+def latency_or_load(run: Path, n_action_steps: int, n: int = 30, retime: bool = False) -> dict:
+    """OUT/<variant>/latency.json: one-thread chunk latency of the trained policy (+ sources)."""
+
+    f = run / "latency.json"
+    if f.is_file() and not retime:
+        return read_json(f, what="latency record")
+    policy = load_policy_with_sources(run)
+    policy.config.n_action_steps = n_action_steps
+    r = time_policy(policy, threads=1, n=n)
+    r["load_average_1min"] = os.getloadavg()[0]
+    atomic_write_json(f, r)
+    return r
+
+
+def _fmt_ms(r: dict) -> str:
+    return f"{r['chunk_p50_ms']:.1f} / {r['chunk_p90_ms']:.1f}"
+
+
+def table(dirs: list[Path], n_boot: int = 2000) -> tuple[str, dict]:
+    """Markdown and JSON of the ablation directories ``dirs`` (each a ``trivla-min ablation``
+    --out): one block of rows per directory, the paper's rows after them."""
+
+    blocks, lines, missing = [], [], []
+    lines += ["| data | variant | systems | seeds | success (95% CI over seeds and scenes) | vs policy only, paired "
+              "(95% CI; P better) | easy | middle | hard | latency p50 / p90 ms (1 thread) | trainable params | "
+              "frozen params | train min per seed |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for d in dirs:
+        spec = read_json(d / "ablation.json", what="ablation record")
+        seeds = spec_seeds(spec)
+        eval_seed = spec.get("eval_seed", spec.get("seed", 0))
+        rows, runs_of = [], {}
+        for v in spec["variants"]:
+            have = []
+            for k in seeds:
+                run = run_dir(d, v, k)
+                f = eval_dir(run, spec["suite"], spec["episodes_per_task"], eval_seed, spec["n_action_steps"])
+                if (f / "results.json").is_file() and (f / "episodes.jsonl").is_file():
+                    have.append((k, run, f))
+                else:
+                    missing.append(f"{spec['data_label']} {v} seed {k}")
+            first = run_dir(d, v, seeds[0])
+            if not have or not (first / "latency.json").is_file():
+                if have:
+                    missing.append(f"{spec['data_label']} {v} latency")
+                continue
+            runs = [stats.load_run(f) for _, _, f in have]
+            runs_of[v] = runs
+            s = stats.success(runs, n_boot=n_boot)
+            lat = read_json(first / "latency.json", what="latency record")
+            _, _, extra = load_checkpoint(have[0][1], CHECKPOINT_KIND)
+            groups = {}
+            for g in ("easy", "middle", "hard"):
+                vals = [x for t, x in s["per_task"].items() if DIFFICULTY[t] == g]
+                if vals:
+                    groups[g] = sum(vals) / len(vals)
+            train_s = [load_checkpoint(run, CHECKPOINT_KIND)[2]["train_seconds"] for _, run, _ in have]
+            row = {
+                "data": spec["data_label"], "variant": v, "systems": SYSTEMS[v],
+                "seeds": [k for k, _, _ in have], "success": s["success"], "ci95": s["ci95"],
+                "per_seed": s["per_seed"], "per_task": s["per_task"], "scenes_per_task": s["scenes_per_task"],
+                "episodes": sum(len(sc) for r in runs for sc in r["scenes"].values()),
+                **groups,
+                "latency_p50_ms": lat["chunk_p50_ms"], "latency_p90_ms": lat["chunk_p90_ms"],
+                "chunk_rate_hz": lat["chunk_rate_hz"], "action_rate_hz": lat["action_rate_hz"],
+                "parts_p50_ms": lat["parts_p50_ms"], "load_average_1min": lat.get("load_average_1min"),
+                "trainable_params": extra["params"], "frozen_params": lat["frozen_params"],
+                "train_seconds": sum(train_s) / len(train_s), "episodes_trained": extra["episodes"],
+            }  # fmt: skip
+            if v != "policy_only" and "policy_only" in runs_of:
+                try:
+                    row["vs_policy_only"] = stats.paired_difference(runs, runs_of["policy_only"], n_boot=n_boot)
+                except ValueError as e:  # evaluated on other scenes: say so rather than compare
+                    row["vs_policy_only_error"] = str(e)
+            rows.append(row)
+            pair = "-"
+            if "vs_policy_only" in row:
+                pd = row["vs_policy_only"]
+                pair = f"{pd['difference']:+.3f} ({pd['ci95'][0]:+.2f} to {pd['ci95'][1]:+.2f}; {pd['p_a_better']:.0%})"
+            g = " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in ("easy", "middle", "hard"))
+            lines.append(
+                f"| {row['data']} | {v} | {row['systems']} | {len(have)} | **{row['success']:.3f}** "
+                f"({row['ci95'][0]:.2f}-{row['ci95'][1]:.2f}) | {pair} | {g} | {_fmt_ms(lat)} | "
+                f"{row['trainable_params'] / 1e6:.2f}M | {row['frozen_params'] / 1e6:.2f}M | "
+                f"{row['train_seconds'] / 60:.0f} |"
+            )
+        blocks.append({"dir": str(d), "spec": spec, "rows": rows})
+    if missing:
+        lines.append(f"\nNot run yet (no evaluation or latency record): {', '.join(missing)}.")
+    lines += ["", "The paper's Table 4 (CALVIN average length, one H100) for the same three rows:", "",
+              "| variant | systems | avg. length | latency | params |", "|---|---|---|---|---|"]  # fmt: skip
+    for v in PAPER:
+        p = PAPER[v]
+        lines.append(f"| {v} | {SYSTEMS[v]} | {p['avg_len']:.2f} | {p['latency_ms']:.2f} ms | {p['params']} |")
+    for b in blocks:
+        r = {row["variant"]: row for row in b["rows"]}
+        if "policy_only" in r and "s2s3" in r:
+            ratio = r["s2s3"]["latency_p50_ms"] / r["policy_only"]["latency_p50_ms"]
+            lines.append(f"\n{b['spec']['data_label']}: overhead of System 2 + 3 over the policy alone "
+                         f"{ratio:.1f}x (paper 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x).")  # fmt: skip
+    return "\n".join(lines) + "\n", {"blocks": blocks, "paper": PAPER}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="trivla-min ablation", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, type=Path, help="dataset directory (make-demos)")
+    p.add_argument("--video", required=True, type=Path, help="System 3 run (train-video)")
+    p.add_argument("--vlm", required=True, type=Path, help="System 2 run (train-vlm)")
+    p.add_argument("--out", required=True, type=Path, help="ablation directory (created or completed)")
+    p.add_argument("--variants", default=",".join(ROWS), help="comma-separated subset of " + ",".join(ROWS))
+    p.add_argument("--preset", default="cpu", help="policy / training preset (tiny, cpu, paper)")
+    p.add_argument("--fraction", type=float, help="fraction of each task's demonstrations to train on")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--seeds", default="0", help="comma-separated training seeds, one trained policy each (e.g. 0,1,2)")
+    p.add_argument("--eval-seed", type=int, default=0, help="evaluation seed (the policy's flow noise), same for all")
+    p.add_argument("--suite", default="mt10")
+    p.add_argument("--tasks", help="comma-separated tasks instead of --suite")
+    p.add_argument("--episodes-per-task", type=int, default=25, help="one distinct held-out scene each (up to 50)")
+    p.add_argument("--n-action-steps", type=int, default=5, help="actions executed per chunk before re-planning")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--label", help="name of the data in the table (default: the dataset directory's name)")
+    p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
+    p.add_argument("--record", type=Path, help="also write the table as a result record (trivla_min.core.record)")
+    args = p.parse_args(argv)
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        print(f"error: --seeds takes comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    command = "trivla-min ablation " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        md, js = run(args.data, args.video, args.vlm, args.out,
+                     variants=[v.strip() for v in args.variants.split(",") if v.strip()], preset=args.preset,
+                     fraction=args.fraction, steps=args.steps, lr=args.lr, batch_size=args.batch_size, seeds=seeds,
+                     eval_seed=args.eval_seed, suite=args.suite, tasks=args.tasks,
+                     episodes_per_task=args.episodes_per_task, n_action_steps=args.n_action_steps,
+                     max_steps=args.max_steps, workers=args.workers, label=args.label, retime=args.retime,
+                     command=command)  # fmt: skip
+    except (KeyError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
+        return 2
+    print("\n" + md)
+    if args.record:
+        print(f"recorded {write_record(args.record, 'ablation', js, command)}")
+    return 0
+
+
+def run(
+    data: Path,
+    video: Path,
+    vlm: Path,
+    out: Path,
+    *,
+    variants=ROWS,
+    preset: str = "cpu",
+    fraction: float | None = None,
+    steps: int | None = None,
+    lr: float | None = None,
+    batch_size: int | None = None,
+    seeds=(0,),
+    eval_seed: int = 0,
+    suite: str = "mt10",
+    tasks: str | None = None,
+    episodes_per_task: int = 25,
+    n_action_steps: int = 5,
+    max_steps: int = 500,
+    workers: int = 2,
+    label: str | None = None,
+    retime: bool = False,
+    command: str = "",
+) -> tuple[str, dict]:
+    """Train, evaluate and time every (variant, seed) of the ablation in ``out`` (what is already
+    complete is reused), then write and return its table (Markdown, JSON). Bad input: ValueError."""
+    data, video, vlm, out = Path(data), Path(video), Path(vlm), Path(out)
+    variants, seeds = list(variants), list(seeds)
+    bad = [v for v in variants if v not in ROWS]
+    if bad or not variants:
+        raise ValueError(f"--variants: unknown {bad}; choose from {list(ROWS)}")
+    task_list = resolve_tasks(None if tasks else suite, tasks)
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds must list distinct non-negative integers, got {seeds}")
+    if not (data / "index.json").is_file():
+        raise FileNotFoundError(f"--data {data}: not a dataset (index.json missing); make it with make-demos")
+    torch.set_num_threads(1)
+    suite = suite if not tasks else ("-".join(task_list) if len(task_list) <= 3 else f"{len(task_list)}tasks")
+    overrides = {k: v for k, v in dict(steps=steps, lr=lr, batch_size=batch_size).items() if v}
+    spec = {"data": str(data.resolve()), "data_label": (label or data.name) + (f" x{fraction:g}" if fraction else ""),
+            "video": str(video.resolve()), "vlm": str(vlm.resolve()), "variants": variants, "preset": preset,
+            "fraction": fraction, "train_overrides": overrides, "eval_seed": eval_seed, "suite": suite,
+            "tasks": task_list, "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps,
+            "max_steps": max_steps, "command": command}  # fmt: skip
+    spec, seeds = _merge_spec(out, spec, seeds)
+    t_all = time.perf_counter()
+    for v in variants:
+        for k in seeds:
+            _train_eval_time(spec, out, v, k, first=k == seeds[0], tasks_flag=tasks, workers=workers,
+                             retime=retime, overrides=overrides)  # fmt: skip
+    md, js = table([out])
+    atomic_write_bytes(out / "table4.md", md.encode())
+    atomic_write_json(out / "table4.json", js)
+    print(f"wrote {out / 'table4.md'} and table4.json ({time.perf_counter() - t_all:.0f} s)")
+    return md, js
+
+
+def _merge_spec(out: Path, spec: dict, seeds: list[int]) -> tuple[dict, list[int]]:
+    """The ablation record of ``out``: this call's settings, refused if ``out`` holds other ones;
+    variants and seeds are the union of the recorded and the asked (adding a seed adds its runs)."""
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "ablation.json").is_file():
+        old = read_json(out / "ablation.json", what="ablation record")
+        differ = [k for k in spec if k not in ("command", "variants", "data_label", "seeds") and old.get(k) != spec[k]]
+        if differ:
+            what = ", ".join(f"{k}: {old.get(k)!r} there, {spec[k]!r} now" for k in differ)
+            raise ValueError(f"{out} holds an ablation with other settings ({what}); choose a new --out")
+        spec["variants"] = [v for v in ROWS if v in set(old["variants"]) | set(spec["variants"])]
+        seeds = sorted(set(spec_seeds(old)) | set(seeds))
+    spec["seeds"] = seeds
+    atomic_write_json(out / "ablation.json", spec)
+    return spec, seeds
+
+
+def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_flag: str | None, workers: int,
+                     retime: bool, overrides: dict) -> None:  # fmt: skip
+    """One (variant, seed): train (or load), evaluate (or load), and on the first seed time it."""
+    run = run_dir(out, v, k)
+    cfg = train_config(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
+    print(f"\n== {v} seed {k}: train (or load) {run}", flush=True)
+    if v == "policy_only":
+        train(spec["data"], run, cfg)
+    else:
+        train_with_sources(
+            spec["data"], run, cfg, video=spec["video"], vlm=spec["vlm"] if v in ("s2s3", "full") else None
+        )
+    suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
+    print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task", flush=True)
+    ev = eval_dir(run, suite, n, seed, t_a)
+    command = (f"trivla-min eval --ckpt {run} --{'tasks' if tasks_flag else 'suite'} {tasks_flag or suite} "
+               f"--episodes-per-task {n} --seed {seed} --n-action-steps {t_a} --max-steps {spec['max_steps']} "
+               f"--out {ev}")  # fmt: skip
+    res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers, command, train_seed=k)
+    print(f"   {v} seed {k}: success {res['overall']['mean_over_tasks']:.3f}", flush=True)
+    if first:
+        lat = latency_or_load(run, t_a, retime=retime)
+        print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.exit(main())

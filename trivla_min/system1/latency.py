@@ -1,0 +1,53 @@
+"""The policy's latency per action chunk: what ``bench policy`` prints and the ablation records.
+
+:func:`time_policy` times ``predict_action_chunk`` on a fixed random observation with a given
+number of torch threads (p50/p90/min of the chunk, p50/p90 of each part: System 3, System 2,
+the instruction, the head), and counts the parameters (policy, frozen System 2/3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from trivla_min.core.utils import percentiles_ms, torch_threads
+from trivla_min.system1.policy import TriVLAPolicy
+
+
+def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "open the drawer") -> dict:
+    """Latency of ``predict_action_chunk`` on a fixed random observation: p50/p90/min of the
+    chunk and p50/p90 of each part, rates, and parameter counts (policy, frozen System 2/3)."""
+    s = policy.config.image_size
+    rng = np.random.default_rng(0)
+    obs = {
+        "static": rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
+        "state": rng.uniform(-1, 1, 4).astype(np.float32),
+    }
+    params = sum(p.numel() for p in policy.parameters())
+    params_src = sum(p.numel() for src in policy.sources.values() for p in src.parameters())
+    with torch_threads(threads), torch.no_grad():
+        for _ in range(5):
+            policy.predict_action_chunk(obs, instruction)
+        policy.timer.clear()
+        policy.timer.enabled = True
+        for _ in range(n):
+            policy.predict_action_chunk(obs, instruction)
+        policy.timer.enabled = False
+    parts = {k: percentiles_ms(v) for k, v in policy.timer.samples.items()}
+    chunk = parts.pop("chunk")
+    rate = 1000.0 / chunk["p50_ms"]
+    steps = policy.config.n_action_steps
+    return {
+        "threads": threads,
+        "chunk_p50_ms": chunk["p50_ms"],
+        "chunk_p90_ms": chunk["p90_ms"],
+        "chunk_min_ms": float(min(policy.timer.samples["chunk"]) * 1e3),  # least disturbed by other load
+        "chunk_rate_hz": rate,
+        "action_rate_hz": rate * steps,
+        "n_action_steps": steps,
+        "parts_p50_ms": {k: v["p50_ms"] for k, v in parts.items()},
+        "parts_p90_ms": {k: v["p90_ms"] for k, v in parts.items()},
+        "policy_params": params,
+        "frozen_params": params_src,
+    }

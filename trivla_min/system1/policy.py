@@ -1,0 +1,556 @@
+"""The TriVLA policy (System 1 + pluggable condition encoders) and its public API.
+
+One class, three ablations of the paper's Table 4 as configs (``variant``)::
+
+    policy_only   cond = [CNN(s^static) ; CNN(s^wrist) ; W l_emb]          trained end to end
+    s3            cond = policy_only + Q_p,  Q_p = VideoFormer(F_p^static, F_p^wrist)   (System 3)
+    s2s3          cond = s3 + W Q_vl                                        (System 2 too)
+    full          cond = [W Q_vl ; Q_p]: the paper's figure, no CNN and no sentence token
+    a_{t..t+H-1} = DiT(Q_s, cond)  with K Euler steps of the flow head (trivla_min.system1.action_head)
+
+Every conditioning token has width D (``width``). ``encoders`` lists which encoders build cond;
+the variant sets the default (additive, so each system's gain is measured on top of the last);
+the paper's full system, which has no separate image CNN, is the variant ``full``
+(``encoders=("video", "vlm")``).
+System 2 and 3 are frozen and live outside this module: they are attached with
+:meth:`TriVLAPolicy.attach_sources` and never saved in the policy's checkpoint. Their outputs
+may also come precomputed in the batch (keys ``F_p_static``, ``F_p_wrist``, ``Q_vl``): that is the
+hook for a per-frame condition cache at training time.
+
+Source interfaces (duck-typed; :class:`RandomVideoFeatures` and :class:`RandomVLM` are stand-ins
+with the same call signatures, for tests and latency budgets only)::
+
+    video.features(image uint8 (B, 3, H, W), instructions list[str]) -> F_p (B, T, C, H_p, W_p)
+    vlm(static uint8 (B, 3, H, W), wrist uint8 (B, 3, H, W), instructions list[str])
+        -> Q_vl (B, N, D_vl) or (Q_vl, mask (B, N) bool)       (trivla_min.system2.vlm.VLM returns both)
+
+Public API (LeRobot-style): :meth:`reset`, :meth:`predict_action_chunk` -> (H, 4) un-normalised
+actions clipped to [-1, 1], :meth:`select_action` -> (4,) (executes chunks, re-plans every
+``n_action_steps``), :meth:`forward` (batch) -> loss.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from trivla_min.core.checkpoints import verify_if_shipped
+from trivla_min.core.distributed import autocast, resolve_device
+from trivla_min.core.images import random_shift, to_unit_range
+from trivla_min.core.text import TextEncoder
+from trivla_min.core.utils import config_from_dict, load_checkpoint
+from trivla_min.data.dataset import Normalizer
+from trivla_min.system1.action_head import DiTActionHead, DiTConfig, dit_config
+from trivla_min.system1.sources import load_source as load
+from trivla_min.system1.sources import source_identity as identity
+from trivla_min.system1.sources import source_overrides as overrides
+from trivla_min.system1.state_encoder import StateEncoder
+from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig, video_former_config
+
+VARIANTS = {
+    "policy_only": ("images", "instruction"),
+    "s3": ("images", "instruction", "video"),
+    "s2s3": ("images", "instruction", "video", "vlm"),
+    # the paper's own System 1: Q_s, Q_vl and Q_p only (no image CNN, no extra sentence token;
+    # the instruction reaches the policy through System 2's tokens and System 3's conditioning)
+    "full": ("video", "vlm"),
+}
+ENCODERS = ("images", "instruction", "video", "vlm")
+VIEWS = ("static", "wrist")
+
+
+@dataclass
+class PolicyConfig:
+    """Everything that defines a policy; saved with every checkpoint."""
+
+    preset: str = "cpu"  # tiny (tests) | cpu (trained here) | paper (published sizes, construct only)
+    variant: str = "policy_only"  # policy_only | s3 | s2s3 (Table 4 of the paper) | full (the paper's figure)
+    encoders: tuple[str, ...] = ()  # () = the variant's default; see VARIANTS
+    embodiment: str = "sawyer"  # chooses the head's state/action encoder and decoder
+    image_size: int = 64  # side of both views (the dataset's image_size)
+    width: int = 128  # D of every conditioning token and of the head
+    cnn_channels: tuple[int, ...] = (16, 32, 64, 128)  # stride-2 stages: 64 px -> 4 x 4 tokens per view
+    instruction_dim: int = 384  # all-MiniLM-L6-v2 sentence embedding (trivla_min.core.text)
+    vl_dim: int = 384  # width of Q_vl from System 2 (projected to D)
+    n_action_steps: int = 5  # actions executed per chunk before re-planning; 5 >= 8, 10 on MT10 (docs/POLICY.md)
+    shift_augment: int = 4  # random shift of +-k pixels at training (DrQ; diffusion_policy crops)
+    head: dict = field(default_factory=dict)  # DiTConfig overrides on top of the preset
+    video_former: dict = field(default_factory=dict)  # VideoFormerConfig overrides on top of the preset
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"PolicyConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"PolicyConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
+        self.encoders = tuple(self.encoders) or VARIANTS[self.variant]
+        bad = [e for e in self.encoders if e not in ENCODERS]
+        if bad:
+            raise ValueError(f"PolicyConfig.encoders has unknown names {bad}; known: {ENCODERS}")
+        if self.image_size % (2 ** len(self.cnn_channels)):
+            raise ValueError(f"image_size {self.image_size} is not divisible by 2^{len(self.cnn_channels)}")
+        for name in ("width", "instruction_dim", "vl_dim", "n_action_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"PolicyConfig.{name} must be a positive int, got {v!r}")
+        if not 0 <= self.shift_augment < self.image_size // 4:
+            raise ValueError(
+                f"PolicyConfig.shift_augment must be in [0, {self.image_size // 4}), got {self.shift_augment}"
+            )
+        # resolve sub-configs now so the saved config is complete and checked
+        self.head = dict(vars(self.head_config()))
+        self.video_former = dict(vars(self.video_former_config()))
+        if self.n_action_steps > self.head["chunk"]:
+            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the chunk H = {self.head['chunk']}")
+
+    def head_config(self) -> DiTConfig:
+        base = {"cond_dim": self.width, "width": self.width, "embodiments": (self.embodiment,)}
+        h = {**PRESETS[self.preset]["head"], **base, **dict(self.head)}
+        h["embodiments"] = tuple(h["embodiments"])
+        return dit_config(PRESETS[self.preset]["head_preset"], **h)
+
+    def video_former_config(self) -> VideoFormerConfig:
+        v = {**PRESETS[self.preset]["video_former"], "width": self.width, **dict(self.video_former)}
+        return video_former_config(PRESETS[self.preset]["head_preset"], **v)
+
+
+PRESETS = {
+    "tiny": {"head_preset": "tiny", "head": {"heads": 2, "blocks": 2}, "video_former": {"heads": 2}},
+    "cpu": {"head_preset": "cpu", "head": {}, "video_former": {}},
+    "paper": {"head_preset": "paper", "head": {"heads": 32, "blocks": 16}, "video_former": {"heads": 8}},
+}
+PRESET_FIELDS = {
+    "tiny": dict(width=32, cnn_channels=(8, 16, 16, 16)),
+    "cpu": dict(),
+    "paper": dict(width=1536, cnn_channels=(64, 128, 256, 512), vl_dim=2048),
+}
+
+
+def policy_config(preset: str = "cpu", **overrides) -> PolicyConfig:
+    """A :class:`PolicyConfig` of a named preset with field overrides."""
+    if preset not in PRESETS:
+        raise KeyError(f"unknown policy preset {preset!r}; presets: {sorted(PRESETS)}")
+    return PolicyConfig(preset=preset, **{**PRESET_FIELDS[preset], **overrides})
+
+
+# ---------------------------------------------------------------------------------------------
+# Condition encoders
+# ---------------------------------------------------------------------------------------------
+
+
+class ConvImageEncoder(nn.Module):
+    """Both views through one small CNN: (B, 3, H, W) x 2 -> (B, 2 (H/8)(W/8), D) tokens."""
+
+    def __init__(self, channels: tuple[int, ...], width: int, image_size: int):
+        super().__init__()
+        layers, c_in = [], 3
+        for i, c in enumerate(channels):
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(min(8, c), c), nn.SiLU()]
+            if i >= len(channels) - 2:  # one more 3x3 conv at the two coarsest stages (cheap there)
+                layers += [nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(min(8, c), c), nn.SiLU()]
+            c_in = c
+        self.net = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(c_in, width, 1)
+        side = image_size // 2 ** len(channels)
+        self.pos = nn.Parameter(torch.randn(1, len(VIEWS), side * side, width) * 0.02)  # view + position
+
+    def forward(self, static: torch.Tensor, wrist: torch.Tensor) -> torch.Tensor:
+        b = static.shape[0]
+        x = torch.cat([static, wrist], dim=0)  # (2B, 3, H, W) float
+        f = self.proj(self.net(x)).flatten(2).transpose(1, 2)  # (2B, h w, D)
+        f = f.view(2, b, *f.shape[1:]).transpose(0, 1) + self.pos  # (B, 2, h w, D)
+        return f.flatten(1, 2)  # (B, 2 h w, D)
+
+
+@lru_cache(maxsize=1)
+def _text_encoder():
+    return TextEncoder()
+
+
+class InstructionEmbeddings:
+    """Frozen MiniLM sentence embeddings l_emb (384,), cached per string (instructions repeat)."""
+
+    def __init__(self):
+        self._cache: dict[str, torch.Tensor] = {}
+
+    def __call__(self, texts: list[str]) -> torch.Tensor:
+        missing = sorted({t for t in texts if t not in self._cache})
+        if missing:
+            for t, e in zip(missing, _text_encoder().sentence_embedding(missing)):
+                self._cache[t] = e
+        return torch.stack([self._cache[t] for t in texts])  # (B, 384)
+
+
+class RandomVideoFeatures(nn.Module):
+    """Stand-in for System 3 with its call signature: fixed random features of the image.
+
+    F_p = reshape(conv1x1(avgpool(s_0))) (B, T, C, H_p, W_p); a deterministic function of the
+    image (so tests of determinism hold), with no knowledge of the future. Tests and latency
+    budgets only: it carries no predictive information.
+    """
+
+    def __init__(self, frames: int, channels: int, size: int, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.frames, self.channels, self.size = frames, channels, size
+        self.weight = nn.Parameter(torch.randn(frames * channels, 3, 1, 1, generator=g), requires_grad=False)
+
+    @torch.no_grad()
+    def features(self, image: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        x = F.adaptive_avg_pool2d(to_unit_range(image), self.size)  # (B, 3, H_p, W_p)
+        f = F.conv2d(x, self.weight)  # (B, T C, H_p, W_p)
+        return f.view(image.shape[0], self.frames, self.channels, self.size, self.size)
+
+
+class RandomVLM(nn.Module):
+    """Stand-in for System 2 with its call signature: (Q_vl (B, N, D_vl), mask) from pooled pixels."""
+
+    def __init__(self, tokens: int, width: int, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.tokens, self.width = tokens, width
+        self.weight = nn.Parameter(torch.randn(2 * 3 * 16, tokens * width, generator=g) * 0.1, requires_grad=False)
+
+    @torch.no_grad()
+    def forward(self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        x = torch.cat([F.adaptive_avg_pool2d(to_unit_range(v), 4).flatten(1) for v in (static, wrist)], 1)
+        q_vl = (x @ self.weight).view(static.shape[0], self.tokens, self.width)
+        return q_vl, torch.ones(q_vl.shape[:2], dtype=torch.bool, device=q_vl.device)
+
+
+# ---------------------------------------------------------------------------------------------
+# Latency bookkeeping: each encoder and the head timed separately
+# ---------------------------------------------------------------------------------------------
+
+
+def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[str], noise=None):
+    """(F_p^static, F_p^wrist) from a System 3 source: one batched UNet pass over both views
+    when the source has ``features_views`` (trivla_min.system3.video.VideoModel), else one call per view.
+    ``noise``: None (the source's frozen x_{t'}, as at inference) or a torch.Generator for a fresh
+    draw (the condition cache's augmented draws)."""
+    kw = {} if noise is None else {"noise": noise}
+    if hasattr(src, "features_views"):
+        f = src.features_views({"static": static, "wrist": wrist}, texts, **kw)
+        return f["static"], f["wrist"]
+    return src.features(static, texts, **kw), src.features(wrist, texts, **kw)
+
+
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+class Timer:
+    """Collects wall-clock durations (s) per named section while ``enabled``."""
+
+    def __init__(self):
+        self.enabled = False
+        self.samples: dict[str, list[float]] = defaultdict(list)
+
+    @contextlib.contextmanager
+    def section(self, name: str):
+        if not self.enabled:
+            yield
+            return
+        _sync()
+        t0 = time.perf_counter()
+        yield
+        _sync()  # CUDA runs asynchronously: wait for the section's kernels before reading the clock
+        self.samples[name].append(time.perf_counter() - t0)
+
+    def clear(self) -> None:
+        self.samples = defaultdict(list)
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy
+# ---------------------------------------------------------------------------------------------
+
+
+class TriVLAPolicy(nn.Module):
+    """System 1 over pluggable condition encoders; see the module docstring for the API."""
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        self.config = cfg = config
+        d = cfg.width
+        self.head = DiTActionHead(cfg.head_config())
+        self.state_encoder = StateEncoder(d, {cfg.embodiment: self.head.io[cfg.embodiment].state_dim})
+        if "images" in cfg.encoders:
+            self.image_encoder = ConvImageEncoder(tuple(cfg.cnn_channels), d, cfg.image_size)
+        if "instruction" in cfg.encoders:
+            self.instruction_proj = nn.Sequential(nn.Linear(cfg.instruction_dim, d), nn.LayerNorm(d))
+        if "video" in cfg.encoders:
+            self.video_former = VideoFormer(cfg.video_former_config())
+        if "vlm" in cfg.encoders:
+            self.vl_proj = nn.Sequential(nn.Linear(cfg.vl_dim, d), nn.LayerNorm(d))
+        self.instructions = InstructionEmbeddings()
+        self.sources: dict = {}  # frozen System 2 / 3, NOT registered (not in the state dict)
+        self.state_norm = None  # dataset.Normalizer for q_t and actions, set by training / loading
+        self.action_norm = None
+        self.timer = Timer()
+        self.generator = torch.Generator().manual_seed(0)  # on the CPU by design: same noise on any device
+        self.compute_dtype = "float32"  # inference precision; "bfloat16" = autocast (trivla_min.core.distributed)
+        self._queue: deque = deque()
+
+    # -- wiring ----------------------------------------------------------------------------
+
+    def attach_sources(self, video=None, vlm=None) -> TriVLAPolicy:
+        """Plug in System 3 (``video.features``) and System 2 (``vlm(...)``); frozen, eval mode."""
+        for name, src in (("video", video), ("vlm", vlm)):
+            if src is not None:
+                if isinstance(src, nn.Module):
+                    src.eval()
+                self.sources[name] = src
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        """Where the policy's weights are (inputs are moved there; results come back to the CPU)."""
+        return self.head.pos.device
+
+    def set_normalizers(self, state_norm, action_norm) -> None:
+        self.state_norm, self.action_norm = state_norm, action_norm
+
+    # -- conditioning ------------------------------------------------------------------------
+
+    def encode(self, batch: dict, train: bool = False):
+        """batch -> (Q_s (B, 1, D), cond (B, N, D), cond mask (B, N) bool or None). Keys: static,
+        wrist uint8 (B, 3, H, W), state (B, 4) normalised, instruction list[str]; optional
+        precomputed F_p_static, F_p_wrist (B, T, C, H_p, W_p), Q_vl (B, N, D_vl), Q_vl_mask."""
+        cfg, tm = self.config, self.timer
+        tokens, masks = [], []  # masks[i]: None or (B, N_i) bool, for variable-length Q_vl
+        static, wrist = batch["static"], batch["wrist"]
+        dev = static.device
+        if "images" in cfg.encoders:
+            with tm.section("image_encoder"):
+                s, w = to_unit_range(static), to_unit_range(wrist)
+                if train and cfg.shift_augment:
+                    shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
+                    s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])
+                    w = random_shift(w, cfg.shift_augment, self.generator, None if shift is None else shift[:, 1])
+                tokens.append(self.image_encoder(s, w))
+                masks.append(None)
+        if "instruction" in cfg.encoders:
+            with tm.section("instruction"):
+                emb = self.instructions(list(batch["instruction"])).to(dev)  # MiniLM runs on the CPU
+                tokens.append(self.instruction_proj(emb).unsqueeze(1))
+                masks.append(None)
+        if "video" in cfg.encoders:
+            if "F_p_static" in batch:
+                f_static, f_wrist = batch["F_p_static"], batch["F_p_wrist"]
+            else:
+                src = self._source("video")
+                with tm.section("system3"), torch.no_grad():
+                    f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
+            with tm.section("video_former"):
+                tokens.append(self.video_former(f_static, f_wrist))
+                masks.append(None)
+        if "vlm" in cfg.encoders:
+            if "Q_vl" in batch:
+                q_vl, vl_mask = batch["Q_vl"], batch.get("Q_vl_mask")
+            else:
+                src = self._source("vlm")
+                with tm.section("system2"), torch.no_grad():
+                    q_vl = src(static, wrist, list(batch["instruction"]))
+                q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
+            tokens.append(self.vl_proj(q_vl.to(dev).float()))
+            masks.append(None if vl_mask is None else vl_mask.to(dev))
+        with tm.section("state_encoder"):
+            q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
+        cond = torch.cat(tokens, dim=1)
+        if not any(m is not None for m in masks):
+            return q_s, cond, None
+        full = [torch.ones(t.shape[:2], dtype=torch.bool, device=dev) if m is None else m.bool()
+                for t, m in zip(tokens, masks)]  # fmt: skip
+        return q_s, cond, torch.cat(full, dim=1)
+
+    def _source(self, name: str):
+        if name not in self.sources:
+            what = {"video": "System 3 (video.features)", "vlm": "System 2 (vlm)"}[name]
+            raise RuntimeError(
+                f"variant {self.config.variant!r} needs {what}: call policy.attach_sources({name}=...) "
+                f"or put its precomputed outputs in the batch"
+            )
+        return self.sources[name]
+
+    # -- training ----------------------------------------------------------------------------
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        """Flow-matching loss of a training batch (DemoWindows items, normalised actions)."""
+        q_s, cond, cond_mask = self.encode(batch, train=self.training)
+        return self.head.loss(
+            batch["actions"].float(), q_s, cond, cond_mask, action_mask=batch.get("action_mask"),
+            embodiment=self.config.embodiment, generator=self.generator, noise=batch.get("noise"),
+            tau=batch.get("tau"), denominator=batch.get("loss_denominator"),
+        )  # fmt: skip
+
+    # -- inference ---------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: empty the action queue; ``seed`` seeds the flow noise."""
+        self._queue.clear()
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+
+    def _check_obs(self, obs: dict) -> None:
+        s = self.config.image_size
+        for key in VIEWS:
+            if key not in obs:
+                raise KeyError(f"observation is missing {key!r} (keys: {sorted(obs)})")
+            a = obs[key]
+            if not isinstance(a, np.ndarray) or a.dtype != np.uint8 or a.shape != (s, s, 3):
+                got = f"{getattr(a, 'dtype', type(a).__name__)} {getattr(a, 'shape', '')}"
+                raise ValueError(f"observation {key!r}: expected uint8 ({s}, {s}, 3), got {got}")
+        if "state" not in obs:
+            raise KeyError(f"observation is missing 'state' (keys: {sorted(obs)})")
+        st = obs["state"]
+        dim = self.state_encoder.state_dims[self.config.embodiment]
+        if not isinstance(st, np.ndarray) or st.dtype != np.float32 or st.shape != (dim,):
+            got = f"{getattr(st, 'dtype', type(st).__name__)} {getattr(st, 'shape', '')}"
+            raise ValueError(f"observation 'state': expected float32 ({dim},), got {got}")
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict, instruction: str | None = None) -> np.ndarray:
+        """One chunk a_{t..t+H-1} (H, D_a): un-normalised, clipped to [-1, 1]."""
+        self._check_obs(obs)
+        instruction = instruction if instruction is not None else obs.get("instruction")
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
+        if self.state_norm is None or self.action_norm is None:
+            raise RuntimeError("policy has no normalisation statistics: train it or load a checkpoint")
+        was_training = self.training
+        self.eval()
+        dev = self.device
+        state = torch.as_tensor(self.state_norm.normalize(obs["state"]), dtype=torch.float32)[None].to(dev)
+        batch = {
+            "static": torch.from_numpy(np.ascontiguousarray(obs["static"].transpose(2, 0, 1)))[None].to(dev),
+            "wrist": torch.from_numpy(np.ascontiguousarray(obs["wrist"].transpose(2, 0, 1)))[None].to(dev),
+            "state": state,
+            "instruction": [instruction],
+        }
+
+        with self.timer.section("chunk"), autocast(dev, self.compute_dtype):
+            q_s, cond, cond_mask = self.encode(batch)
+            with self.timer.section("head"):
+                a = self.head.sample(q_s, cond, cond_mask, self.config.embodiment, generator=self.generator)
+        self.train(was_training)
+        a = self.action_norm.unnormalize(a[0].float().cpu().numpy())  # to the CPU before NumPy
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    def select_action(self, obs: dict, instruction: str | None = None) -> np.ndarray:
+        """The next action (D_a,): pops the current chunk; re-plans every ``n_action_steps``."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(obs, instruction)
+            self._queue.extend(chunk[: self.config.n_action_steps])
+        return self._queue.popleft()
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------------------------
+
+CHECKPOINT_KIND = "trivla-policy"
+
+
+def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
+    """Rebuild a policy (weights, config, normalisers) saved by :mod:`trivla_min.system1.train`."""
+
+    verify_if_shipped(directory)  # a folder of checkpoints/: every file against MANIFEST.json
+    state, cfg_dict, extra = load_checkpoint(directory, CHECKPOINT_KIND, name=name)
+    cfg = config_from_dict(PolicyConfig, cfg_dict)
+    policy = TriVLAPolicy(cfg)
+    policy.load_state_dict(state)
+    norm = extra["normalization"]
+    policy.set_normalizers(Normalizer.from_stats(norm["state"]), Normalizer.from_stats(norm["action"]))
+    policy.eval()
+    return policy
+
+
+# ---------------------------------------------------------------------------------------------
+# Frozen System 2 / 3 sources: run directories of ours or Hugging Face model directories
+# (trivla_min.system1.sources; the names stay importable from here)
+# ---------------------------------------------------------------------------------------------
+
+SOURCE_KINDS = {"video": "System 3 (trivla-min train-video)", "vlm": "System 2 (trivla-min train-vlm)"}
+
+
+def source_identity(kind: str, run_dir, options: dict | None = None) -> dict:
+    """{kind, path (resolved), config_sha256[, format, options]} of a System 2/3 source: what a
+    policy checkpoint records so that evaluation re-attaches the same frozen module."""
+
+    return identity(kind, run_dir, options)
+
+
+def load_source(kind: str, run_dir, device="cpu", dtype="float32", options: dict | None = None):
+    """The frozen module of a source directory (trivla_min.system1.sources.load_source), eval mode."""
+
+    return load(kind, run_dir, device=device, dtype=dtype, options=options)
+
+
+def source_overrides(video=None, vlm=None, image_size: int = 64) -> dict:
+    """PolicyConfig fields that must match the loaded sources: the Video Former's frames T,
+    feature_channels C and feature_size H_p of F_p (System 3), and vl_dim D_vl of Q_vl (System 2)."""
+
+    return overrides(video, vlm, image_size)
+
+
+def load_policy_with_sources(
+    run, video=None, vlm=None, name: str = "model", device="cpu", dtype="float32"
+) -> TriVLAPolicy:
+    """:func:`policy_from_checkpoint` plus the frozen System 2/3 recorded in its checkpoint
+    (``extra["sources"]``), re-attached, all on ``device``. ``video`` / ``vlm``: run or Hugging
+    Face directories that override the recorded ones (their F_p / Q_vl shapes must match the
+    policy's config); ``dtype`` bfloat16 loads Hugging Face sources in bf16."""
+    from pathlib import Path
+
+    policy = policy_from_checkpoint(run, name=name).to(resolve_device(device))
+    _, _, extra = load_checkpoint(run, CHECKPOINT_KIND, name=name)
+    recorded = extra.get("sources") or {}
+    given = {"video": video, "vlm": vlm}
+    loaded = {}
+    for kind in ("video", "vlm"):
+        if kind not in policy.config.encoders:
+            continue
+        options = None
+        if given[kind] is not None:
+            path = Path(given[kind])
+            if kind in recorded and recorded[kind]["path"] == str(path.resolve()):
+                options = recorded[kind].get("options")
+        elif kind in recorded:
+            path, options = Path(recorded[kind]["path"]), recorded[kind].get("options")
+            if not path.is_absolute():  # a shipped policy records its sources relative to itself
+                path = (Path(run) / path).resolve()
+            try:
+                now = source_identity(kind, path, options)["config_sha256"]
+            except FileNotFoundError:
+                raise FileNotFoundError(
+                    f"policy {run} was trained on {SOURCE_KINDS[kind]} from {path}, which is missing now "
+                    f"(no model.json or model config there): restore it or pass --{kind} RUN"
+                ) from None
+            if now != recorded[kind]["config_sha256"]:
+                raise ValueError(
+                    f"{SOURCE_KINDS[kind]} run {path} has changed since policy {run} was trained (config "
+                    f"{now[:12]} != recorded {recorded[kind]['config_sha256'][:12]}): pass --{kind} to override"
+                )
+        else:
+            raise ValueError(
+                f"policy {run} (variant {policy.config.variant!r}) records no {SOURCE_KINDS[kind]} run: "
+                f"pass --{kind} RUN"
+            )
+        loaded[kind] = load_source(kind, path, device=policy.device, dtype=dtype, options=options)
+    want = source_overrides(**loaded, image_size=policy.config.image_size)
+    vf = policy.config.video_former
+    for key, v in want.get("video_former", {}).items():
+        if vf[key] != v:
+            raise ValueError(f"System 3 run gives F_p with {key} = {v}, the policy's Video Former expects {vf[key]}")
+    if "vl_dim" in want and want["vl_dim"] != policy.config.vl_dim:
+        raise ValueError(f"System 2 run gives Q_vl of width {want['vl_dim']}, policy expects {policy.config.vl_dim}")
+    return policy.attach_sources(**loaded)
