@@ -28,7 +28,7 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.core.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup, exercise_solution
 from trivla_min.data import dataset as ds
 from trivla_min.sim.embodiment import CAMERAS, ROTATED_CAMERAS
 from trivla_min.sim.env import MetaWorldEnv
@@ -229,8 +229,8 @@ print("wrote", FIG / "00_window.png")
 
 # %%
 def gripper_closed_fraction(actions: np.ndarray) -> float:
-    # YOUR CODE HERE (one line); return None to skip the check
-    return None
+    # YOUR CODE HERE (one line) replaces the next; None skips the check (TRIVLA_SOLUTIONS=1: the solution)
+    return exercise_solution("gripper_closed_fraction", actions)
 
 
 answer = gripper_closed_fraction(windows.data.array(0, "action"))

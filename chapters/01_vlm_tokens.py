@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from data_tools.make_demos import chapter_dataset
-from trivla_min.core.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup, exercise_solution
 from trivla_min.data import captions as C
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
@@ -420,8 +420,8 @@ print("wrote", FIG / "01_paraphrase_similarity.png")
 
 # %%
 def tokens_for(tokens_per_view: int, text_pieces: int) -> int:
-    # YOUR CODE HERE (one line); return None to skip the check
-    return None
+    # YOUR CODE HERE (one line) replaces the next; None skips the check (TRIVLA_SOLUTIONS=1: the solution)
+    return exercise_solution("tokens_for", tokens_per_view, text_pieces)
 
 
 answer = tokens_for(vlm.cfg.tokens_per_view, len(vlm.text_ids(instruction)))

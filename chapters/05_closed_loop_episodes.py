@@ -38,7 +38,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.core.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup, exercise_solution
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 
@@ -187,8 +187,8 @@ else:
 
 # %%
 def path_error(log) -> float:
-    # YOUR CODE HERE; return None to skip the check
-    return None
+    # YOUR CODE HERE replaces the next line; None skips the check (TRIVLA_SOLUTIONS=1: the solution)
+    return exercise_solution("path_error", log)
 
 
 answer = path_error(log)

@@ -40,7 +40,10 @@ def test_chapter_runs_in_quick_mode(chapter, tmp_path):
     """Each chapter alone, in an empty artefact directory: none depends on another having run
     (each finds or makes its data with data_tools.make_demos.chapter_dataset)."""
     env = {k: v for k, v in os.environ.items() if k != "TRIVLA_DATA"}
-    env.update(TRIVLA_QUICK="1", TRIVLA_OUT=str(tmp_path), MPLBACKEND="Agg")
+    env.update(TRIVLA_QUICK="1", TRIVLA_OUT=str(tmp_path), MPLBACKEND="Agg", TRIVLA_SOLUTIONS="1")
     r = subprocess.run([sys.executable, str(chapter)], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=600)  # fmt: skip
     assert r.returncode == 0, f"{chapter.name} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    # the fill-in exercises' solutions (chapters/solutions.py) pass the chapter's own checks
+    fill_ins = chapter.read_text().count("exercise_solution(")
+    assert r.stdout.count("correct:") == fill_ins, f"{chapter.name}: {fill_ins} fill-in exercise(s) not checked"

@@ -408,6 +408,19 @@ def chapter_setup(seed: int = 0, threads: int | None = 1) -> tuple[bool, Path, P
     return quick, out, fig
 
 
+def exercise_solution(name: str, *args):
+    """None, unless ``TRIVLA_SOLUTIONS=1``: then the solution ``name`` of ``chapters/solutions.py``
+    applied to ``args`` (the chapters' fill-in exercises call this where the reader's code goes)."""
+    if os.environ.get("TRIVLA_SOLUTIONS") != "1":
+        return None
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("chapter_solutions", repo_root() / "chapters" / "solutions.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return getattr(module, name)(*args)
+
+
 def derive_seed(*parts: int | str) -> int:
     """A stable 63-bit seed from a tuple of ints/strings (independent of PYTHONHASHSEED)."""
     import hashlib
