@@ -224,37 +224,49 @@ class Frames:
 
 
 def load_frames(data_dir, heldout_fraction: float = 0.2, image_size: int | None = None) -> tuple[Frames, Frames]:
-    """All frames of a dataset, split by episode into (train, heldout): the last slots of each task held out."""
+    """All frames of a dataset, split by episode into (train, heldout): the last slots of each task
+    held out. Each split's images go straight into one preallocated uint8 tensor (no list of
+    per-episode copies, no concatenation, no second copy for the split): the peak is the frames
+    once, which matters for the 47-task corpus (5.6 GB of frames)."""
 
     ds = DemoDataset(data_dir)
     if image_size is not None and ds.image_size != image_size:
         raise ValueError(f"dataset {data_dir} has {ds.image_size} px frames, the VLM expects {image_size} px")
     per_task = ds.spec["episodes_per_task"]
     n_held = max(1, int(round(heldout_fraction * per_task))) if per_task > 1 else 0
-    cols = {k: [] for k in ("static", "wrist", "facts", "captions", "task", "episode", "progress", "priv", "state")}
-    held = []
-    for i, rec in enumerate(ds.episodes):
-        priv = np.asarray(ds.array(i, "privileged"), dtype=np.float32)
-        n = len(priv)
+    held = [rec["slot"] >= per_task - n_held for rec in ds.episodes]
+    return _frames(ds, [i for i, h in enumerate(held) if not h]), _frames(ds, [i for i, h in enumerate(held) if h])
+
+
+def _frames(ds: DemoDataset, episodes: list[int]) -> Frames:
+    """The frames of ``episodes`` (dataset indices, in order), with their caption facts."""
+    lengths = [len(ds.array(i, "state")) for i in episodes]
+    size, total = ds.image_size, sum(lengths)
+    views = {v: torch.empty((total, 3, size, size), dtype=torch.uint8) for v in ("static", "wrist")}
+    facts, task, episode, progress, priv, state = [], [], [], [], [], []
+    at = 0
+    for i, n in zip(episodes, lengths):
+        rec = ds.episodes[i]
+        for v, out in views.items():  # through numpy's view of the tensor: one copy, from the memory map
+            out.numpy()[at : at + n] = np.asarray(ds.array(i, v)).transpose(0, 3, 1, 2)
+        p = np.asarray(ds.array(i, "privileged"), dtype=np.float32)
         prog = np.arange(n) / max(1, n - 1)
-        cols["static"].append(torch.from_numpy(np.asarray(ds.array(i, "static")).transpose(0, 3, 1, 2).copy()))
-        cols["wrist"].append(torch.from_numpy(np.asarray(ds.array(i, "wrist")).transpose(0, 3, 1, 2).copy()))
-        f = [C.facts(rec["task"], priv[t], prog[t]) for t in range(n)]
-        cols["facts"] += f
-        cols["captions"] += [C.render(x) for x in f]
-        cols["task"].append(np.full(n, ds.tasks.index(rec["task"])))
-        cols["episode"].append(np.full(n, i))
-        cols["progress"].append(prog)
-        cols["priv"].append(priv)
-        cols["state"].append(np.asarray(ds.array(i, "state"), dtype=np.float32))
-        held.append(np.full(n, rec["slot"] >= per_task - n_held))
-    frames = Frames(
-        torch.cat(cols["static"]), torch.cat(cols["wrist"]), cols["facts"], cols["captions"],
-        np.concatenate(cols["task"]), np.concatenate(cols["episode"]), np.concatenate(cols["progress"]),
-        np.concatenate(cols["priv"]), np.concatenate(cols["state"]), list(ds.tasks),
+        facts += [C.facts(rec["task"], p[t], prog[t]) for t in range(n)]
+        task.append(np.full(n, ds.tasks.index(rec["task"])))
+        episode.append(np.full(n, i))
+        progress.append(prog)
+        priv.append(p)
+        state.append(np.asarray(ds.array(i, "state"), dtype=np.float32))
+        at += n
+
+    def cat(parts: list, empty: np.ndarray) -> np.ndarray:
+        return np.concatenate(parts) if parts else empty
+
+    return Frames(
+        views["static"], views["wrist"], facts, [C.render(x) for x in facts],
+        cat(task, np.zeros(0, np.int64)), cat(episode, np.zeros(0, np.int64)), cat(progress, np.zeros(0)),
+        cat(priv, np.zeros((0, 39), np.float32)), cat(state, np.zeros((0, 4), np.float32)), list(ds.tasks),
     )  # fmt: skip
-    held = np.concatenate(held)
-    return frames.subset(np.flatnonzero(~held)), frames.subset(np.flatnonzero(held))
 
 
 def random_shift_vlm(x: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
