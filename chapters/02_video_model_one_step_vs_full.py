@@ -43,16 +43,17 @@ import torch
 from data_tools.make_demos import chapter_dataset
 from trivla_min.core.images import to_uint8
 from trivla_min.core.utils import chapter_setup, read_jsonl
-from trivla_min.system3.train import VideoData, log_figure_inputs, train_or_load_video
-from trivla_min.system3.video import count_parameters, preset, psnr
+from trivla_min.system3.train import VideoData, VideoTrainConfig, log_figure_inputs, train_or_load_video
+from trivla_min.system3.video import count_parameters, psnr
 
 QUICK, RUNS, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 DATA = chapter_dataset("reach,drawer-close", 3, RUNS) if QUICK else chapter_dataset("mt10", 10, RUNS)  # or $TRIVLA_DATA
-cfg = preset("tiny") if QUICK else preset("cpu")
+# how System 3 is trained (VideoTrainConfig); cfg.video is the model's config (VideoConfig)
+cfg = VideoTrainConfig.preset("cpu")
 if QUICK:
     # two tasks x 3 episodes (1 held out per task), 60 + 60 steps: checks that everything runs
-    cfg = dataclasses.replace(cfg, ae_steps=60, unet_steps=60, data_tasks=("reach", "drawer-close"),
-                              data_episodes_per_task=3)  # fmt: skip
+    cfg = VideoTrainConfig.preset("tiny", ae_steps=60, unet_steps=60, data_tasks=("reach", "drawer-close"),
+                                  data_episodes_per_task=3)  # fmt: skip
 RUN = RUNS / ("video_quick" if QUICK else "video_cpu")
 print("quick mode" if QUICK else "cpu preset", "| data", DATA, "| run", RUN)
 
@@ -114,7 +115,7 @@ print(f"held-out episode {ep}: PSNR {psnr(rec, x):.1f} dB on these frames; {len(
 # %%
 views = {v: data.frames[ep][v][:1] for v in ("static", "wrist")}
 fp = model.features_views(views, [data.instructions[ep]])
-print({v: tuple(f.shape) for v, f in fp.items()}, "= (B, T, sum C_m, H_p, W_p); blocks", cfg.unet.feature_blocks)
+print({v: tuple(f.shape) for v, f in fp.items()}, "= (B, T, sum C_m, H_p, W_p); blocks", model.cfg.unet.feature_blocks)
 
 # %% [markdown]
 # ## 4. Figure "vp": one step, full denoising and the truth
@@ -151,7 +152,8 @@ print(f"autoencoder PSNR on all held-out frames: {ev['ae_psnr_db']:.1f} dB")
 # %%
 for k in ("features_2views", "full_2views", "features_1view", "full_1view"):
     print(f"{k:>16}: p50 {flat[k + '_p50_ms']:8.1f} ms  p90 {flat[k + '_p90_ms']:8.1f} ms")
-print(f"ratio full / one step: {flat['ratio_2views']:.1f}x (2 views), target >= 0.8 N = {0.8 * cfg.sample_steps:.0f}x")
+n_full = model.cfg.sample_steps
+print(f"ratio full / one step: {flat['ratio_2views']:.1f}x (2 views), target >= 0.8 N = {0.8 * n_full:.0f}x")
 
 # %% [markdown]
 # ## 7. Do one-step features carry the future? A linear probe
@@ -190,7 +192,7 @@ SHIPPED = ck.default_dir() / "system3"
 if (SHIPPED / "model.json").is_file():
     pre = load_video_model(SHIPPED)
     same_split = {k: getattr(cfg, k) for k in ("heldout_slots", "data_tasks", "data_episodes_per_task")}
-    pre_data = VideoData(DATA, dataclasses.replace(pre.cfg, **same_split))
+    pre_data = VideoData(DATA, VideoTrainConfig(video=dataclasses.asdict(pre.cfg), **same_split))
     pre_probe = run_probes(pre, pre_data, ks=(8, 16), every=6 if QUICK else 3)
     ours = {(r["features"], r["k"]): r["r2"] for r in probe["results"] if r["target"] == "displacement"}
     for r in pre_probe["results"]:

@@ -36,7 +36,7 @@ from torch import nn
 
 from trivla_min.core.utils import chapter_setup
 from trivla_min.system1 import flow
-from trivla_min.system1.action_head import DiTActionHead, dit_config
+from trivla_min.system1.action_head import DiTActionHead, DiTConfig
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
 TOY_STEPS = 600 if QUICK else 2000
@@ -137,7 +137,7 @@ print("flow.interpolate, flow.flow_matching_loss, flow.euler_integrate == scratc
 
 # %%
 torch.manual_seed(0)
-head = DiTActionHead(dit_config("tiny", embodiments=("toy2d",), chunk=1))
+head = DiTActionHead(DiTConfig.preset("tiny", embodiments=("toy2d",), chunk=1))
 for p in head.parameters():  # adaLN-Zero starts as the identity: perturb so the check is not trivial
     nn.init.normal_(p, std=0.05)
 cond = torch.zeros(8, 1, head.cfg.cond_dim)
@@ -161,7 +161,7 @@ print("DiT head with cached keys/values == naive Euler loop:", tuple(cached.shap
 # %%
 def fresh_head():
     torch.manual_seed(0)
-    return DiTActionHead(dit_config("tiny", embodiments=("toy2d",), chunk=1))
+    return DiTActionHead(DiTConfig.preset("tiny", embodiments=("toy2d",), chunk=1))
 
 
 flow_head, mse_head = fresh_head(), fresh_head()
@@ -224,12 +224,12 @@ print("saved", FIG / "03_flow_vs_mse.png")
 # %%
 from data_tools.make_demos import chapter_dataset  # noqa: E402
 from trivla_min.data.dataset import DemoWindows, WindowConfig  # noqa: E402
-from trivla_min.system1.train import train, train_config  # noqa: E402
+from trivla_min.system1.train import TrainConfig, train  # noqa: E402
 
 DATA = chapter_dataset("reach,drawer-open", 2, OUT) if QUICK else chapter_dataset("mt10", 10, OUT)  # or $TRIVLA_DATA
 preset, steps = ("tiny", 60) if QUICK else ("cpu", 400)
 t0 = time.time()
-policy = train(DATA, OUT / f"ch03_policy_{preset}", train_config(preset, steps=steps, log_every=20), quiet=True)
+policy = train(DATA, OUT / f"ch03_policy_{preset}", TrainConfig.preset(preset, steps=steps, log_every=20), quiet=True)
 print(f"policy ({preset}, {steps} steps) ready in {time.time() - t0:.0f} s, data {DATA}")
 
 # %%

@@ -50,8 +50,7 @@ QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch th
 # %%
 from data_tools.make_demos import chapter_dataset  # noqa: E402
 from trivla_min.system2.train import train_or_load_vlm  # noqa: E402
-from trivla_min.system3.train import train_or_load_video  # noqa: E402
-from trivla_min.system3.video import preset as video_preset  # noqa: E402
+from trivla_min.system3.train import VideoTrainConfig, train_or_load_video  # noqa: E402
 
 TASKS = ["reach", "drawer-close"] if QUICK else ["reach", "drawer-close", "button-press-topdown"]
 DATA = chapter_dataset(TASKS, 3 if QUICK else 10, OUT)  # or $TRIVLA_DATA
@@ -72,10 +71,8 @@ def frozen_run(kind: str) -> Path:
     if (made / "model.json").is_file():  # made by chapter 01 / 02
         return made
     if kind == "video":
-        cfg = video_preset("tiny" if QUICK else "cpu")
-        import dataclasses
-
-        cfg = dataclasses.replace(cfg, ae_steps=40 if QUICK else 300, unet_steps=40 if QUICK else 400)
+        cfg = VideoTrainConfig.preset("tiny" if QUICK else "cpu", ae_steps=40 if QUICK else 300,
+                                      unet_steps=40 if QUICK else 400)  # fmt: skip
         run = OUT / ("ch04_video_quick" if QUICK else "ch04_video")
         train_or_load_video(DATA, cfg, run)
     else:
@@ -107,7 +104,7 @@ frozen_before = {k: {n: p.detach().clone() for n, p in m.state_dict().items()}
                  for k, m in (("video", video), ("vlm", vlm))}  # fmt: skip
 
 # %%
-from trivla_min.system1.train import CachedWindows, _collate, train, train_config, train_with_sources  # noqa: E402
+from trivla_min.system1.train import CachedWindows, TrainConfig, _collate, train, train_with_sources  # noqa: E402
 
 PRESET = "tiny" if QUICK else "cpu"
 STEPS = 20 if QUICK else 300
@@ -115,7 +112,7 @@ BUDGET = dict(steps=STEPS, seed=0) if QUICK else dict(steps=STEPS, seed=0, lr=5e
 runs = {}
 t0 = time.perf_counter()
 for variant in ("policy_only", "s3", "s2s3"):
-    cfg = train_config(PRESET, variant=variant, **BUDGET)
+    cfg = TrainConfig.preset(PRESET, variant=variant, **BUDGET)
     run = OUT / f"ch04_{variant}{'_quick' if QUICK else ''}"
     if variant == "policy_only":
         train(DATA, run, cfg, quiet=True)
@@ -196,7 +193,7 @@ for k, m in (("video", video), ("vlm", vlm)):
 # %%
 from trivla_min.system1.policy import policy_from_checkpoint  # noqa: E402
 
-small = train_config("tiny", variant="policy_only", steps=12, save_every=4, seed=3)
+small = TrainConfig.preset("tiny", variant="policy_only", steps=12, save_every=4, seed=3)
 whole, split = OUT / "ch04_resume_whole", OUT / "ch04_resume_split"
 for d in (whole, split):
     for f in sorted(d.glob("*")) if d.is_dir() else []:
@@ -249,7 +246,7 @@ print(table.read_text() if table.is_file() else f"({table} not made yet: run the
 #
 # ## Exercises
 #
-# 1. Train `s2s3` with `--fraction 0.1`-style data (`train_config(..., fraction=0.34)` here keeps
+# 1. Train `s2s3` with `--fraction 0.1`-style data (`TrainConfig.preset(..., fraction=0.34)` here keeps
 #    1 of 3 episodes per task). How much does the loss rise? Does the gap to `policy_only` grow?
 # 2. The cache stores float16. Estimate its size for MT10 x 30 demonstrations (24,628 windows)
 #    from the shapes printed in section 2, and check it against `du -sh RUN/condition_cache`.

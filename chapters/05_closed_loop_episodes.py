@@ -51,7 +51,7 @@ QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch th
 # %%
 from data_tools.make_demos import chapter_dataset  # noqa: E402
 from trivla_min.core import checkpoints as ck  # noqa: E402
-from trivla_min.system1.train import train, train_config  # noqa: E402
+from trivla_min.system1.train import TrainConfig, train  # noqa: E402
 
 TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
 policy_dir = os.environ.get("TRIVLA_POLICY")
@@ -67,7 +67,7 @@ if policy_dir and (Path(policy_dir) / "model.json").is_file():
     print("using the trained policy in", policy_dir)
 else:
     data_dir = chapter_dataset(TASKS, 2 if QUICK else 15, OUT)  # or $TRIVLA_DATA
-    cfg = train_config("tiny", steps=30) if QUICK else train_config("cpu", steps=1500)
+    cfg = TrainConfig.preset("tiny", steps=30) if QUICK else TrainConfig.preset("cpu", steps=1500)
     policy_dir = OUT / ("ch05_policy_quick" if QUICK else "ch05_policy")
     train(data_dir, policy_dir, cfg)
     print("policy in", policy_dir, "(quick mode: barely trained, expect failures)" if QUICK else "")

@@ -53,10 +53,27 @@ def _framed(ax, img, color=None, title=None):
 
 
 def make_figure(arrays: dict, info: dict, path: str | Path) -> Path:
+    n, T = arrays["truth"].shape[:2]
+    fig = plt.figure(figsize=(1.25 * (T + 1) * min(n, 3), 1.3 * 4 + 3.4))
+    _frame_grid(fig, arrays, info)
+    fig.suptitle("System 3 on held-out episodes: one forward pass already sketches the motion "
+                 "(red: one step, blue: full denoising, green: truth)", fontsize=9)  # fmt: skip
+    bot = fig.add_gridspec(1, 3, left=0.06, right=0.98, top=0.33, bottom=0.07, wspace=0.35)
+    _error_panel(fig.add_subplot(bot[0]), info, T)
+    _timing_panel(fig.add_subplot(bot[1]), info)
+    _probe_panel(fig.add_subplot(bot[2]), info)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _frame_grid(fig, arrays: dict, info: dict) -> None:
+    """Top: per window, s_t then T predicted frames in rows truth / full / one step / F_p (PCA)."""
     cur, truth, full, one = arrays["current"], arrays["truth"], arrays["full"], arrays["one_step"]
     pca = pca_rgb(arrays["F_p"])
     n, T = truth.shape[:2]
-    fig = plt.figure(figsize=(1.25 * (T + 1) * min(n, 3), 1.3 * 4 + 3.4))
     top = fig.add_gridspec(4, (T + 1) * n, left=0.02, right=0.98, top=0.93, bottom=0.42, wspace=0.05, hspace=0.08)
     rows = [("truth", truth, "ground truth"), ("full", full, f"full ({info.get('sample_steps', '?')} steps)"),
             ("one_step", one, "one step"), ("F_p", pca, "F_p (PCA)")]  # fmt: skip
@@ -75,11 +92,11 @@ def make_figure(arrays: dict, info: dict, path: str | Path) -> Path:
                 ax = fig.add_subplot(top[r, c0 + 1 + k])
                 title = f"t+{info.get('video_stride', 1) * (k + 1)}" if r == 0 else None
                 _framed(ax, imgs[e, k], COLORS.get(key), title)
-    fig.suptitle("System 3 on held-out episodes: one forward pass already sketches the motion "
-                 "(red: one step, blue: full denoising, green: truth)", fontsize=9)  # fmt: skip
-    bot = fig.add_gridspec(1, 3, left=0.06, right=0.98, top=0.33, bottom=0.07, wspace=0.35)
+
+
+def _error_panel(ax, info: dict, T: int) -> None:
+    """Pixel MSE per predicted frame: full, one step and the two copy baselines."""
     ev = info.get("eval", {})
-    ax = fig.add_subplot(bot[0])
     ks = np.arange(1, T + 1) * info.get("video_stride", 1)
     for key, label in [("full", "full"), ("one_step", "one step"), ("copy", "copy s_t"), ("copy_ae", "copy AE(s_t)")]:
         if f"mse_{key}_per_frame" in ev:
@@ -88,7 +105,10 @@ def make_figure(arrays: dict, info: dict, path: str | Path) -> Path:
     ax.set_ylabel("pixel MSE (0..255)")
     ax.set_title(f"future-frame error, {ev.get('n_windows', '?')} held-out windows", fontsize=8)
     ax.legend(fontsize=6)
-    ax = fig.add_subplot(bot[1])
+
+
+def _timing_panel(ax, info: dict) -> None:
+    """p50 time of one step and of full denoising, both views."""
     tm = info.get("timing", {})
     names = [("features_2views", "one step\n2 views"), ("full_2views", "full\n2 views")]
     vals = [tm.get(f"{k}_p50_ms", np.nan) for k, _ in names]
@@ -97,7 +117,10 @@ def make_figure(arrays: dict, info: dict, path: str | Path) -> Path:
     ax.set_ylabel(f"p50 ms, {tm.get('threads', '?')} thread(s)")
     ratio = tm.get("ratio_2views", float("nan"))
     ax.set_title(f"time per control step: full / one step = {ratio:.0f}x", fontsize=8)
-    ax = fig.add_subplot(bot[2])
+
+
+def _probe_panel(ax, info: dict) -> None:
+    """Held-out R^2 of the hand-displacement probes on the clean latent, F_p and both."""
     pr = info.get("probe", {}).get("results", [])
     sets = [("clean_latent", "clean latent z(s_t)", "0.6"), ("one_step", "one-step F_p", COLORS["one_step"]),
             ("both", "both", "tab:purple")]  # fmt: skip
@@ -111,11 +134,6 @@ def make_figure(arrays: dict, info: dict, path: str | Path) -> Path:
     ax.set_title("probe: hand displacement p_{t+k} - p_t", fontsize=8)
     ax.set_ylim(min(0.0, np.nanmin([r["r2"] for r in pr] or [0])), 1.25)
     ax.legend(fontsize=6, loc="upper left", ncol=3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def load_logged(run: str | Path) -> tuple[dict, dict]:

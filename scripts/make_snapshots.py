@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import io
 import json
 import os
@@ -60,15 +59,14 @@ from trivla_min.data.captions import CLAUSE_FACTS
 from trivla_min.data.dataset import Normalizer
 from trivla_min.experiments.evaluate import plan_episodes, run_episode
 from trivla_min.sim.env import MetaWorldEnv
-from trivla_min.system1.policy import TriVLAPolicy, policy_config, policy_from_checkpoint, source_overrides
-from trivla_min.system1.train import step_draws, train_config
+from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy, policy_from_checkpoint, source_overrides
+from trivla_min.system1.train import TrainConfig, step_draws
 from trivla_min.system1.train import train as train_policy
 from trivla_min.system2.train import ClauseBank, SigLIPHead, VLMTrainConfig, load_frames, siglip_loss
 from trivla_min.system2.train import train as train_vlm
 from trivla_min.system2.vlm import VLM, VLMConfig
-from trivla_min.system3.train import train_video
-from trivla_min.system3.video import VideoModel, diffusion_loss
-from trivla_min.system3.video import preset as video_preset
+from trivla_min.system3.train import VideoTrainConfig, train_video
+from trivla_min.system3.video import VideoConfig, VideoModel, diffusion_loss
 
 # ---------------------------------------------------------------------------------------------
 
@@ -179,7 +177,7 @@ def _systems_2_3(out: dict) -> tuple[VideoModel, VLM]:
     static, wrist = views(2, seed=11)
 
     torch.manual_seed(0)
-    video = perturb(VideoModel(video_preset("tiny")), seed=100).eval()
+    video = perturb(VideoModel(VideoConfig.preset("tiny")), seed=100).eval()
     out["video.F_p"] = video.features(static, TEXTS).numpy()
     with torch.no_grad():
         ctx, mask = video.language(TEXTS)
@@ -213,7 +211,7 @@ def _policies(out: dict, video: VideoModel, vlm: VLM) -> None:
     for i, variant in enumerate(VARIANTS):
         overrides = {} if variant == "policy_only" else sized
         torch.manual_seed(0)
-        policy = TriVLAPolicy(policy_config("tiny", variant=variant, **overrides))
+        policy = TriVLAPolicy(PolicyConfig.preset("tiny", variant=variant, **overrides))
         perturb(policy, seed=200 + i)
         policy.set_normalizers(norm_state, norm_action)
         if variant != "policy_only":
@@ -250,7 +248,7 @@ def _siglip(out: dict, data: Path) -> None:
 def _trainers(out: dict, data: Path, runs: Path) -> TriVLAPolicy:
     """A few steps of each trainer: logged losses and weight checksums. Returns the trained policy."""
     static, _ = views(2, seed=11)
-    cfg = dataclasses.replace(video_preset("tiny"), ae_steps=2, unet_steps=2)
+    cfg = VideoTrainConfig.preset("tiny", ae_steps=2, unet_steps=2)
     model = train_video(data, cfg, runs / "video", log_every=1, verbose=False)
     rows = [r for r in read_jsonl(runs / "video" / "metrics.jsonl") if "loss" in r]
     out["train.video.losses"] = np.array([r["loss"] for r in rows])
@@ -266,7 +264,7 @@ def _trainers(out: dict, data: Path, runs: Path) -> TriVLAPolicy:
     )
     out["train.vlm.weights"] = checksum({**vlm.state_dict(), **{f"head.{k}": v for k, v in head.state_dict().items()}})
 
-    policy = train_policy(data, runs / "policy", train_config("tiny", steps=4, log_every=1), quiet=True)
+    policy = train_policy(data, runs / "policy", TrainConfig.preset("tiny", steps=4, log_every=1), quiet=True)
     out["train.policy.losses"] = np.array([r["loss"] for r in read_jsonl(runs / "policy" / "metrics.jsonl")])
     out["train.policy.weights"] = checksum(policy.state_dict())
     return policy_from_checkpoint(runs / "policy")

@@ -16,13 +16,19 @@ def test_assignments_are_json_when_they_parse():
 
 def test_overrides_reach_nested_fields_and_refuse_what_does_not_fit():
     from trivla_min.system2.train import VLMTrainConfig
-    from trivla_min.system3.video import preset
+    from trivla_min.system3.train import VideoTrainConfig
+    from trivla_min.system3.video import VideoConfig
 
-    v = apply_overrides(preset("tiny"), {"unet_lr": 2e-4, "unet.widths": [8, 16, 32, 32]})
-    assert v.unet_lr == 2e-4 and v.unet.widths == (8, 16, 32, 32)  # a list given, the field's tuple kept
-    assert preset("tiny").unet.widths != (8, 16, 32, 32)  # a new object; the preset is untouched
+    m = apply_overrides(VideoConfig.preset("tiny"), {"unet.widths": [8, 16, 32, 32]})
+    assert m.unet.widths == (8, 16, 32, 32)  # a list given, the field's tuple kept
+    assert VideoConfig.preset("tiny").unet.widths != (8, 16, 32, 32)  # a new object; the preset is untouched
     with pytest.raises(ValueError, match="latent_channels"):  # the dataclass's own consistency check
-        apply_overrides(v, {"autoencoder.latent_channels": 8})
+        apply_overrides(m, {"autoencoder.latent_channels": 8})
+    # the trainer's config holds the model's as one sub-config, reached by dotted keys
+    v = apply_overrides(VideoTrainConfig.preset("tiny"), {"unet_lr": 2e-4, "video.unet.feature_size": 2})
+    assert v.unet_lr == 2e-4 and v.model.unet.feature_size == 2 and v.model.unet.frames == 3  # tiny's kept
+    with pytest.raises(ValueError, match="latent_channels"):  # the model's check runs on the trainer's config
+        apply_overrides(v, {"video.autoencoder.latent_channels": 8})
     c = apply_overrides(VLMTrainConfig.preset("tiny"), {"warmup": 7, "vlm.vit_layers": 2})
     assert c.warmup == 7 and c.vlm_config().vit_layers == 2
     with pytest.raises(ValueError, match="no field 'unet_lrr'; fields: .*unet_lr"):
@@ -35,11 +41,11 @@ def test_overrides_reach_nested_fields_and_refuse_what_does_not_fit():
 
 
 def test_train_policy_splits_train_and_policy_fields():
-    from trivla_min.system1.train import resolve_assignments, train_config
+    from trivla_min.system1.train import TrainConfig, resolve_assignments
 
-    cfg, policy = resolve_assignments(train_config("tiny"), {"train.ema_decay": 0.99, "policy.head.width": 64})
+    cfg, policy = resolve_assignments(TrainConfig.preset("tiny"), {"train.ema_decay": 0.99, "policy.head.width": 64})
     assert cfg.ema_decay == 0.99 and policy["head"]["width"] == 64 and set(policy) == {"head"}
     with pytest.raises(ValueError, match="expected train.FIELD=VALUE or policy.FIELD=VALUE"):
-        resolve_assignments(train_config("tiny"), {"ema_decay": 0.99})
+        resolve_assignments(TrainConfig.preset("tiny"), {"ema_decay": 0.99})
     with pytest.raises(ValueError, match="TrainConfig.steps must be a positive int"):  # the dataclass's own check
-        resolve_assignments(train_config("tiny"), {"train.steps": 0})
+        resolve_assignments(TrainConfig.preset("tiny"), {"train.steps": 0})

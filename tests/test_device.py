@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import RandomVideoFeatures, RandomVLM, TriVLAPolicy, policy_config
+from trivla_min.system1.policy import PolicyConfig, RandomVideoFeatures, RandomVLM, TriVLAPolicy
 
 META = torch.device("meta")
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
@@ -59,7 +59,7 @@ def _norm() -> Normalizer:
 
 def _policy(variant: str, device) -> TriVLAPolicy:
     torch.manual_seed(0)
-    cfg = policy_config("tiny", variant=variant)
+    cfg = PolicyConfig.preset("tiny", variant=variant)
     p = TriVLAPolicy(cfg)
     vf = cfg.video_former
     p.attach_sources(video=RandomVideoFeatures(vf["frames"], vf["feature_channels"], vf["feature_size"]).to(device),
@@ -122,26 +122,24 @@ def test_flow_noise_is_the_same_on_every_device():
 
 
 def test_training_runs_on_meta(tiny_dataset, tmp_path, meta_copies):
-    from trivla_min.system1.train import train, train_config
+    from trivla_min.system1.train import TrainConfig, train
 
-    cfg = train_config("tiny", steps=3, save_every=2, log_every=1, batch_size=4)
+    cfg = TrainConfig.preset("tiny", steps=3, save_every=2, log_every=1, batch_size=4)
     policy = train(tiny_dataset, tmp_path / "run", cfg, quiet=True, device="meta")
     assert policy.device == META
     assert (tmp_path / "run" / "model.json").is_file()  # the checkpoint went through the CPU
 
 
 def test_system3_training_and_features_on_meta(tiny_dataset, tmp_path, meta_copies):
-    import dataclasses
 
-    from trivla_min.system3 import video
-    from trivla_min.system3.train import train_video
+    from trivla_min.system3.train import VideoTrainConfig, train_video
 
-    cfg = dataclasses.replace(video.preset("tiny"), ae_steps=2, unet_steps=2)
+    cfg = VideoTrainConfig.preset("tiny", ae_steps=2, unet_steps=2)
     model = train_video(tiny_dataset, cfg, tmp_path / "video", verbose=False, device="meta")
     assert model.feature_noise.device == META and (tmp_path / "video" / "model.json").is_file()
     img = torch.zeros(2, 3, 64, 64, dtype=torch.uint8, device=META)
     f = model.features_views({"static": img, "wrist": img}, ["reach the goal", "push"])  # language, noise, t
-    assert f["static"].device == META and f["static"].shape[:2] == (2, cfg.unet.frames)
+    assert f["static"].device == META and f["static"].shape[:2] == (2, cfg.model.unet.frames)
 
 
 def test_system2_pretraining_on_meta(tiny_dataset, tmp_path, meta_copies):
@@ -180,9 +178,9 @@ def test_device_flags_resolve_and_fail_clearly():
 
 
 def test_bfloat16_training_keeps_float32_weights(tiny_dataset, tmp_path):
-    from trivla_min.system1.train import train, train_config
+    from trivla_min.system1.train import TrainConfig, train
 
-    cfg = train_config("tiny", steps=2, batch_size=4, log_every=1)
+    cfg = TrainConfig.preset("tiny", steps=2, batch_size=4, log_every=1)
     policy = train(tiny_dataset, tmp_path / "bf16", cfg, quiet=True, dtype="bfloat16")
     assert all(v.dtype == torch.float32 for v in policy.state_dict().values() if v.is_floating_point())
     assert np.isfinite(policy.predict_action_chunk(_obs() | {"state": np.zeros(4, np.float32)}, "reach")).all()
@@ -190,9 +188,9 @@ def test_bfloat16_training_keeps_float32_weights(tiny_dataset, tmp_path):
 
 @CUDA
 def test_tiny_policy_trains_and_acts_on_cuda(tiny_dataset, tmp_path):
-    from trivla_min.system1.train import train, train_config
+    from trivla_min.system1.train import TrainConfig, train
 
-    cfg = train_config("tiny", steps=4, batch_size=4)
+    cfg = TrainConfig.preset("tiny", steps=4, batch_size=4)
     policy = train(tiny_dataset, tmp_path / "cuda", cfg, quiet=True, device="cuda", dtype="bfloat16")
     assert policy.device.type == "cuda"
     a = policy.predict_action_chunk(_obs(), "reach the goal")

@@ -20,9 +20,9 @@ OVERRIDES = {"encoders": ("images",)}
 
 
 def _cfg():
-    from trivla_min.system1.train import train_config
+    from trivla_min.system1.train import TrainConfig
 
-    return train_config("tiny", steps=6, batch_size=8, save_every=3, log_every=2, warmup=2)
+    return TrainConfig.preset("tiny", steps=6, batch_size=8, save_every=3, log_every=2, warmup=2)
 
 
 def _free_port() -> int:
@@ -63,7 +63,7 @@ def test_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
     import torch.multiprocessing as mp
 
     from trivla_min.core.distributed import World
-    from trivla_min.system1.policy import TriVLAPolicy, policy_config, policy_from_checkpoint
+    from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy, policy_from_checkpoint
     from trivla_min.system1.train import train
 
     mp.spawn(_worker, args=(2, _free_port(), str(tiny_dataset), str(tmp_path / "ddp")), nprocs=2, join=True)
@@ -73,7 +73,7 @@ def test_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
     for k, v in one.state_dict().items():  # same global batches and noise, gradients averaged by DDP
         torch.testing.assert_close(two.state_dict()[k], v, atol=1e-5, rtol=1e-4, msg=f"weight {k} differs")
     torch.manual_seed(0)
-    init = TriVLAPolicy(policy_config("tiny", **OVERRIDES)).state_dict()
+    init = TriVLAPolicy(PolicyConfig.preset("tiny", **OVERRIDES)).state_dict()
     moved = max(float((init[k] - v).abs().max()) for k, v in one.state_dict().items() if v.is_floating_point())
     assert moved > 1e-3  # the weights compared are trained ones, not two copies of the initialisation
     r0 = json.loads((tmp_path / "ddp" / "rank0.json").read_text())

@@ -7,7 +7,6 @@ resume an interrupted run to identical weights."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import socket
@@ -42,9 +41,9 @@ def _stub_minilm() -> None:
 
 
 def _video_cfg():
-    from trivla_min.system3.video import preset
+    from trivla_min.system3.train import VideoTrainConfig
 
-    return dataclasses.replace(preset("tiny"), ae_steps=4, unet_steps=4, save_every=3)  # batches 8 and 4
+    return VideoTrainConfig.preset("tiny", ae_steps=4, unet_steps=4, save_every=3)  # batches 8 and 4
 
 
 def _vlm_cfg():
@@ -138,7 +137,7 @@ def test_train_video_two_gloo_processes_match_one_process(tiny_dataset, tmp_path
     one = train_video(tiny_dataset, _video_cfg(), tmp_path / "one", verbose=False, log_every=1).state_dict()
     two = load_video_model(tmp_path / "ddp" / "full").state_dict()
     torch.manual_seed(_video_cfg().seed)
-    _assert_same_trained_weights(one, two, VideoModel(_video_cfg()).state_dict())
+    _assert_same_trained_weights(one, two, VideoModel(_video_cfg().model).state_dict())
     _assert_same_losses(tmp_path / "one", tmp_path / "ddp" / "full")
     meta = json.loads((tmp_path / "ddp" / "full" / "model.json").read_text())
     assert meta["extra"]["processes"] == 2

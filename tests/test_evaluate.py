@@ -53,11 +53,11 @@ def test_summary_groups_and_means():
 @pytest.fixture(scope="module")
 def tiny_ckpt(tiny_dataset, tmp_path_factory):
     from trivla_min.core.utils import torch_threads
-    from trivla_min.system1.train import train, train_config
+    from trivla_min.system1.train import TrainConfig, train
 
     out = tmp_path_factory.mktemp("runs") / "tiny"
     with torch_threads(1):
-        train(tiny_dataset, out, train_config("tiny", steps=4), quiet=True)
+        train(tiny_dataset, out, TrainConfig.preset("tiny", steps=4), quiet=True)
     return out
 
 
@@ -146,16 +146,14 @@ def test_record_flags(tiny_ckpt, tmp_path, capsys):
 @pytest.fixture(scope="module")
 def tiny_sources(tiny_dataset, tmp_path_factory):
     """Tiny System 3 and System 2 runs trained here for a few steps (seconds)."""
-    import dataclasses
 
     from trivla_min.core.utils import torch_threads
     from trivla_min.system2.train import train_or_load_vlm
-    from trivla_min.system3.train import train_or_load_video
-    from trivla_min.system3.video import preset
+    from trivla_min.system3.train import VideoTrainConfig, train_or_load_video
 
     root = tmp_path_factory.mktemp("sources")
     with torch_threads(1):
-        train_or_load_video(tiny_dataset, dataclasses.replace(preset("tiny"), ae_steps=4, unet_steps=4),
+        train_or_load_video(tiny_dataset, VideoTrainConfig.preset("tiny", ae_steps=4, unet_steps=4),
                             root / "video", verbose=False)  # fmt: skip
         train_or_load_vlm(tiny_dataset, "tiny", root / "vlm", steps=3)
     return root / "video", root / "vlm"

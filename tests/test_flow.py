@@ -7,8 +7,8 @@ import torch
 
 from trivla_min.core.utils import torch_threads
 from trivla_min.system1 import flow
-from trivla_min.system1.action_head import DiTActionHead, DiTConfig, dit_config
-from trivla_min.system1.video_former import VideoFormer, video_former_config
+from trivla_min.system1.action_head import DiTActionHead, DiTConfig
+from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig
 
 
 @pytest.fixture(autouse=True)
@@ -75,7 +75,7 @@ def test_tau_sampling_law():
 
 def _head(**kw) -> DiTActionHead:
     torch.manual_seed(0)
-    return DiTActionHead(dit_config("tiny", **kw)).eval()
+    return DiTActionHead(DiTConfig.preset("tiny", **kw)).eval()
 
 
 def test_head_shapes_and_kv_cache_matches_recomputation():
@@ -143,13 +143,13 @@ def test_head_errors_name_the_problem():
 
 
 def test_paper_preset_constructs():
-    cfg = dit_config("paper")
+    cfg = DiTConfig.preset("paper")
     assert (cfg.width, cfg.blocks, cfg.chunk) == (1536, 16, 16)
 
 
 def test_video_former_shapes_and_frame_locality():
     torch.manual_seed(0)
-    cfg = video_former_config("tiny")  # T=2 frames, L=2 queries, C=8, 4x4
+    cfg = VideoFormerConfig.preset("tiny")  # T=2 frames, L=2 queries, C=8, 4x4
     vf = VideoFormer(cfg).eval()
     fs, fw = torch.randn(3, 2, 8, 4, 4), torch.randn(3, 2, 8, 4, 4)
     q_p = vf(fs, fw)
@@ -162,13 +162,16 @@ def test_video_former_shapes_and_frame_locality():
     assert (vf(fs2, fw) - q_p).abs().max() > 1e-4
     with pytest.raises(ValueError, match=r"F_p\^wrist must be"):
         vf(fs, torch.randn(3, 2, 8, 5, 5))
+    # a Video Former narrower than the policy projects its tokens to the policy's width
+    wide = VideoFormer(VideoFormerConfig.preset("tiny", out_dim=48)).eval()
+    assert wide(fs, fw).shape == (3, cfg.frames * cfg.queries, 48)
 
 
 def test_video_former_without_temporal_mixing_is_frame_local():
     # with one layer the spatial block of frame 0 sees only frame 0; the temporal block then
     # mixes. Zeroing the temporal output projection makes Q_p[frame 0] independent of frame 1.
     torch.manual_seed(0)
-    vf = VideoFormer(video_former_config("tiny")).eval()
+    vf = VideoFormer(VideoFormerConfig.preset("tiny")).eval()
     for layer in vf.layers:
         torch.nn.init.zeros_(layer.temporal.out.weight)
         torch.nn.init.zeros_(layer.temporal.out.bias)

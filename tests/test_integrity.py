@@ -371,12 +371,12 @@ _RESULTS: dict[str, tuple[int, str, str]] = {}  # case id -> (exit code, line pr
 def tiny_run(tiny_dataset, tmp_path_factory):
     """A finished tiny policy (20 steps; train_state.* from step 10 kept beside model.*)."""
     from trivla_min.core.utils import torch_threads
+    from trivla_min.system1.train import TrainConfig
     from trivla_min.system1.train import train as train_policy
-    from trivla_min.system1.train import train_config
 
     out = tmp_path_factory.mktemp("runs") / "tiny"
     with torch_threads(1):
-        train_policy(tiny_dataset, out, train_config("tiny"), quiet=True)
+        train_policy(tiny_dataset, out, TrainConfig.preset("tiny"), quiet=True)
     assert (out / "model.json").is_file() and read_json(out / "train_state.json")["extra"]["step"] == 10
     return out
 

@@ -1,6 +1,7 @@
 """The package's layout by system holds: no import circle, dependencies point one way between
-the subpackages, function-local imports only where they keep an optional dependency out, and
-the map in trivla_min/__init__.py and each subpackage's docstring is true to the tree.
+the subpackages, function-local imports only where they keep an optional dependency out, the
+map in trivla_min/__init__.py and each subpackage's docstring is true to the tree, no function
+is longer than 60 lines, and every preset table is a config class's (one way to configure).
 
 The import graph is read from the source (every ``import`` / ``from ... import`` of a trivla_min
 module, at any depth, except under ``if TYPE_CHECKING:`` and ``if __name__ == "__main__":``),
@@ -124,3 +125,45 @@ def test_the_package_map_is_true_to_the_tree():
     readme = (PKG.parent / "README.md").read_text()
     for sub in subpackages:
         assert re.search(rf"^\s+{sub}/", readme, re.M), f"README's package map lacks {sub}/"
+
+
+MAX_FUNCTION_LINES = 60  # def line to last line; a longer function is split into named steps
+
+
+def test_no_function_longer_than_the_limit():
+    roots = [PKG, PKG.parent / "data_tools", PKG.parent / "figures"]
+    long = []
+    for f in sorted(p for r in roots for p in r.rglob("*.py")):
+        for n in ast.walk(ast.parse(f.read_text())):
+            size = n.end_lineno - n.lineno + 1 if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) else 0
+            if size > MAX_FUNCTION_LINES:
+                long.append(f"{f.relative_to(PKG.parent)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)")
+    assert not long, "functions over the limit:\n" + "\n".join(long)
+
+
+def test_every_preset_table_is_a_config_class_attribute():
+    """One way to configure: presets live on their dataclass (core.config.Presets), never in a
+    module-level table or a function of their own."""
+    import dataclasses
+    import importlib
+
+    from trivla_min.core.config import Presets
+
+    modules, _ = _graph()
+    found = []
+    for name, path in modules.items():
+        text = path.read_text()
+        assert not re.search(r"^[A-Z_]*PRESETS\s*=", text, re.M), f"{name}: a module-level preset table"
+        assert not re.search(r"^def (\w+_)?preset\(", text, re.M), f"{name}: a preset function outside a config class"
+        if "PRESETS: ClassVar" in text:
+            mod = importlib.import_module(name)
+            for obj in vars(mod).values():
+                if isinstance(obj, type) and "PRESETS" in vars(obj) and obj is not Presets:
+                    assert issubclass(obj, Presets) and dataclasses.is_dataclass(obj), obj
+                    for preset in obj.PRESETS:
+                        if obj.__name__ != "ReproPreset":  # the main job's presets carry their own name
+                            assert isinstance(obj.preset(preset), obj)
+                    found.append(obj.__name__)
+    want = {"DiTConfig", "VideoFormerConfig", "PolicyConfig", "TrainConfig", "VLMConfig", "VLMTrainConfig",
+            "VideoConfig", "VideoTrainConfig", "ReproPreset"}  # fmt: skip
+    assert want <= set(found), sorted(want - set(found))

@@ -6,18 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from trivla_min.core.config import as_saved
 from trivla_min.core.images import random_shift
-from trivla_min.core.utils import read_jsonl, torch_threads
+from trivla_min.core.utils import config_to_dict, read_jsonl, torch_threads
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import (
-    PolicyConfig,
-    RandomVideoFeatures,
-    RandomVLM,
-    TriVLAPolicy,
-    policy_config,
-    policy_from_checkpoint,
-)
-from trivla_min.system1.train import build_condition_cache, read_json_roundtrip, train, train_config
+from trivla_min.system1.policy import PolicyConfig, RandomVideoFeatures, RandomVLM, TriVLAPolicy, policy_from_checkpoint
+from trivla_min.system1.train import TrainConfig, build_condition_cache, train
 
 INSTR = "reach the red goal"
 
@@ -42,7 +36,7 @@ def _sources(cfg: PolicyConfig) -> dict:
 
 def _policy(variant: str = "policy_only", **kw) -> TriVLAPolicy:
     torch.manual_seed(0)
-    cfg = policy_config("tiny", variant=variant, **kw)
+    cfg = PolicyConfig.preset("tiny", variant=variant, **kw)
     p = TriVLAPolicy(cfg)
     p.set_normalizers(_norm(), _norm())
     if variant != "policy_only":
@@ -75,14 +69,32 @@ def test_config_validation_names_the_value():
     with pytest.raises(ValueError, match="variant must be one of"):
         PolicyConfig(variant="s4")
     with pytest.raises(ValueError, match="n_action_steps 11 exceeds the chunk"):
-        policy_config("tiny", n_action_steps=11)
+        PolicyConfig.preset("tiny", n_action_steps=11)
     with pytest.raises(ValueError, match="unknown names"):
-        policy_config("tiny", encoders=("images", "lidar"))
-    with pytest.raises(KeyError, match="unknown policy preset"):
-        policy_config("huge")
-    # the published sizes resolve (not built here: about 0.9B parameters)
-    paper = policy_config("paper", variant="s2s3")
-    assert paper.head["width"] == 1536 and paper.head["blocks"] == 16 and paper.video_former["layers"] == 6
+        PolicyConfig.preset("tiny", encoders=("images", "lidar"))
+    with pytest.raises(ValueError, match="unknown PolicyConfig preset 'huge'"):
+        PolicyConfig.preset("huge")
+    # the published sizes resolve (not built here: about 0.9B parameters): GR00T's head with
+    # TriVLA's chunk of 10, VPP's Video Former at its own width 384, projected to the head's 1536
+    paper = PolicyConfig.preset("paper", variant="s2s3")
+    assert paper.head["width"] == 1536 and paper.head["blocks"] == 16 and paper.head["chunk"] == 10
+    assert paper.video_former["layers"] == 6 and paper.video_former["width"] == 384
+    assert paper.video_former["out_dim"] == 1536
+
+
+def test_preset_overrides_update_sub_configs_and_old_configs_load():
+    # a sub-config override updates the preset's sizes key by key (tiny's 1-layer Video Former stays)
+    cfg = PolicyConfig.preset("tiny", variant="s3", video_former={"frames": 3})
+    assert cfg.video_former["frames"] == 3 and cfg.video_former["layers"] == 1 and cfg.video_former["width"] == 32
+    # the head's width is the policy's D whatever the preset
+    assert PolicyConfig.preset("tiny", width=64).head["width"] == 64
+    # a config saved before 2026-12-17 (it named its preset, its Video Former had no out_dim) reads back
+    old = config_to_dict(cfg)
+    old["preset"] = "tiny"
+    del old["video_former"]["out_dim"]
+    assert PolicyConfig.from_dict(as_saved(old)) == cfg
+    with pytest.raises(ValueError, match="unknown config keys"):
+        PolicyConfig.from_dict({**old, "colour": "red"})
 
 
 def test_variants_are_configs_of_one_class():
@@ -110,7 +122,7 @@ def test_forward_loss_and_chunk_shapes(variant):
 
 
 def test_missing_source_is_a_clear_error():
-    p = TriVLAPolicy(policy_config("tiny", variant="s3"))
+    p = TriVLAPolicy(PolicyConfig.preset("tiny", variant="s3"))
     p.set_normalizers(_norm(), _norm())
     with pytest.raises(RuntimeError, match=r"needs System 3 .*attach_sources"):
         p.predict_action_chunk(_obs(), INSTR)
@@ -203,7 +215,7 @@ def test_random_shift_keeps_shape_and_moves_content():
 
 
 def test_train_resume_and_load(tiny_dataset, tmp_path):
-    cfg = train_config("tiny", steps=8, save_every=4, log_every=2)
+    cfg = TrainConfig.preset("tiny", steps=8, save_every=4, log_every=2)
     full = train(tiny_dataset, tmp_path / "a", cfg, quiet=True)
     # an interrupted run (killed after step 6, partial checkpoint at 4) resumes to the same weights
     assert train(tiny_dataset, tmp_path / "b", cfg, quiet=True, stop_at=6) is None
@@ -226,7 +238,7 @@ def test_train_resume_and_load(tiny_dataset, tmp_path):
     loaded = policy_from_checkpoint(tmp_path / "a")
     assert loaded.action_norm.to_dict() == full.action_norm.to_dict()
     with pytest.raises(ValueError, match="different config"):
-        train(tiny_dataset, tmp_path / "a", train_config("tiny", steps=9), quiet=True)
+        train(tiny_dataset, tmp_path / "a", TrainConfig.preset("tiny", steps=9), quiet=True)
 
 
 def test_condition_cache_round_trip(tiny_dataset, tmp_path):
@@ -245,7 +257,7 @@ def test_condition_cache_round_trip(tiny_dataset, tmp_path):
              if k in ("static", "wrist", "state", "actions", "action_mask", "instruction", "F_p_static", "F_p_wrist",
                       "Q_vl", "Q_vl_mask")}  # fmt: skip
     assert torch.isfinite(p(batch))  # the policy reads the cached outputs from the batch
-    assert read_json_roundtrip({"a": (1, 2)}) == {"a": [1, 2]}
+    assert as_saved({"a": (1, 2)}) == {"a": [1, 2]}
 
 
 class _VarLengthVLM(torch.nn.Module):
@@ -286,7 +298,7 @@ def test_source_errors_name_what_is_missing(tiny_dataset, tmp_path):
     from trivla_min.system1.train import main, train_with_sources
 
     with pytest.raises(ValueError, match="pass --video RUN"):
-        train_with_sources(tiny_dataset, tmp_path / "r", train_config("tiny", variant="s3"))
+        train_with_sources(tiny_dataset, tmp_path / "r", TrainConfig.preset("tiny", variant="s3"))
     with pytest.raises(FileNotFoundError, match="no finished model"):
         source_identity("video", tmp_path / "nope")
     assert main(["--data", str(tiny_dataset), "--variant", "s2s3", "--video", str(tmp_path / "nope"),
@@ -294,5 +306,5 @@ def test_source_errors_name_what_is_missing(tiny_dataset, tmp_path):
     assert main(["--data", str(tiny_dataset), "--video", str(tmp_path), "--preset", "tiny",
                  "--out", str(tmp_path / "r")]) == 2  # policy_only takes no sources  # fmt: skip
     run = tmp_path / "p"
-    train(tiny_dataset, run, train_config("tiny", steps=2), quiet=True)
+    train(tiny_dataset, run, TrainConfig.preset("tiny", steps=2), quiet=True)
     assert load_policy_with_sources(run).sources == {}  # policy_only: nothing to attach

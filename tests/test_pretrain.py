@@ -55,19 +55,19 @@ def test_probe_set_uses_heldout_variations_and_trainers_refuse_it(tmp_path):
     from conftest import make_tiny_dataset
 
     from trivla_min.sim.variations import EVAL_VARIATIONS
-    from trivla_min.system1.train import train, train_config
+    from trivla_min.system1.train import TrainConfig, train
 
     root = make_tiny_dataset(tmp_path / "probe", tasks="reach", episodes=1, extra=("--probe-set",))
     index = ds.verify(root)
     assert all(e["variation"] in EVAL_VARIATIONS for e in index["episodes"])
     with pytest.raises(ds.DatasetError, match="probe set"):
-        train(root, tmp_path / "run", train_config("tiny"))
+        train(root, tmp_path / "run", TrainConfig.preset("tiny"))
 
 
 def test_full_variant_is_the_papers_figure():
-    from trivla_min.system1.policy import policy_config
+    from trivla_min.system1.policy import PolicyConfig
 
-    cfg = policy_config("tiny", variant="full")
+    cfg = PolicyConfig.preset("tiny", variant="full")
     assert cfg.encoders == ("video", "vlm")  # no image CNN, no sentence token: Q_s, Q_vl, Q_p only
 
 
@@ -76,7 +76,8 @@ def _tiny_sources():
     from trivla_min.system3 import video
 
     torch.manual_seed(0)
-    return {"video": video.VideoModel(video.preset("tiny")).eval(), "vlm": VLM(VLMConfig.preset("tiny")).eval()}
+    vm = video.VideoModel(video.VideoConfig.preset("tiny")).eval()
+    return {"video": vm, "vlm": VLM(VLMConfig.preset("tiny")).eval()}
 
 
 def test_cache_draws_differ_draw0_is_inference_and_batches_match_items(tiny_dataset, tmp_path):
@@ -105,10 +106,10 @@ def test_cache_draws_differ_draw0_is_inference_and_batches_match_items(tiny_data
 
 
 def test_full_variant_trains_on_a_cache_with_draws(tiny_dataset, tmp_path):
-    from trivla_min.system1.train import train_config, train_with_sources
+    from trivla_min.system1.train import TrainConfig, train_with_sources
 
     runs = _pretrain_tiny(tiny_dataset, tmp_path)
-    cfg = train_config("tiny", variant="full", steps=4, cache_draws=2)
+    cfg = TrainConfig.preset("tiny", variant="full", steps=4, cache_draws=2)
     policy = train_with_sources(tiny_dataset, tmp_path / "full", cfg, video=runs["video"], vlm=runs["vlm"], quiet=True)
     assert not hasattr(policy, "image_encoder") and not hasattr(policy, "instruction_proj")
     obs = {"static": np.zeros((64, 64, 3), np.uint8), "wrist": np.zeros((64, 64, 3), np.uint8),
@@ -120,13 +121,11 @@ def test_full_variant_trains_on_a_cache_with_draws(tiny_dataset, tmp_path):
 
 def _pretrain_tiny(data, tmp_path) -> dict:
     """Tiny System 3 / System 2 runs of the test presets (seconds)."""
-    import dataclasses
 
     from trivla_min.system2.train import train_or_load_vlm
-    from trivla_min.system3.train import train_or_load_video
-    from trivla_min.system3.video import preset
+    from trivla_min.system3.train import VideoTrainConfig, train_or_load_video
 
-    cfg = dataclasses.replace(preset("tiny"), ae_steps=2, unet_steps=2)
+    cfg = VideoTrainConfig.preset("tiny", ae_steps=2, unet_steps=2)
     train_or_load_video(data, cfg, tmp_path / "v", verbose=False)
     train_or_load_vlm(str(data), "tiny", tmp_path / "l")
     return {"video": tmp_path / "v", "vlm": tmp_path / "l"}
@@ -175,13 +174,13 @@ def test_shipped_policy_finds_its_shipped_sources_after_the_folder_moves(tiny_da
 
     from trivla_min.experiments.pretrain import VIDEO_FILES, VLM_FILES
     from trivla_min.system1.policy import load_policy_with_sources
-    from trivla_min.system1.train import train_config, train_with_sources
+    from trivla_min.system1.train import TrainConfig, train_with_sources
 
     runs = _pretrain_tiny(tiny_dataset, tmp_path)
     root = tmp_path / "checkpoints"
     for name, run, files in (("system3", runs["video"], VIDEO_FILES), ("system2", runs["vlm"], VLM_FILES)):
         ck.ship(run, name, [f for f in files if (run / f).is_file()], "test", data=tiny_dataset, root=root)
-    cfg = train_config("tiny", variant="full", steps=2)
+    cfg = TrainConfig.preset("tiny", variant="full", steps=2)
     train_with_sources(tiny_dataset, tmp_path / "pol", cfg, video=root / "system3", vlm=root / "system2", quiet=True)
     files = [f for f in ck.POLICY_FILES if (tmp_path / "pol" / f).is_file()]
     ck.ship(tmp_path / "pol", "policy_full", files, "test", root=root, rewrite=ck.relative_sources(root, "policy_full"))

@@ -75,11 +75,11 @@ def test_moved_run_is_loaded_not_retrained(tiny_repro, tmp_path, capsys):
     """The condition cache's location is not part of what was trained: a moved run still loads."""
     import shutil
 
-    from trivla_min.system1.train import train_config, train_with_sources
+    from trivla_min.system1.train import TrainConfig, train_with_sources
 
     moved = tmp_path / "s3_moved"
     shutil.copytree(tiny_repro / "ablation" / "s3" / "seed0", moved)
-    cfg = train_config("tiny", variant="s3", steps=4, lr=5e-4, seed=0)  # as reproduce --preset tiny ran it
+    cfg = TrainConfig.preset("tiny", variant="s3", steps=4, lr=5e-4, seed=0)  # as reproduce --preset tiny ran it
     train_with_sources(tiny_repro / "data", moved, cfg, video=tiny_repro / "video")
     out = capsys.readouterr().out
     assert "reusing the condition cache" in out and "loading it, no training" in out
@@ -111,7 +111,6 @@ def test_policy_batches_both_views_through_system3(tiny_repro):
 def test_reproduce_uses_the_shipped_systems(tmp_path, monkeypatch):
     """With shipped checkpoints, the main job takes System 2/3 from checkpoints/ (hashes checked),
     trains no System 2/3 and never writes into a shipped folder."""
-    import dataclasses
 
     from trivla_min.core import checkpoints as ck
     from trivla_min.experiments import reproduce
@@ -120,8 +119,8 @@ def test_reproduce_uses_the_shipped_systems(tmp_path, monkeypatch):
     if not all((root / n / "model.json").is_file() for n in ("system2", "system3")):
         pytest.skip("no shipped System 2/3 in this checkout")
     before = {n: dict(e["files"]) for n, e in ck.read_manifest(root)["checkpoints"].items()}
-    preset = dataclasses.replace(reproduce.PRESETS["tiny"], pretrained=True, variants=("full",))
-    monkeypatch.setitem(reproduce.PRESETS, "tiny", preset)
+    preset = {**reproduce.ReproPreset.PRESETS["tiny"], "pretrained": True, "variants": ("full",)}
+    monkeypatch.setitem(reproduce.ReproPreset.PRESETS, "tiny", preset)
     run = tmp_path / "repro"
     assert reproduce.main(["--preset", "tiny", "--out", str(run), "--workers", "1"]) == 0
     summary = json.loads((run / "summary.json").read_text())

@@ -8,7 +8,9 @@ import json
 import pytest
 import torch
 
+from trivla_min.system3.train import VideoTrainConfig
 from trivla_min.system3.video import (
+    TRAINING_KEYS,
     AutoencoderConfig,
     VideoConfig,
     VideoModel,
@@ -17,7 +19,6 @@ from trivla_min.system3.video import (
     ddim_sample,
     diffusion_loss,
     interpolate_features,
-    preset,
 )
 
 
@@ -32,7 +33,7 @@ def one_thread():
 
 def tiny_model(seed: int = 0, **unet) -> VideoModel:
     torch.manual_seed(seed)
-    cfg = preset("tiny")
+    cfg = VideoConfig.preset("tiny")
     if unet:
         cfg = dataclasses.replace(cfg, unet=dataclasses.replace(cfg.unet, **unet))
     return VideoModel(cfg).eval()
@@ -55,9 +56,9 @@ def images(b: int, seed: int = 0) -> torch.Tensor:
 
 def test_presets_construct_and_validate():
     for name in ("tiny", "cpu", "paper"):
-        cfg = preset(name)
+        cfg = VideoConfig.preset(name)
         assert cfg.unet.latent_channels == cfg.autoencoder.latent_channels
-    assert preset("paper").unet.widths == (320, 640, 1280, 1280)
+    assert VideoConfig.preset("paper").unet.widths == (320, 640, 1280, 1280)
     with pytest.raises(ValueError, match="feature_blocks"):
         VideoUNetConfig(feature_blocks=(4,))
     with pytest.raises(ValueError, match=">= 4 levels"):
@@ -65,9 +66,21 @@ def test_presets_construct_and_validate():
     with pytest.raises(ValueError, match="divisible"):
         AutoencoderConfig(image_size=66)
     with pytest.raises(ValueError, match="language_dropout"):
-        VideoConfig(language_dropout=1.5)
-    with pytest.raises(ValueError, match="unknown video preset"):
-        preset("huge")
+        VideoTrainConfig(language_dropout=1.5)
+    with pytest.raises(ValueError, match="unknown VideoConfig preset 'huge'"):
+        VideoConfig.preset("huge")
+
+
+def test_training_config_holds_the_model_config_and_reads_the_old_flat_layout():
+    cfg = VideoTrainConfig.preset("fast")
+    assert cfg.model == VideoConfig.preset("fast") and (cfg.ae_steps, cfg.unet_steps) == (1000, 2500)
+    # before 2026-12-17 one flat dict held model and training fields (as checkpoints/system3 does)
+    flat = {**dataclasses.asdict(cfg.model), **{k: getattr(cfg, k) for k in TRAINING_KEYS}}
+    assert VideoConfig.from_dict(json.loads(json.dumps(flat))) == cfg.model  # training keys dropped
+    back = VideoTrainConfig.from_dict(json.loads(json.dumps(flat)))
+    assert back.model == cfg.model and back.ae_steps == 1000 and back.language_dropout == cfg.language_dropout
+    with pytest.raises(ValueError, match="unknown config keys"):
+        VideoTrainConfig.from_dict({"video": {}, "colour": "red"})
 
 
 # --- shapes ----------------------------------------------------------------------------------------
@@ -183,7 +196,7 @@ def test_schedule_and_one_step_identity():
 
 def test_loss_falls_when_overfitting_a_tiny_batch():
     torch.manual_seed(0)
-    m = VideoModel(preset("tiny"))
+    m = VideoModel(VideoConfig.preset("tiny"))
     ls, T = m.cfg.autoencoder.latent_size, m.cfg.unet.frames
     x0 = torch.randn(2, T, 4, ls, ls)
     z0 = x0[:, 0] + 0.1 * torch.randn(2, 4, ls, ls)
@@ -225,7 +238,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 def _tiny_cfg():
-    return dataclasses.replace(preset("tiny"), ae_steps=6, unet_steps=6, save_every=3)
+    return VideoTrainConfig.preset("tiny", ae_steps=6, unet_steps=6, save_every=3)
 
 
 def test_train_cli_and_train_or_load(tiny_dataset, tmp_path):
@@ -242,12 +255,12 @@ def test_train_cli_and_train_or_load(tiny_dataset, tmp_path):
     assert {r["stage"] for r in rows} == {"autoencoder", "unet", "done"}
     ev = json.loads((run / "eval.json").read_text())
     assert ev["ae_psnr_db"] > 0 and ev["mse_copy"] >= 0 and ev["n_windows"] == 4
-    cfg = dataclasses.replace(preset("tiny"), ae_steps=6, unet_steps=6)
+    cfg = VideoTrainConfig.preset("tiny", ae_steps=6, unet_steps=6)
     m = train_or_load_video(tiny_dataset, cfg, run)  # finished: loads, trains nothing
     assert len(read_jsonl(run / "metrics.jsonl")) == len(rows)
     assert m.features(images(1), "reach the goal").shape[0] == 1  # instruction strings work (MiniLM, cached)
     with pytest.raises(ValueError, match="different config"):
-        train_or_load_video(tiny_dataset, preset("tiny"), run)
+        train_or_load_video(tiny_dataset, "tiny", run)
     assert main(["--data", str(tmp_path / "nope"), "--preset", "tiny", "--out", str(run)]) == 2
 
 

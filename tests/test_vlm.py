@@ -94,7 +94,7 @@ def test_bad_inputs_raise(tiny_vlm):
         VLMConfig(select_layer=7)
     with pytest.raises(ValueError, match="not a multiple"):
         VLMConfig(patch_size=7)
-    with pytest.raises(ValueError, match="unknown VLM preset"):
+    with pytest.raises(ValueError, match="unknown VLMConfig preset"):
         VLMConfig.preset("huge")
 
 

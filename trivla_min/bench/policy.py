@@ -32,7 +32,7 @@ from trivla_min.data.dataset import Normalizer
 from trivla_min.experiments.paper import CHUNK_TARGET_MS as TARGET_MS
 from trivla_min.experiments.paper import TABLE4_OVERHEAD as PAPER_OVERHEAD
 from trivla_min.system1.latency import time_policy
-from trivla_min.system1.policy import TriVLAPolicy, policy_config
+from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
 
 
 def _sources(variant: str, systems: str = "fast") -> tuple[dict, dict, str | None]:
@@ -44,7 +44,7 @@ def _sources(variant: str, systems: str = "fast") -> tuple[dict, dict, str | Non
     try:
         from trivla_min.system3 import video
 
-        vm = video.VideoModel(video.preset(systems)).eval()
+        vm = video.VideoModel(video.VideoConfig.preset(systems)).eval()
         f = vm.features(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), ["warm up"])  # (1, T, C, H_p, W_p)
         vf = {"frames": f.shape[1], "feature_channels": f.shape[2], "feature_size": f.shape[3]}
         out["video"] = vm
@@ -76,7 +76,7 @@ def bench_variant(
         return {"variant": variant, "available": False, "reason": missing}
     vl_dim = {"vl_dim": sources["vlm"].cfg.lm_width} if "vlm" in sources else {}
     torch.manual_seed(0)
-    policy = TriVLAPolicy(policy_config(preset, variant=variant, video_former=vf, **vl_dim)).to(device)
+    policy = TriVLAPolicy(PolicyConfig.preset(preset, variant=variant, video_former=vf, **vl_dim)).to(device)
     policy.attach_sources(**{k: v.to(device) for k, v in sources.items()}).eval()
     policy.compute_dtype = dtype
     ident = Normalizer(np.full(4, -1, np.float32), np.ones(4, np.float32))

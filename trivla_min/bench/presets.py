@@ -27,7 +27,7 @@ from trivla_min.system3 import video
 
 
 def _video_candidates() -> dict[str, video.VideoConfig]:
-    cpu = video.preset("cpu")
+    cpu = video.VideoConfig.preset("cpu")
     u, a = cpu.unet, cpu.autoencoder
     return {
         "cpu (16x16 latents, widths 32-48-64-64)": cpu,
@@ -39,7 +39,7 @@ def _video_candidates() -> dict[str, video.VideoConfig]:
             autoencoder=dataclasses.replace(a, widths=(16, 32, 64, 64)),
             unet=dataclasses.replace(u, feature_size=4),
         ),
-        "fast (8x8 latents x 8 channels)": video.preset("fast"),
+        "fast (8x8 latents x 8 channels)": video.VideoConfig.preset("fast"),
     }
 
 

@@ -31,12 +31,12 @@ from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import print_json_line
 from trivla_min.system3.latency import measure
 from trivla_min.system3.train import load_video_model
-from trivla_min.system3.video import VideoModel, count_parameters, preset
+from trivla_min.system3.video import VideoConfig, VideoModel, count_parameters
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m trivla_min.bench system3", description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="cpu", choices=["tiny", "cpu"])
+    p.add_argument("--preset", default="cpu", choices=sorted(VideoConfig.PRESETS))
     p.add_argument("--run", default=None, help="a train-video run directory to load (default: runs/video_<preset>)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--n", type=int, default=30, help="timed calls per measurement")
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         model, source = load_video_model(run), str(run)
     else:
         torch.manual_seed(0)
-        model, source = VideoModel(preset(a.preset)).eval(), "random init (timing only)"
+        model, source = VideoModel(VideoConfig.preset(a.preset)).eval(), "random init (timing only)"
     model = model.to(device)
     cfg = model.cfg
     steps = a.steps or cfg.sample_steps

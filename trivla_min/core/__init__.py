@@ -3,7 +3,7 @@
 images       the image convention (uint8 <-> [-1, 1]) and DrQ's random shift
 embeddings   the sinusoidal timestep embedding (action head and video model)
 text         MiniLM, the pretrained language model that ships in a wheel
-config       --set KEY=VALUE: any config field from the command line, checked
+config       one way to configure: dataclasses with presets (Cls.preset), --set KEY=VALUE, checks
 training     the one training loop of the three trainers: schedule, resume, EMA, config check
 utils        atomic files, validated reads, seeds, locks, metrics logs, worker pools
 checkpoints  the shipped checkpoints/ and their manifest (trivla-min checkpoints)

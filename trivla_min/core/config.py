@@ -1,10 +1,15 @@
-"""Configs from the command line without an argparse line per field: ``--set KEY=VALUE``.
+"""One way to configure: dataclasses with named presets, changed from the command line by ``--set``.
 
-Every trainer's config is a dataclass built from a named preset; ``--set`` changes any of its
-fields, nested sub-configs included, by name::
+Every config is a dataclass that mixes in :class:`Presets`: its named presets are the class
+attribute ``PRESETS`` ({name: field values that differ from the defaults}) and
+``Cls.preset(name, **overrides)`` builds one. Model and training settings are apart (the
+trainers' configs hold the model's config as one sub-config, never a copy of its fields); a
+config saved by an older version reads back through ``Cls.from_dict`` (its ``LEGACY`` table
+renames or drops the keys that changed). ``--set`` changes any field, nested sub-configs
+included, by name::
 
     trivla-min train-policy ... --set train.ema_decay=0.995 --set policy.head.width=96
-    trivla-min train-video ... --set unet_lr=2e-4 --set autoencoder.latent_channels=8
+    trivla-min train-video ... --set unet_lr=2e-4 --set video.unet.feature_size=4
     trivla-min train-vlm ... --set warmup=50 --set vlm.vit_layers=3
 
 A value is read as JSON when it parses (numbers, ``true``, ``null``, ``[0, 1]``), else kept as a
@@ -18,7 +23,65 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any
+from typing import Any, ClassVar
+
+
+class Presets:
+    """Mixin of a config dataclass: ``PRESETS`` names field values, ``preset`` builds from them.
+
+    ``LEGACY`` maps a key that older saved configs have to its new name (or to None: dropped), so
+    that ``from_dict`` reads every config this repository has written."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {"default": {}}
+    LEGACY: ClassVar[dict[str, str | None]] = {}
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any):
+        """The config of preset ``name`` with ``overrides`` (field values) on top of it; a dict-valued
+        field (a sub-config's fields) is updated key by key, not replaced."""
+        if name not in cls.PRESETS:
+            raise ValueError(f"unknown {cls.__name__} preset {name!r}; choose from {sorted(cls.PRESETS)}")
+        kw = dict(cls.PRESETS[name])
+        for k, v in overrides.items():
+            kw[k] = {**kw[k], **v} if isinstance(v, dict) and isinstance(kw.get(k), dict) else v
+        return cls(**kw)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """Rebuild a saved config (``dataclasses.asdict`` read back from JSON): legacy keys renamed
+        or dropped, lists back to tuples, an unknown key refused (a sign of a foreign file)."""
+        return cls(**upgrade_keys(cls, d))
+
+
+def check_positive(cfg: Any, *names: str) -> None:
+    """Raise ValueError naming the first of ``cfg``'s fields ``names`` that is not a positive int."""
+    for name in names:
+        v = getattr(cfg, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{type(cfg).__name__}.{name} must be a positive int, got {v!r}")
+
+
+def as_saved(cfg: Any) -> Any:
+    """A config (dataclass, dict or list) as it reads back from JSON (tuples become lists), so
+    that a saved config and a new one compare equal when they mean the same."""
+    if dataclasses.is_dataclass(cfg):
+        cfg = dataclasses.asdict(cfg)
+    return json.loads(json.dumps(cfg))
+
+
+def upgrade_keys(cls: type, d: dict) -> dict:
+    """``d`` with ``cls.LEGACY``'s renames applied and lists as tuples; unknown keys refused."""
+    legacy = getattr(cls, "LEGACY", {})
+    out = {}
+    for k, v in d.items():
+        k = legacy.get(k, k) if k in legacy else k
+        if k is not None:
+            out[k] = tuple(v) if isinstance(v, list) else v
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(out) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown config keys {unknown}; known: {sorted(names)}")
+    return out
 
 
 def parse_assignments(items: list[str], flag: str = "--set") -> dict[str, Any]:

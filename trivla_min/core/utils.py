@@ -173,20 +173,6 @@ def config_to_dict(cfg: Any) -> dict:
     raise TypeError(f"expected a dataclass or dict config, got {type(cfg).__name__}")
 
 
-def config_from_dict(cls: type, d: dict) -> Any:
-    """Build dataclass ``cls`` from ``d``, refusing unknown keys (a sign of a foreign file)."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config keys {unknown}; known: {sorted(names)}")
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in d:
-            v = d[f.name]
-            kwargs[f.name] = tuple(v) if isinstance(v, list) else v
-    return cls(**kwargs)
-
-
 CHECKPOINT_FORMAT = "trivla-min-checkpoint"
 CHECKPOINT_VERSION = 1
 

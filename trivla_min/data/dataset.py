@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trivla_min.core.config import check_positive
 from trivla_min.core.utils import atomic_write_json, fsync_dir, inside, read_json_object, sha256_file
 from trivla_min.sim.tasks import normalize_task_name
 
@@ -606,10 +607,7 @@ class WindowConfig:
     normalize: bool = True  # state and actions min-max normalised to [-1, 1]
 
     def __post_init__(self):
-        for name in ("chunk", "video_frames", "video_stride"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"WindowConfig.{name} must be a positive int, got {v!r}")
+        check_positive(self, "chunk", "video_frames", "video_stride")
 
 
 class DemoWindows:

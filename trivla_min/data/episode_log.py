@@ -140,6 +140,27 @@ def _image(x, name: str) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+def _observation(obs: dict | None, static, wrist, state) -> tuple:
+    """(static, wrist, state): those given, the rest taken from the observation dict ``obs``."""
+    if obs is not None:
+        static = obs["static"] if static is None else static
+        wrist = obs["wrist"] if wrist is None else wrist
+        state = obs["state"] if state is None else state
+    return static, wrist, state
+
+
+def _video(v, view) -> np.ndarray:
+    """A copy of predicted frames as uint8 (T, H, W, 3), from (T, H, W, 3), (T, 3, H, W) or (1, T, ...)."""
+    v = np.asarray(v)
+    if v.ndim == 5 and v.shape[0] == 1:
+        v = v[0]
+    if v.ndim == 4 and v.shape[1] == 3 and v.shape[-1] != 3:  # (T, 3, H, W)
+        v = v.transpose(0, 2, 3, 1)
+    if v.dtype != np.uint8 or v.ndim != 4 or v.shape[-1] != 3:
+        raise ValueError(f"predicted_frames[{view!r}] must be uint8 (T, H, W, 3), got {v.dtype} {v.shape}")
+    return np.ascontiguousarray(v).copy()
+
+
 @dataclass
 class EpisodeLog:
     """A viewer-neutral record of one episode (see the module docstring for the contract)."""
@@ -192,15 +213,31 @@ class EpisodeLog:
         ``features`` raw (C, h, w) / (T, C, h, w) or ``feature_image`` uint8 (h, w, 3), and
         ``predicted_frames`` {"static"|"wrist": uint8 (T, H, W, 3)}. Returns t.
         """
-        if obs is not None:
-            static = obs["static"] if static is None else static
-            wrist = obs["wrist"] if wrist is None else wrist
-            state = obs["state"] if state is None else state
+        static, wrist, state = _observation(obs, static, wrist, state)
         if static is None or wrist is None or state is None or action is None:
             raise ValueError("append needs static, wrist, state (or an obs dict) and action")
         t = len(self.static)
         s = np.asarray(state, dtype=np.float32).reshape(-1)
         a = np.asarray(action, dtype=np.float32).reshape(-1)
+        self._check_step(t, s, a, sim_state)
+        self.static.append(_image(static, "static").copy())
+        self.wrist.append(_image(wrist, "wrist").copy())
+        self.state.append(s.copy())
+        self.action.append(a.copy())
+        self.success.append(bool(success))
+        if sim_state is not None:
+            self.sim_state.append(np.array(sim_state, dtype=np.float64).reshape(-1))
+        self._add_plan(t, s, chunk, predicted_path)
+        if features is not None and feature_image is None:
+            feature_image = self._pca(features)
+        if feature_image is not None:
+            self.feature_images[t] = _image(feature_image, "feature_image").copy()
+        if predicted_frames:
+            self.predicted_frames[t] = {str(view): _video(v, view) for view, v in predicted_frames.items()}
+        return t
+
+    def _check_step(self, t: int, s: np.ndarray, a: np.ndarray, sim_state) -> None:
+        """Raise ValueError unless step t's state, action and sim_state fit the earlier steps."""
         if s.shape[0] < 3:
             raise ValueError(f"state must start with hand x, y, z; got shape {s.shape}")
         if self.state and s.shape != self.state[0].shape:
@@ -211,13 +248,9 @@ class EpisodeLog:
             raise ValueError(f"step {t} has no sim_state but earlier steps do: give all or none")
         if sim_state is not None and t > 0 and not self.sim_state:
             raise ValueError(f"step {t} has a sim_state but earlier steps do not: give all or none")
-        self.static.append(_image(static, "static").copy())
-        self.wrist.append(_image(wrist, "wrist").copy())
-        self.state.append(s.copy())
-        self.action.append(a.copy())
-        self.success.append(bool(success))
-        if sim_state is not None:
-            self.sim_state.append(np.array(sim_state, dtype=np.float64).reshape(-1))
+
+    def _add_plan(self, t: int, s: np.ndarray, chunk, predicted_path) -> None:
+        """Record the chunk predicted at step t and its end-effector path (from state ``s`` if not given)."""
         if chunk is not None:
             c = np.array(chunk, dtype=np.float32)
             self.chunks[t] = c
@@ -228,23 +261,6 @@ class EpisodeLog:
             if p.ndim != 2 or p.shape[1] != 3:
                 raise ValueError(f"predicted_path must have shape (H+1, 3), got {p.shape}")
             self.predicted_paths[t] = p
-        if features is not None and feature_image is None:
-            feature_image = self._pca(features)
-        if feature_image is not None:
-            self.feature_images[t] = _image(feature_image, "feature_image").copy()
-        if predicted_frames:
-            frames = {}
-            for view, v in predicted_frames.items():
-                v = np.asarray(v)
-                if v.ndim == 5 and v.shape[0] == 1:
-                    v = v[0]
-                if v.ndim == 4 and v.shape[1] == 3 and v.shape[-1] != 3:  # (T, 3, H, W)
-                    v = v.transpose(0, 2, 3, 1)
-                if v.dtype != np.uint8 or v.ndim != 4 or v.shape[-1] != 3:
-                    raise ValueError(f"predicted_frames[{view!r}] must be uint8 (T, H, W, 3), got {v.dtype} {v.shape}")
-                frames[str(view)] = np.ascontiguousarray(v).copy()
-            self.predicted_frames[t] = frames
-        return t
 
     @classmethod
     def from_dataset(cls, data, episode: int) -> EpisodeLog:

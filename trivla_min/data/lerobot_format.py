@@ -40,12 +40,14 @@ import io
 import json
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from trivla_min.data import dataset as ds
 from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, read_json
+from trivla_min.data import dataset as ds
 from trivla_min.sim.embodiment import SUPPORTED_IMAGE_SIZES
 
 CODEBASE_VERSION = "v3.0"
@@ -308,6 +310,95 @@ def export_features(image_size: int, sim_dim: int) -> dict:
     return feats
 
 
+def _open_videos(out: Path, chunk: int, file: int, codec: str) -> tuple[dict, dict]:
+    """Start one video per camera for data file (chunk, file): (temporary writers, final paths)."""
+    writers, paths = {}, {}
+    for v, key in CAMERA_KEYS.items():  # frames stream into the two videos, one episode at a time
+        paths[v] = out / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+        paths[v].parent.mkdir(parents=True, exist_ok=True)
+        writers[v] = VideoWriter(paths[v].with_name(f".{paths[v].name}.{os.getpid()}.tmp.mp4"), FPS, codec)
+    return writers, paths
+
+
+def _add_episode(cols: dict, writers: dict, ep: dict, e: int, start: int, task: int, sim_dim: int) -> tuple[dict, int]:
+    """Append episode ``e``'s frame rows to ``cols`` and its frames to ``writers``; return (its stats, sim width)."""
+    n = ep["length"]
+    cols["timestamp"].append(np.arange(n, dtype=np.float32) / FPS)
+    cols["frame_index"].append(np.arange(n, dtype=np.int64))
+    cols["episode_index"].append(np.full(n, e, np.int64))
+    cols["index"].append(np.arange(start, start + n, dtype=np.int64))
+    cols["task_index"].append(np.full(n, task, np.int64))
+    stats = {}
+    sim_width = ep["sim_state"].shape[1]  # MuJoCo's state size differs between tasks: pad with NaN
+    ep["sim_state"] = np.pad(ep["sim_state"], ((0, 0), (0, sim_dim - sim_width)), constant_values=np.nan)
+    for name, key in ARRAY_KEYS.items():
+        cols[key].append(ep[name])
+        if name != "sim_state":
+            stats[key] = feature_stats(ep[name].reshape(n, -1), axis=0)
+    for v, key in CAMERA_KEYS.items():
+        writers[v].add(ep[v])
+        sub = ep[v][np.linspace(0, n - 1, min(n, 100)).astype(int)].transpose(0, 3, 1, 2) / 255.0
+        stats[key] = feature_stats(sub, axis=(0, 2, 3))
+    return stats, sim_width
+
+
+def _episode_row(
+    data: ds.DemoDataset, e: int, ep: dict, chunk: int, file: int, start: int, in_file: int, sim_width: int
+) -> dict:
+    """Episode ``e``'s row of meta/episodes: length, task, where its frame rows and video frames are."""
+    n = ep["length"]
+    meta = read_json(data.root / data.episodes[e]["path"] / "episode.json", what="episode record")
+    meta = {k: v for k, v in meta.items() if k not in ("sha256", "shapes")}
+    row = {
+        "episode_index": e,
+        "tasks": [ep["instruction"]],
+        "length": n,
+        "data/chunk_index": chunk,
+        "data/file_index": file,
+        "dataset_from_index": start,
+        "dataset_to_index": start + n,
+        "meta/episodes/chunk_index": 0,
+        "meta/episodes/file_index": 0,
+        "trivla.task": ep["task"],
+        "trivla.episode": json.dumps(meta, sort_keys=True),
+        "trivla.sim_state_dim": sim_width,
+    }
+    for key in CAMERA_KEYS.values():
+        row.update(
+            {
+                f"videos/{key}/chunk_index": chunk,
+                f"videos/{key}/file_index": file,
+                f"videos/{key}/from_timestamp": in_file / FPS,
+                f"videos/{key}/to_timestamp": (in_file + n) / FPS,
+            }
+        )
+    return row
+
+
+def _write_data_file(path: Path, cols: dict) -> None:
+    """Write the frame rows ``cols`` (feature -> per-episode arrays) as one parquet data file."""
+    import pyarrow as pa
+
+    arrays = {}
+    for key, parts in cols.items():
+        x = np.concatenate(parts)
+        if x.ndim == 1:
+            arrays[key] = pa.array(x)
+        else:  # fixed-size lists, as LeRobot's datasets.Sequence(length=D) features
+            arrays[key] = pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
+    arrays["next.success"] = pa.array(np.concatenate(cols["next.success"]).reshape(-1).astype(bool))
+    atomic_write_bytes(path, _parquet_bytes(pa.table(arrays)))
+
+
+def _close_videos(writers: dict, paths: dict) -> dict:
+    """Finish the videos and move them to their final paths; return each camera's ``info`` entry."""
+    video_info = {}
+    for v, key in CAMERA_KEYS.items():
+        video_info[key] = writers[v].close()
+        os.replace(writers[v].path, paths[v])
+    return video_info
+
+
 def _write_unit(
     out: Path,
     unit: int,
@@ -319,77 +410,100 @@ def _write_unit(
     sim_dim: int,
 ) -> dict:
     """Write data file ``unit`` and its two videos (episodes ``episodes``); return their record."""
-    import pyarrow as pa
-
     chunk, file = _chunk_file(unit)
     cols = {k: [] for k in (*INDEX_COLUMNS, *ARRAY_KEYS.values())}
-    rows, writers, paths = [], {}, {}
-    for v, key in CAMERA_KEYS.items():  # frames stream into the two videos, one episode at a time
-        paths[v] = out / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
-        paths[v].parent.mkdir(parents=True, exist_ok=True)
-        writers[v] = VideoWriter(paths[v].with_name(f".{paths[v].name}.{os.getpid()}.tmp.mp4"), FPS, codec)
+    writers, paths = _open_videos(out, chunk, file, codec)
+    rows = []
     start, in_file = first_frame, 0
     for e in episodes:
         ep = data.episode(e)
         n = ep["length"]
-        cols["timestamp"].append(np.arange(n, dtype=np.float32) / FPS)
-        cols["frame_index"].append(np.arange(n, dtype=np.int64))
-        cols["episode_index"].append(np.full(n, e, np.int64))
-        cols["index"].append(np.arange(start, start + n, dtype=np.int64))
-        cols["task_index"].append(np.full(n, task_index[ep["instruction"]], np.int64))
-        stats = {}
-        sim_width = ep["sim_state"].shape[1]  # MuJoCo's state size differs between tasks: pad with NaN
-        ep["sim_state"] = np.pad(ep["sim_state"], ((0, 0), (0, sim_dim - sim_width)), constant_values=np.nan)
-        for name, key in ARRAY_KEYS.items():
-            cols[key].append(ep[name])
-            if name != "sim_state":
-                stats[key] = feature_stats(ep[name].reshape(n, -1), axis=0)
-        for v, key in CAMERA_KEYS.items():
-            writers[v].add(ep[v])
-            sub = ep[v][np.linspace(0, n - 1, min(n, 100)).astype(int)].transpose(0, 3, 1, 2) / 255.0
-            stats[key] = feature_stats(sub, axis=(0, 2, 3))
-        meta = read_json(data.root / data.episodes[e]["path"] / "episode.json", what="episode record")
-        meta = {k: v for k, v in meta.items() if k not in ("sha256", "shapes")}
-        row = {
-            "episode_index": e,
-            "tasks": [ep["instruction"]],
-            "length": n,
-            "data/chunk_index": chunk,
-            "data/file_index": file,
-            "dataset_from_index": start,
-            "dataset_to_index": start + n,
-            "meta/episodes/chunk_index": 0,
-            "meta/episodes/file_index": 0,
-            "trivla.task": ep["task"],
-            "trivla.episode": json.dumps(meta, sort_keys=True),
-            "trivla.sim_state_dim": sim_width,
-        }
-        for key in CAMERA_KEYS.values():
-            row.update(
-                {
-                    f"videos/{key}/chunk_index": chunk,
-                    f"videos/{key}/file_index": file,
-                    f"videos/{key}/from_timestamp": in_file / FPS,
-                    f"videos/{key}/to_timestamp": (in_file + n) / FPS,
-                }
-            )
+        stats, sim_width = _add_episode(cols, writers, ep, e, start, task_index[ep["instruction"]], sim_dim)
+        row = _episode_row(data, e, ep, chunk, file, start, in_file, sim_width)
         rows.append({"row": row, "stats": stats})
         start += n
         in_file += n
-    arrays = {}
-    for key, parts in cols.items():
-        x = np.concatenate(parts)
-        if x.ndim == 1:
-            arrays[key] = pa.array(x)
-        else:  # fixed-size lists, as LeRobot's datasets.Sequence(length=D) features
-            arrays[key] = pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
-    arrays["next.success"] = pa.array(np.concatenate(cols["next.success"]).reshape(-1).astype(bool))
-    atomic_write_bytes(out / DATA_PATH.format(chunk_index=chunk, file_index=file), _parquet_bytes(pa.table(arrays)))
-    video_info = {}
-    for v, key in CAMERA_KEYS.items():
-        video_info[key] = writers[v].close()
-        os.replace(writers[v].path, paths[v])
+    _write_data_file(out / DATA_PATH.format(chunk_index=chunk, file_index=file), cols)
+    video_info = _close_videos(writers, paths)
     return {"unit": unit, "episodes": rows, "frames": start - first_frame, "video_info": video_info}
+
+
+def _start_export(out: Path, job: dict) -> None:
+    """Record the export job in ``out``, or check that ``out`` holds an export of the same job."""
+    rec_dir = out / EXPORT_DIR
+    if (rec_dir / "job.json").is_file():
+        old = read_json(rec_dir / "job.json", what="export record")
+        diff = {k: (old.get(k), v) for k, v in job.items() if old.get(k) != v}
+        if diff:
+            raise SystemExit(
+                f"error: {out} was exported with other settings or from other data ({diff}); use a new --out"
+            )
+    elif out.exists() and any(out.iterdir()):
+        raise SystemExit(f"error: {out} exists, is not empty and is not an export of ours; choose another --out")
+    else:
+        atomic_write_json(rec_dir / "job.json", job)
+
+
+def _write_units(
+    out: Path, data: ds.DemoDataset, units: list, task_index: dict, codec: str, sim_dim: int, log
+) -> list[dict]:
+    """Write every data file not written yet (resuming a killed run); return all their records."""
+    lengths = [e["length"] for e in data.episodes]
+    for p in [*out.glob("data/**/.*.tmp*"), *out.glob("videos/**/.*.tmp*"), *out.glob("meta/**/.*.tmp*")]:
+        p.unlink()  # half-written files of a killed run
+    records = []
+    for u, eps in enumerate(units):
+        rec_path = out / EXPORT_DIR / f"unit-{u:05d}.json"
+        if rec_path.is_file():
+            records.append(read_json(rec_path, what="export unit record"))
+            continue
+        log(f"  file {u + 1}/{len(units)}: episodes {eps[0]}-{eps[-1]}")
+        rec = _write_unit(out, u, data, eps, int(sum(lengths[: eps[0]])), task_index, codec, sim_dim)
+        atomic_write_json(rec_path, rec)
+        records.append(read_json(rec_path, what="export unit record"))  # as a resumed run sees it
+    return records
+
+
+def _write_episodes_and_tasks(out: Path, rows: list[dict], per_ep_stats: list[dict], tasks: list[str]) -> None:
+    """Write meta/episodes (one row per episode, with its stats) and meta/tasks.parquet."""
+    import pyarrow as pa
+
+    ep_table = {k: [r[k] for r in rows] for k in rows[0]}
+    for key in per_ep_stats[0]:
+        for stat in per_ep_stats[0][key]:
+            ep_table[f"stats/{key}/{stat}"] = [s[key][stat] for s in per_ep_stats]
+    atomic_write_bytes(out / EPISODES_PATH, _parquet_bytes(pa.table(ep_table)))
+    atomic_write_bytes(
+        out / "meta/tasks.parquet",
+        _parquet_bytes(
+            pa.table(
+                {"task_index": pa.array(range(len(tasks)), pa.int64()), "__index_level_0__": tasks},
+                metadata={b"pandas": _pandas_index_metadata()},
+            )
+        ),
+    )
+
+
+def _export_info(data: ds.DemoDataset, video_info: dict, n_episodes: int, n_tasks: int, sim_dim: int) -> dict:
+    """The contents of meta/info.json: version, totals, path templates and features."""
+    features = export_features(data.image_size, sim_dim)
+    for key in CAMERA_KEYS.values():
+        features[key]["info"] = video_info[key]
+    return {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": ROBOT_TYPE,
+        "total_episodes": n_episodes,
+        "total_frames": int(sum(e["length"] for e in data.episodes)),
+        "total_tasks": n_tasks,
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": FPS,
+        "splits": {"train": f"0:{n_episodes}"},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": features,
+    }
 
 
 def export(
@@ -397,8 +511,6 @@ def export(
 ) -> dict:
     """Export dataset ``source`` to LeRobot v3.0 at ``out`` (resumable); returns info.json."""
     _require()
-    import pyarrow as pa  # after the check that says how to install it
-
     if codec not in CODECS:
         raise ValueError(f"codec must be one of {sorted(CODECS)}, got {codec!r}")
     if episodes_per_file < 1:
@@ -414,79 +526,24 @@ def export(
         "episodes_per_file": episodes_per_file,
         "fps": FPS,
     }
-    rec_dir = out / EXPORT_DIR
-    if (rec_dir / "job.json").is_file():
-        old = read_json(rec_dir / "job.json", what="export record")
-        diff = {k: (old.get(k), v) for k, v in job.items() if old.get(k) != v}
-        if diff:
-            raise SystemExit(
-                f"error: {out} was exported with other settings or from other data ({diff}); use a new --out"
-            )
-    elif out.exists() and any(out.iterdir()):
-        raise SystemExit(f"error: {out} exists, is not empty and is not an export of ours; choose another --out")
-    else:
-        atomic_write_json(rec_dir / "job.json", job)
+    _start_export(out, job)
     tasks = list(dict.fromkeys(e["instruction"] for e in data.episodes))
     task_index = {t: i for i, t in enumerate(tasks)}
-    lengths = [e["length"] for e in data.episodes]
-    units = [
-        list(range(i, min(i + episodes_per_file, len(lengths)))) for i in range(0, len(lengths), episodes_per_file)
-    ]
+    n = len(data.episodes)
+    units = [list(range(i, min(i + episodes_per_file, n))) for i in range(0, n, episodes_per_file)]
     sim_dim = max(int(data.array(e, "sim_state").shape[1]) for e in range(len(data)))
-    for p in [*out.glob("data/**/.*.tmp*"), *out.glob("videos/**/.*.tmp*"), *out.glob("meta/**/.*.tmp*")]:
-        p.unlink()  # half-written files of a killed run
-    records = []
-    for u, eps in enumerate(units):
-        rec_path = rec_dir / f"unit-{u:05d}.json"
-        if rec_path.is_file():
-            records.append(read_json(rec_path, what="export unit record"))
-            continue
-        log(f"  file {u + 1}/{len(units)}: episodes {eps[0]}-{eps[-1]}")
-        rec = _write_unit(out, u, data, eps, int(sum(lengths[: eps[0]])), task_index, codec, sim_dim)
-        atomic_write_json(rec_path, rec)
-        records.append(read_json(rec_path, what="export unit record"))  # as a resumed run sees it
+    records = _write_units(out, data, units, task_index, codec, sim_dim, log)
     rows = [r["row"] for rec in records for r in rec["episodes"]]
     per_ep_stats = [r["stats"] for rec in records for r in rec["episodes"]]
-    ep_table = {k: [r[k] for r in rows] for k in rows[0]}
-    for key in per_ep_stats[0]:
-        for stat in per_ep_stats[0][key]:
-            ep_table[f"stats/{key}/{stat}"] = [s[key][stat] for s in per_ep_stats]
-    atomic_write_bytes(out / EPISODES_PATH, _parquet_bytes(pa.table(ep_table)))
-    atomic_write_bytes(
-        out / "meta/tasks.parquet",
-        _parquet_bytes(
-            pa.table(
-                {"task_index": pa.array(range(len(tasks)), pa.int64()), "__index_level_0__": tasks},
-                metadata={b"pandas": _pandas_index_metadata()},
-            )
-        ),
-    )
+    _write_episodes_and_tasks(out, rows, per_ep_stats, tasks)
     stats = {key: _merge_stats([s[key] for s in per_ep_stats]) for key in per_ep_stats[0]}
     atomic_write_json(out / "meta/stats.json", stats)
-    features = export_features(data.image_size, sim_dim)
-    for key in CAMERA_KEYS.values():
-        features[key]["info"] = records[0]["video_info"][key]
-    n_files = len(units)
-    info = {
-        "codebase_version": CODEBASE_VERSION,
-        "robot_type": ROBOT_TYPE,
-        "total_episodes": len(rows),
-        "total_frames": int(sum(lengths)),
-        "total_tasks": len(tasks),
-        "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200,
-        "fps": FPS,
-        "splits": {"train": f"0:{len(rows)}"},
-        "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH,
-        "features": features,
-    }
+    info = _export_info(data, records[0]["video_info"], len(rows), len(tasks), sim_dim)
     ours = {  # beside info.json, whose schema LeRobot checks (it warns about unknown keys)
         "format": EXPORT_FORMAT,
         "dataset_spec": data.spec,
         "codec": codec,
-        "files": n_files,
+        "files": len(units),
         "note": "exported by python -m data_tools.export_lerobot; features privileged.* are simulator "
         "truth, never a policy input",
     }
@@ -584,19 +641,8 @@ def _resize(frames: np.ndarray, size: int) -> np.ndarray:
     return np.stack([np.asarray(Image.fromarray(f).resize((size, size), Image.BILINEAR)) for f in frames])
 
 
-def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict | None = None, log=print) -> dict:
-    """Convert the LeRobot v3 dataset ``src`` into a trivla-min dataset at ``out`` (resumable).
-
-    Arrays LeRobot datasets do not have (``privileged``, ``sim_state``, maybe ``success``) are
-    written as zeros and listed in each episode.json under ``"absent"``.
-    """
-    _require()
-    import pyarrow.parquet as pq  # after the check that says how to install it
-
-    src, out = Path(src), Path(out)
-    mapping = dict(DEFAULT_MAPPING, **(mapping or {}))
-    info = read_info(src)
-    feats = info["features"]
+def _map_cameras(src: Path, feats: dict, mapping: dict) -> dict:
+    """Our view -> the LeRobot video feature that fills it (the mapping's, else the dataset's first / second)."""
     videos = [k for k, f in feats.items() if f.get("dtype") == "video"]
     cams = {}
     for i, view in enumerate(ds.VIEWS):
@@ -607,6 +653,11 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
                 f'(video features: {videos}); set "{view}" in the mapping'
             )
         cams[view] = key
+    return cams
+
+
+def _check_features(src: Path, feats: dict, mapping: dict) -> None:
+    """Raise LeRobotFormatError unless the mapped state and action exist and the action has 4 entries."""
     for role in ("state", "action"):
         if mapping[role] not in feats:
             raise LeRobotFormatError(
@@ -618,30 +669,44 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
             f"{src}: action {mapping['action']!r} has shape {feats[mapping['action']]['shape']}, "
             "need 4 (dx, dy, dz, grip)"
         )
-    ours = (src / OURS_PATH).is_file()
-    spec0 = read_json(src / OURS_PATH, what="export record")["dataset_spec"] if ours else {}
-    names = feats[cams["static"]].get("names") or []
-    h = feats[cams["static"]]["shape"][names.index("height") if "height" in names else 0]
+
+
+def _image_size(static: dict, mapping: dict, spec0: dict, log) -> int:
+    """Frame size of the import: the mapping's, our export's, else the dataset's if supported, else 64."""
+    names = static.get("names") or []
+    h = static["shape"][names.index("height") if "height" in names else 0]
     size = mapping["image_size"] or spec0.get("image_size")
     if not size:
         size = h if h in SUPPORTED_IMAGE_SIZES else 64
         if size != h:
             log(f'note: frames of {h} pixels are resized to 64 (set "image_size" in the mapping to choose)')
-    size = int(size)
+    return int(size)
+
+
+def _read_episodes(src: Path) -> list[dict]:
+    """The rows of meta/episodes, sorted by episode index (LeRobotFormatError if there are none)."""
+    import pyarrow.parquet as pq  # after the check that says how to install it
+
     episodes = pq.read_table(src / "meta" / "episodes").to_pylist() if (src / "meta" / "episodes").is_dir() else []
     if not episodes:
         raise LeRobotFormatError(f"{src}: meta/episodes holds no episode")
     episodes.sort(key=lambda r: r["episode_index"])
+    return episodes
 
-    def task_of(row):
-        if row.get("trivla.task"):
-            return row["trivla.task"]
-        text = row["tasks"][0]
-        return mapping["task_names"].get(text, _slug(text))
 
+def _task_of(row: dict, mapping: dict) -> str:
+    """Our task name of an episode: its trivla.task column, else its task string mapped or made a slug."""
+    if row.get("trivla.task"):
+        return row["trivla.task"]
+    text = row["tasks"][0]
+    return mapping["task_names"].get(text, _slug(text))
+
+
+def _group_by_task(episodes: list[dict], mapping: dict, log) -> tuple[dict[str, list[dict]], int, list]:
+    """Episodes by task, how many each task keeps (the fewest any has), and the episodes dropped for that."""
     by_task: dict[str, list[dict]] = {}
     for row in episodes:
-        by_task.setdefault(task_of(row), []).append(row)
+        by_task.setdefault(_task_of(row, mapping), []).append(row)
     per_task = min(len(v) for v in by_task.values())
     dropped = [r["episode_index"] for v in by_task.values() for r in v[per_task:]]
     if dropped:
@@ -649,12 +714,11 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
             f"warning: tasks have unequal episode counts; keeping the first {per_task} of each, "
             f"dropping episodes {dropped}"
         )
-    source = {
-        "path": str(src.resolve()),
-        "info_sha256": hashlib.sha256((src / "meta/info.json").read_bytes()).hexdigest(),
-        "mapping": mapping,
-        "dropped_episodes": dropped,
-    }
+    return by_task, per_task, dropped
+
+
+def _import_spec(info: dict, spec0: dict, ours: bool, source: dict, tasks: list, per_task: int, size: int) -> dict:
+    """dataset.json of the import: our export's spec if it is one, else what LeRobot's info tells."""
     spec = (
         dict(spec0)
         if ours
@@ -671,12 +735,17 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
         {
             "format": ds.FORMAT,
             "version": ds.VERSION,
-            "tasks": list(by_task),
+            "tasks": tasks,
             "episodes_per_task": per_task,
             "image_size": size,
             "lerobot_source": source,
         }
     )
+    return spec
+
+
+def _start_import(out: Path, spec: dict) -> None:
+    """Write dataset.json into a new ``out``, or check that ``out`` holds an import of the same spec."""
     if (out / "dataset.json").is_file():
         old = read_json(out / "dataset.json", what="dataset.json")
         if old != json.loads(json.dumps(spec)):
@@ -688,10 +757,118 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
         raise LeRobotFormatError(f"{out} exists, is not empty and is not a trivla-min dataset; choose another --out")
     else:
         atomic_write_json(out / "dataset.json", spec)
-    ds.clean_staging(out)
+
+
+@dataclass
+class _Import:
+    """What every episode of one import needs: the source, its mapping and the open video readers."""
+
+    src: Path
+    info: dict
+    mapping: dict
+    cams: dict  # our view -> LeRobot video key
+    size: int
+    ours: bool  # the source is an export of ours
+    readers: dict  # our view -> VideoReader: one forward pass over each video file
+
+
+class _EpisodeRows(NamedTuple):
+    """One episode's rows of a data file: the file's columns, which rows, in which order."""
+
+    cols: dict
+    sel: np.ndarray
+    order: np.ndarray
+    n: int
+
+    def column(self, key: str) -> np.ndarray:
+        """Column ``key`` of the episode's rows in frame order (list cells stacked into an array)."""
+        c = self.cols[key]
+        return np.stack(c[self.sel][self.order]) if c.dtype == object else c[self.sel][self.order]
+
+
+def _episode_rows(imp: _Import, row: dict, data_cache: dict) -> _EpisodeRows:
+    """The data rows of episode ``row``, from its data file (the last file read is kept in ``data_cache``)."""
+    import pyarrow.parquet as pq
+
+    data_file = imp.info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+    if data_file not in data_cache:
+        data_cache.clear()
+        table = pq.read_table(imp.src / data_file)
+        data_cache[data_file] = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    cols = data_cache[data_file]
+    sel = cols["episode_index"] == row["episode_index"]
+    order = np.argsort(cols["frame_index"][sel])
+    n = int(sel.sum())
+    if n != row["length"]:
+        raise LeRobotFormatError(
+            f"{imp.src}/{data_file}: episode {row['episode_index']} has {n} rows, meta/episodes says {row['length']}"
+        )
+    return _EpisodeRows(cols, sel, order, n)
+
+
+def _episode_arrays(rows: _EpisodeRows, row: dict, mapping: dict) -> tuple[dict, list[str]]:
+    """Our arrays of one episode but the frames, and the names of those the dataset lacks (zeros)."""
+    n, col = rows.n, rows.column
+    arrays = {"action": col(mapping["action"]).astype(np.float32)}
+    arrays["state"] = col(mapping["state"]).astype(np.float32)[:, list(mapping["state_indices"])]
+    absent = []
+    for name, key, zero in (
+        ("success", mapping["success"], None),
+        ("privileged", ARRAY_KEYS["privileged"], (39,)),
+        ("sim_state", ARRAY_KEYS["sim_state"], (1,)),
+    ):
+        if key in rows.cols:
+            arrays[name] = col(key).reshape((n,) + (() if zero is None else (-1,)))
+        else:
+            absent.append(name)
+            arrays[name] = np.zeros((n,) + (zero or ()), ds.ARRAYS[name])
+    if row.get("trivla.sim_state_dim"):  # ours: drop the NaN padding of the export
+        arrays["sim_state"] = arrays["sim_state"][:, : row["trivla.sim_state_dim"]]
+    return arrays, absent
+
+
+def _episode_frames(imp: _Import, rows: _EpisodeRows, row: dict) -> dict:
+    """Our view -> the episode's frames, read from its videos at its rows' timestamps and resized."""
+    fps = imp.info["fps"]
+    frames_of = {}
+    for view, key in imp.cams.items():
+        vfile = imp.info["video_path"].format(
+            video_key=key,
+            chunk_index=row[f"videos/{key}/chunk_index"],
+            file_index=row[f"videos/{key}/file_index"],
+        )
+        first = int(round(row[f"videos/{key}/from_timestamp"] * fps))
+        ts = rows.column("timestamp").astype(np.float64) if "timestamp" in rows.cols else np.arange(rows.n) / fps
+        idx = first + np.rint(ts * fps).astype(int)
+        frames = imp.readers[view].read(imp.src / vfile, int(idx.min()), int(idx.max() - idx.min() + 1))
+        frames_of[view] = _resize(frames[idx - idx.min()], imp.size)
+    return frames_of
+
+
+def _episode_meta(imp: _Import, row: dict, absent: list[str]) -> dict:
+    """episode.json of one imported episode: ours as exported, else what LeRobot tells of it."""
+    if imp.ours and row.get("trivla.episode"):
+        meta = json.loads(row["trivla.episode"])
+        for k in ("task", "slot", "length"):
+            meta.pop(k, None)
+    else:
+        meta = {
+            "instruction": row["tasks"][0],
+            "variation": -1,  # unknown: not one of our MetaWorld variations
+            "seed": -1,
+            "failed_attempts": [],
+            "embodiment": imp.info.get("robot_type"),
+            "family": "lerobot",
+        }
+    meta["lerobot_episode_index"] = int(row["episode_index"])
+    if absent:
+        meta["absent"] = absent  # zeros stand in for these arrays: never use them as data
+    return meta
+
+
+def _import_episodes(imp: _Import, out: Path, by_task: dict[str, list[dict]], per_task: int) -> None:
+    """Write the first ``per_task`` episodes of each task in episode order, skipping those already written."""
     data_cache: dict[str, dict] = {}
-    fps = info["fps"]
-    readers = {view: VideoReader(fps) for view in cams}  # one forward pass over each video file
     jobs = sorted(
         (
             (row["episode_index"], task, slot, row)
@@ -703,66 +880,39 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
     for _, task, slot, row in jobs:
         if (out / ds.episode_dirname(task, slot) / "episode.json").is_file():
             continue
-        data_file = info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
-        if data_file not in data_cache:
-            data_cache.clear()
-            table = pq.read_table(src / data_file)
-            data_cache[data_file] = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
-        cols = data_cache[data_file]
-        sel = cols["episode_index"] == row["episode_index"]
-        order = np.argsort(cols["frame_index"][sel])
-        n = int(sel.sum())
-        if n != row["length"]:
-            raise LeRobotFormatError(
-                f"{src}/{data_file}: episode {row['episode_index']} has {n} rows, meta/episodes says {row['length']}"
-            )
+        rows = _episode_rows(imp, row, data_cache)
+        arrays, absent = _episode_arrays(rows, row, imp.mapping)
+        arrays.update(_episode_frames(imp, rows, row))
+        ds.write_episode(out, task, slot, arrays, _episode_meta(imp, row, absent))
 
-        def col(key, sel=sel, order=order, cols=cols):
-            return np.stack(cols[key][sel][order]) if cols[key].dtype == object else cols[key][sel][order]
 
-        arrays = {"action": col(mapping["action"]).astype(np.float32)}
-        arrays["state"] = col(mapping["state"]).astype(np.float32)[:, list(mapping["state_indices"])]
-        absent = []
-        for name, key, zero in (
-            ("success", mapping["success"], None),
-            ("privileged", ARRAY_KEYS["privileged"], (39,)),
-            ("sim_state", ARRAY_KEYS["sim_state"], (1,)),
-        ):
-            if key in cols:
-                arrays[name] = col(key).reshape((n,) + (() if zero is None else (-1,)))
-            else:
-                absent.append(name)
-                arrays[name] = np.zeros((n,) + (zero or ()), ds.ARRAYS[name])
-        if row.get("trivla.sim_state_dim"):  # ours: drop the NaN padding of the export
-            arrays["sim_state"] = arrays["sim_state"][:, : row["trivla.sim_state_dim"]]
-        for view, key in cams.items():
-            vfile = info["video_path"].format(
-                video_key=key,
-                chunk_index=row[f"videos/{key}/chunk_index"],
-                file_index=row[f"videos/{key}/file_index"],
-            )
-            first = int(round(row[f"videos/{key}/from_timestamp"] * fps))
-            ts = col("timestamp").astype(np.float64) if "timestamp" in cols else np.arange(n) / fps
-            idx = first + np.rint(ts * fps).astype(int)
-            frames = readers[view].read(src / vfile, int(idx.min()), int(idx.max() - idx.min() + 1))
-            arrays[view] = _resize(frames[idx - idx.min()], size)
-        if ours and row.get("trivla.episode"):
-            meta = json.loads(row["trivla.episode"])
-            for k in ("task", "slot", "length"):
-                meta.pop(k, None)
-        else:
-            meta = {
-                "instruction": row["tasks"][0],
-                "variation": -1,  # unknown: not one of our MetaWorld variations
-                "seed": -1,
-                "failed_attempts": [],
-                "embodiment": info.get("robot_type"),
-                "family": "lerobot",
-            }
-        meta["lerobot_episode_index"] = int(row["episode_index"])
-        if absent:
-            meta["absent"] = absent  # zeros stand in for these arrays: never use them as data
-        ds.write_episode(out, task, slot, arrays, meta)
+def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict | None = None, log=print) -> dict:
+    """Convert the LeRobot v3 dataset ``src`` into a trivla-min dataset at ``out`` (resumable).
+
+    Arrays LeRobot datasets do not have (``privileged``, ``sim_state``, maybe ``success``) are
+    written as zeros and listed in each episode.json under ``"absent"``.
+    """
+    _require()
+    src, out = Path(src), Path(out)
+    mapping = dict(DEFAULT_MAPPING, **(mapping or {}))
+    info = read_info(src)
+    feats = info["features"]
+    cams = _map_cameras(src, feats, mapping)
+    _check_features(src, feats, mapping)
+    ours = (src / OURS_PATH).is_file()
+    spec0 = read_json(src / OURS_PATH, what="export record")["dataset_spec"] if ours else {}
+    size = _image_size(feats[cams["static"]], mapping, spec0, log)
+    by_task, per_task, dropped = _group_by_task(_read_episodes(src), mapping, log)
+    source = {
+        "path": str(src.resolve()),
+        "info_sha256": hashlib.sha256((src / "meta/info.json").read_bytes()).hexdigest(),
+        "mapping": mapping,
+        "dropped_episodes": dropped,
+    }
+    _start_import(out, _import_spec(info, spec0, ours, source, list(by_task), per_task, size))
+    ds.clean_staging(out)
+    readers = {view: VideoReader(info["fps"]) for view in cams}  # one forward pass over each video file
+    _import_episodes(_Import(src, info, mapping, cams, size, ours, readers), out, by_task, per_task)
     for r in readers.values():
         r.close()
     index = ds.build_index(out)

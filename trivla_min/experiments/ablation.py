@@ -54,7 +54,7 @@ from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, resolve_tasks
 from trivla_min.system1.latency import time_policy
 from trivla_min.system1.policy import CHECKPOINT_KIND, load_policy_with_sources
-from trivla_min.system1.train import train, train_config, train_with_sources
+from trivla_min.system1.train import TrainConfig, train, train_with_sources
 
 ROWS = ("policy_only", "s3", "s2s3", "full")
 # s2s3 adds System 2 and 3 to the policy's own CNN and sentence token (additive rows); full is the
@@ -122,79 +122,105 @@ def _fmt_ms(r: dict) -> str:
     return f"{r['chunk_p50_ms']:.1f} / {r['chunk_p90_ms']:.1f}"
 
 
+TABLE_HEADER = [
+    "| data | variant | systems | seeds | success (95% CI over seeds and scenes) | vs policy only, paired "
+    "(95% CI; P better) | easy | middle | hard | latency p50 / p90 ms (1 thread) | trainable params | "
+    "frozen params | train min per seed |",
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+]
+
+
 def table(dirs: list[Path], n_boot: int = 2000) -> tuple[str, dict]:
     """Markdown and JSON of the ablation directories ``dirs`` (each a ``trivla-min ablation``
     --out): one block of rows per directory, the paper's rows after them."""
 
-    blocks, lines, missing = [], [], []
-    lines += ["| data | variant | systems | seeds | success (95% CI over seeds and scenes) | vs policy only, paired "
-              "(95% CI; P better) | easy | middle | hard | latency p50 / p90 ms (1 thread) | trainable params | "
-              "frozen params | train min per seed |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    blocks, lines, missing = [], list(TABLE_HEADER), []
     for d in dirs:
         spec = read_json(d / "ablation.json", what="ablation record")
         seeds = spec_seeds(spec)
-        eval_seed = spec.get("eval_seed", spec.get("seed", 0))
         rows, runs_of = [], {}
         for v in spec["variants"]:
-            have = []
-            for k in seeds:
-                run = run_dir(d, v, k)
-                f = eval_dir(run, spec["suite"], spec["episodes_per_task"], eval_seed, spec["n_action_steps"])
-                if (f / "results.json").is_file() and (f / "episodes.jsonl").is_file():
-                    have.append((k, run, f))
-                else:
-                    missing.append(f"{spec['data_label']} {v} seed {k}")
+            have = _evaluated(d, spec, v, seeds, missing)
             first = run_dir(d, v, seeds[0])
             if not have or not (first / "latency.json").is_file():
                 if have:
                     missing.append(f"{spec['data_label']} {v} latency")
                 continue
-            runs = [stats.load_run(f) for _, _, f in have]
-            runs_of[v] = runs
-            s = stats.success(runs, n_boot=n_boot)
+            runs_of[v] = [stats.load_run(f) for _, _, f in have]
             lat = read_json(first / "latency.json", what="latency record")
-            _, _, extra = load_checkpoint(have[0][1], CHECKPOINT_KIND)
-            groups = {}
-            for g in ("easy", "middle", "hard"):
-                vals = [x for t, x in s["per_task"].items() if DIFFICULTY[t] == g]
-                if vals:
-                    groups[g] = sum(vals) / len(vals)
-            train_s = [load_checkpoint(run, CHECKPOINT_KIND)[2]["train_seconds"] for _, run, _ in have]
-            row = {
-                "data": spec["data_label"], "variant": v, "systems": SYSTEMS[v],
-                "seeds": [k for k, _, _ in have], "success": s["success"], "ci95": s["ci95"],
-                "per_seed": s["per_seed"], "per_task": s["per_task"], "scenes_per_task": s["scenes_per_task"],
-                "episodes": sum(len(sc) for r in runs for sc in r["scenes"].values()),
-                **groups,
-                "latency_p50_ms": lat["chunk_p50_ms"], "latency_p90_ms": lat["chunk_p90_ms"],
-                "chunk_rate_hz": lat["chunk_rate_hz"], "action_rate_hz": lat["action_rate_hz"],
-                "parts_p50_ms": lat["parts_p50_ms"], "load_average_1min": lat.get("load_average_1min"),
-                "trainable_params": extra["params"], "frozen_params": lat["frozen_params"],
-                "train_seconds": sum(train_s) / len(train_s), "episodes_trained": extra["episodes"],
-            }  # fmt: skip
-            if v != "policy_only" and "policy_only" in runs_of:
-                try:
-                    row["vs_policy_only"] = stats.paired_difference(runs, runs_of["policy_only"], n_boot=n_boot)
-                except ValueError as e:  # evaluated on other scenes: say so rather than compare
-                    row["vs_policy_only_error"] = str(e)
+            row = _row(spec, v, have, runs_of, lat, n_boot)
             rows.append(row)
-            pair = "-"
-            if "vs_policy_only" in row:
-                pd = row["vs_policy_only"]
-                pair = f"{pd['difference']:+.3f} ({pd['ci95'][0]:+.2f} to {pd['ci95'][1]:+.2f}; {pd['p_a_better']:.0%})"
-            g = " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in ("easy", "middle", "hard"))
-            lines.append(
-                f"| {row['data']} | {v} | {row['systems']} | {len(have)} | **{row['success']:.3f}** "
-                f"({row['ci95'][0]:.2f}-{row['ci95'][1]:.2f}) | {pair} | {g} | {_fmt_ms(lat)} | "
-                f"{row['trainable_params'] / 1e6:.2f}M | {row['frozen_params'] / 1e6:.2f}M | "
-                f"{row['train_seconds'] / 60:.0f} |"
-            )
+            lines.append(_markdown_row(row, len(have)))
         blocks.append({"dir": str(d), "spec": spec, "rows": rows})
     if missing:
         lines.append(f"\nNot run yet (no evaluation or latency record): {', '.join(missing)}.")
-    lines += ["", "The paper's Table 4 (CALVIN average length, one H100) for the same three rows:", "",
-              "| variant | systems | avg. length | latency | params |", "|---|---|---|---|---|"]  # fmt: skip
+    return "\n".join(lines + _paper_lines(blocks)) + "\n", {"blocks": blocks, "paper": PAPER}
+
+
+def _evaluated(d: Path, spec: dict, v: str, seeds: list[int], missing: list[str]) -> list[tuple]:
+    """(seed, run, evaluation dir) of the seeds of ``v`` with a complete evaluation; the others
+    are appended to ``missing``."""
+    eval_seed = spec.get("eval_seed", spec.get("seed", 0))
+    have = []
+    for k in seeds:
+        run = run_dir(d, v, k)
+        f = eval_dir(run, spec["suite"], spec["episodes_per_task"], eval_seed, spec["n_action_steps"])
+        if (f / "results.json").is_file() and (f / "episodes.jsonl").is_file():
+            have.append((k, run, f))
+        else:
+            missing.append(f"{spec['data_label']} {v} seed {k}")
+    return have
+
+
+def _row(spec: dict, v: str, have: list[tuple], runs_of: dict, lat: dict, n_boot: int) -> dict:
+    """One row: success over seeds and scenes, per difficulty, latency, parameters, training time,
+    and the paired difference to the policy-only row when it was evaluated on the same scenes."""
+    runs = runs_of[v]
+    s = stats.success(runs, n_boot=n_boot)
+    _, _, extra = load_checkpoint(have[0][1], CHECKPOINT_KIND)
+    groups = {}
+    for g in ("easy", "middle", "hard"):
+        vals = [x for t, x in s["per_task"].items() if DIFFICULTY[t] == g]
+        if vals:
+            groups[g] = sum(vals) / len(vals)
+    train_s = [load_checkpoint(run, CHECKPOINT_KIND)[2]["train_seconds"] for _, run, _ in have]
+    row = {
+        "data": spec["data_label"], "variant": v, "systems": SYSTEMS[v],
+        "seeds": [k for k, _, _ in have], "success": s["success"], "ci95": s["ci95"],
+        "per_seed": s["per_seed"], "per_task": s["per_task"], "scenes_per_task": s["scenes_per_task"],
+        "episodes": sum(len(sc) for r in runs for sc in r["scenes"].values()),
+        **groups,
+        "latency_p50_ms": lat["chunk_p50_ms"], "latency_p90_ms": lat["chunk_p90_ms"],
+        "chunk_rate_hz": lat["chunk_rate_hz"], "action_rate_hz": lat["action_rate_hz"],
+        "parts_p50_ms": lat["parts_p50_ms"], "load_average_1min": lat.get("load_average_1min"),
+        "trainable_params": extra["params"], "frozen_params": lat["frozen_params"],
+        "train_seconds": sum(train_s) / len(train_s), "episodes_trained": extra["episodes"],
+    }  # fmt: skip
+    if v != "policy_only" and "policy_only" in runs_of:
+        try:
+            row["vs_policy_only"] = stats.paired_difference(runs, runs_of["policy_only"], n_boot=n_boot)
+        except ValueError as e:  # evaluated on other scenes: say so rather than compare
+            row["vs_policy_only_error"] = str(e)
+    return row
+
+
+def _markdown_row(row: dict, n_seeds: int) -> str:
+    pair = "-"
+    if "vs_policy_only" in row:
+        pd = row["vs_policy_only"]
+        pair = f"{pd['difference']:+.3f} ({pd['ci95'][0]:+.2f} to {pd['ci95'][1]:+.2f}; {pd['p_a_better']:.0%})"
+    g = " | ".join(f"{row[k]:.2f}" if k in row else "-" for k in ("easy", "middle", "hard"))
+    return (f"| {row['data']} | {row['variant']} | {row['systems']} | {n_seeds} | **{row['success']:.3f}** "
+            f"({row['ci95'][0]:.2f}-{row['ci95'][1]:.2f}) | {pair} | {g} | "
+            f"{row['latency_p50_ms']:.1f} / {row['latency_p90_ms']:.1f} | "
+            f"{row['trainable_params'] / 1e6:.2f}M | {row['frozen_params'] / 1e6:.2f}M | "
+            f"{row['train_seconds'] / 60:.0f} |")  # fmt: skip
+
+
+def _paper_lines(blocks: list[dict]) -> list[str]:
+    """The paper's Table 4 rows, and each block's System 2 + 3 latency overhead beside the paper's."""
+    lines = ["", "The paper's Table 4 (CALVIN average length, one H100) for the same three rows:", "",
+             "| variant | systems | avg. length | latency | params |", "|---|---|---|---|---|"]  # fmt: skip
     for v in PAPER:
         p = PAPER[v]
         lines.append(f"| {v} | {SYSTEMS[v]} | {p['avg_len']:.2f} | {p['latency_ms']:.2f} ms | {p['params']} |")
@@ -204,7 +230,7 @@ def table(dirs: list[Path], n_boot: int = 2000) -> tuple[str, dict]:
             ratio = r["s2s3"]["latency_p50_ms"] / r["policy_only"]["latency_p50_ms"]
             lines.append(f"\n{b['spec']['data_label']}: overhead of System 2 + 3 over the policy alone "
                          f"{ratio:.1f}x (paper 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x).")  # fmt: skip
-    return "\n".join(lines) + "\n", {"blocks": blocks, "paper": PAPER}
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -332,7 +358,7 @@ def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_f
                      retime: bool, overrides: dict) -> None:  # fmt: skip
     """One (variant, seed): train (or load), evaluate (or load), and on the first seed time it."""
     run = run_dir(out, v, k)
-    cfg = train_config(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
+    cfg = TrainConfig.preset(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
     print(f"\n== {v} seed {k}: train (or load) {run}", flush=True)
     if v == "policy_only":
         train(spec["data"], run, cfg)

@@ -322,10 +322,23 @@ def evaluate(
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
                      "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm,
                      "device": device, "dtype": dtype})  # fmt: skip
+    finished = _run_jobs(jobs, workers, None if resume is None else Path(resume))
+    results = [finished[j["task"]] for j in jobs]
+    episodes = [e for r in results for e in r["episodes"]]
+    timings: dict[str, list[float]] = {}
+    for r in results:
+        for k, v in r["timings"].items():
+            timings.setdefault(k, []).extend(v)
+    log = next((r["log"] for r in results if r["log"] is not None), None)
+    return summarize(episodes, timings), episodes, log
+
+
+def _run_jobs(jobs: list[dict], workers: int, resume: Path | None) -> dict[str, dict]:
+    """{task: result} of every job: those finished in ``resume`` taken from there, the others
+    run (in ``workers`` processes) and, with ``resume``, saved there one task at a time."""
     t0 = time.perf_counter()
     done = {}
     if resume is not None:
-        resume = Path(resume)
         done = {j["task"]: r for j in jobs if not j["record"] and (r := _load_done(resume, j)) is not None}
         if done:
             print(f"  resuming: {len(done)} of {len(jobs)} tasks already evaluated in {resume}", flush=True)
@@ -346,15 +359,7 @@ def evaluate(
             ran = [report(r) for r in pool.imap(_worker, todo)]
             pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
             pool.join()
-    finished = {**done, **{r["task"]: r for r in ran}}
-    results = [finished[j["task"]] for j in jobs]
-    episodes = [e for r in results for e in r["episodes"]]
-    timings: dict[str, list[float]] = {}
-    for r in results:
-        for k, v in r["timings"].items():
-            timings.setdefault(k, []).extend(v)
-    log = next((r["log"] for r in results if r["log"] is not None), None)
-    return summarize(episodes, timings), episodes, log
+    return {**done, **{r["task"]: r for r in ran}}
 
 
 def write_results(out: str | Path, summary: dict, episodes: list[dict], meta: dict) -> str:
@@ -440,7 +445,7 @@ def _sources_used(ckpt: Path, video: Path | None, vlm: Path | None) -> dict:
     return {k: v for k, v in {**recorded, **given}.items() if k in cfg["encoders"]}
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trivla-min eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--ckpt", required=True, type=Path, help="run directory of train-policy (model.json)")
     g = p.add_mutually_exclusive_group(required=True)
@@ -463,9 +468,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="System 3 (run or diffusers SVD dir) overriding the checkpoint's own")  # fmt: skip
     p.add_argument("--vlm", type=Path,
                    help="System 2 (run or SmolVLM/Idefics3 dir) overriding the checkpoint's own")  # fmt: skip
-
     add_runtime_args(p)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     if args.suite == "chains":  # the long-horizon chain set: episodes per task = chains evaluated
         return _eval_chains(args, argv)
     try:
@@ -495,6 +503,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     wall = time.perf_counter() - t0
 
+    _write(args, argv, out, tasks, summary, episodes, wall)
+    if recorders is not None and log is not None:
+        record_rrd, export_html = recorders
+        if args.record_rrd:
+            print(f"recorded {record_rrd(log, args.record_rrd)}")
+        if args.record_html:
+            print(f"recorded {export_html(log, args.record_html)}")
+    print(f"wrote {out}/results.json, results.md, episodes.jsonl ({wall:.0f} s)")
+    return 0
+
+
+def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: list[dict], wall: float) -> None:
+    """results.{json,md} and episodes.jsonl in ``out`` (and the ``--record`` file) with what made them."""
     n_steps = args.n_action_steps or policy_from_checkpoint(args.ckpt).config.n_action_steps
     note = repeats_note(args.episodes_per_task)
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -512,14 +533,6 @@ def main(argv: list[str] | None = None) -> int:
         figures = {"meta": meta, **summary, "episodes": [{k: e[k] for k in keep} for e in episodes]}
         threads = 1 if args.workers > 1 else None  # each worker process runs one torch thread
         print(f"recorded {write_record(args.record, 'eval', figures, command, threads=threads)}")
-    if recorders is not None and log is not None:
-        record_rrd, export_html = recorders
-        if args.record_rrd:
-            print(f"recorded {record_rrd(log, args.record_rrd)}")
-        if args.record_html:
-            print(f"recorded {export_html(log, args.record_html)}")
-    print(f"wrote {out}/results.json, results.md, episodes.jsonl ({wall:.0f} s)")
-    return 0
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ fingerprint); the chapters and the README's main job load them from there.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import sys
 from pathlib import Path
@@ -30,8 +29,7 @@ from trivla_min.core import checkpoints as ck
 from trivla_min.core.record import write_record
 from trivla_min.core.utils import atomic_write_json, read_json, read_json_object
 from trivla_min.system2.train import train_or_load_vlm
-from trivla_min.system3.train import VideoData, evaluate, train_or_load_video
-from trivla_min.system3.video import preset
+from trivla_min.system3.train import VideoData, VideoTrainConfig, evaluate, train_or_load_video
 
 VIDEO_FILES = ["model.json", "model.safetensors", "config.json", "metrics.jsonl", "eval.json", "corpus.json"]
 VLM_FILES = ["model.json", "model.safetensors", "config.json", "metrics.jsonl", "retrieval.json", "corpus.json"]
@@ -56,7 +54,7 @@ def check_corpus(run: Path, corpus: Path) -> None:
 def pretrain_video(corpus: Path, out: Path, threads: int, overrides: dict) -> Path:
     """System 3 on the corpus (train-or-load), then its held-out evaluation (eval.json)."""
 
-    cfg = dataclasses.replace(preset("fast"), **overrides)
+    cfg = VideoTrainConfig.preset("fast", **overrides)
     run = out / "system3"
     check_corpus(run, corpus)
     model = train_or_load_video(corpus, cfg, run, threads=threads)

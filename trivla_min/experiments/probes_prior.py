@@ -20,7 +20,6 @@ The object position is simulator truth: here it is a probe TARGET, never an inpu
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -28,12 +27,12 @@ import numpy as np
 import torch
 
 from trivla_min.core.record import write_record
-from trivla_min.core.utils import atomic_write_json, seed_everything
+from trivla_min.core.utils import atomic_write_json, config_to_dict, seed_everything
 from trivla_min.data.dataset import read_spec
 from trivla_min.system2.train import Frames, SigLIPHead, load_frames, load_vlm, retrieval
 from trivla_min.system2.vlm import VLM
 from trivla_min.system3.probes import probe_features, r2, ridge_cv_predict
-from trivla_min.system3.train import VideoData, load_video_model
+from trivla_min.system3.train import VideoData, VideoTrainConfig, load_video_model
 from trivla_min.system3.video import VideoModel
 
 
@@ -51,7 +50,7 @@ def _targets(data, feats: dict, k: int) -> dict[str, np.ndarray]:
 
 def video_probe(model, data_dir, ks=(4, 8, 16), heldout_slots: int = 1, every: int = 2) -> list[dict]:
     """R^2 rows {features, target, k, r2} of the ridge probes on one probe set."""
-    cfg = dataclasses.replace(model.cfg, heldout_slots=heldout_slots, data_tasks=(), data_episodes_per_task=0)
+    cfg = VideoTrainConfig(video=config_to_dict(model.cfg), heldout_slots=heldout_slots)  # every task, every episode
     data = VideoData(data_dir, cfg)
     tr = probe_features(model, data, data.train, every=every)
     te = probe_features(model, data, data.heldout, every=every)

@@ -30,20 +30,28 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from trivla_min.core import checkpoints as ck
+from trivla_min.core.config import Presets
 from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, default_out_dir, read_json
 from trivla_min.experiments.ablation import eval_dir, run_dir, spec_seeds
 from trivla_min.experiments.ablation import run as run_ablation
 from trivla_min.sim.tasks import SUITES, resolve_tasks
 from trivla_min.system2.train import load_vlm, train_or_load_vlm
-from trivla_min.system3.train import VideoData, load_video_model, log_figure_inputs, train_or_load_video
-from trivla_min.system3.video import preset
+from trivla_min.system3.train import (
+    VideoData,
+    VideoTrainConfig,
+    load_video_model,
+    log_figure_inputs,
+    train_or_load_video,
+    training_config,
+)
 
 
 @dataclass(frozen=True)
-class ReproPreset:
+class ReproPreset(Presets):
     name: str
     tasks: str  # demonstrations and evaluation: a suite name or comma-separated tasks
     episodes_per_task: int  # scripted demonstrations per task
@@ -63,20 +71,19 @@ class ReproPreset:
     variants: tuple[str, ...] = ("policy_only", "s3", "s2s3")  # rows of the ablation stage
     pretrained: bool = True  # System 2/3 from checkpoints/ (corpus-pretrained) when shipped; else trained here
 
-
-PRESETS = {
-    # three MT10 tasks with short expert episodes; every system trained for a few minutes
-    "quick": ReproPreset("quick", tasks="drawer-close,window-close,button-press-topdown", episodes_per_task=10,
-                         vlm_steps=60, video_ae_steps=100, video_unet_steps=150, policy_steps=300,
-                         eval_episodes_per_task=5),
-    # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
-    # two rows on the same data and runs: two more trainings and evaluations)
-    "cpu": ReproPreset("cpu", tasks="mt10", episodes_per_task=30, variants=("s2s3",)),
-    # seconds, meaningless numbers: checks the pipeline (tests, a first look at the outputs)
-    "tiny": ReproPreset("tiny", tasks="reach,drawer-close", episodes_per_task=3, vlm_preset="tiny",
-                        video_preset="tiny", policy_preset="tiny", vlm_steps=3, video_ae_steps=4, video_unet_steps=4,
-                        policy_steps=4, eval_episodes_per_task=1, eval_max_steps=10, pretrained=False),
-}  # fmt: skip
+    PRESETS: ClassVar[dict] = {
+        # three MT10 tasks with short expert episodes; every system trained for a few minutes
+        "quick": dict(name="quick", tasks="drawer-close,window-close,button-press-topdown", episodes_per_task=10,
+                      vlm_steps=60, video_ae_steps=100, video_unet_steps=150, policy_steps=300,
+                      eval_episodes_per_task=5),
+        # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
+        # two rows on the same data and runs: two more trainings and evaluations)
+        "cpu": dict(name="cpu", tasks="mt10", episodes_per_task=30, variants=("s2s3",)),
+        # seconds, meaningless numbers: checks the pipeline (tests, a first look at the outputs)
+        "tiny": dict(name="tiny", tasks="reach,drawer-close", episodes_per_task=3, vlm_preset="tiny",
+                     video_preset="tiny", policy_preset="tiny", vlm_steps=3, video_ae_steps=4, video_unet_steps=4,
+                     policy_steps=4, eval_episodes_per_task=1, eval_max_steps=10, pretrained=False),
+    }  # fmt: skip
 
 
 def stage_demos(p: ReproPreset, run: Path, workers: int) -> dict:
@@ -137,17 +144,17 @@ def stage_vlm(p: ReproPreset, run: Path, workers: int) -> dict:
 
 
 def _video_config(p: ReproPreset):
-    cfg = preset(p.video_preset)
     steps = {k: v for k, v in (("ae_steps", p.video_ae_steps), ("unet_steps", p.video_unet_steps)) if v}
-    return dataclasses.replace(cfg, **steps)
+    return VideoTrainConfig.preset(p.video_preset, **steps)
 
 
 def stage_video(p: ReproPreset, run: Path, workers: int) -> dict:
     src = system_dir(p, run, "video")
     if _shipped(src):
-        m = load_video_model(src)
+        load_video_model(src)  # its files checked against the manifest
+        t = training_config(src)
         print(f"System 3: the shipped corpus-pretrained {src} (TRIVLA_RETRAIN_SYSTEMS=1 trains one here)")
-        return {"run": str(src), "pretrained": True, "ae_steps": m.cfg.ae_steps, "unet_steps": m.cfg.unet_steps}
+        return {"run": str(src), "pretrained": True, "ae_steps": t.ae_steps, "unet_steps": t.unet_steps}
     cfg = _video_config(p)
     train_or_load_video(run / "data", cfg, run / "video")
     return {"run": str(run / "video"), "ae_steps": cfg.ae_steps, "unet_steps": cfg.unet_steps}
@@ -161,7 +168,7 @@ def stage_video_figure(p: ReproPreset, run: Path, workers: int) -> dict:
     if not (vrun / "fig_video_one_step.json").is_file():
         vrun.mkdir(parents=True, exist_ok=True)
         model = load_video_model(src)
-        log_figure_inputs(model, VideoData(run / "data", model.cfg), vrun, quick=p.name != "cpu")
+        log_figure_inputs(model, VideoData(run / "data", training_config(src)), vrun, quick=p.name != "cpu")
     info = read_json(vrun / "fig_video_one_step.json", what="System 3 figure record")
     out = run / "figures" / "video_one_step.png"
     figure_from_run(vrun, out)
@@ -253,7 +260,7 @@ STAGES = [("demos", stage_demos), ("inspect", stage_inspect), ("contact_sheet", 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="trivla-min reproduce", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    ap.add_argument("--preset", choices=sorted(ReproPreset.PRESETS), default="quick")
     ap.add_argument("--out", type=Path, default=None, help="run directory (default runs/reproduce_<preset>)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--until", choices=[n for n, _ in STAGES], help="stop after this stage")
@@ -262,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    p = PRESETS[args.preset]
+    p = ReproPreset.preset(args.preset)
     run = args.out or default_out_dir() / f"reproduce_{p.name}"
     run.mkdir(parents=True, exist_ok=True)
     print(f"trivla-min reproduce: preset {p.name} -> {run}", flush=True)

@@ -61,7 +61,7 @@ from trivla_min.sim.chain_layout import (  # noqa: E402
     sample_layout,
 )
 from trivla_min.sim.chain_tasks import adapter_obs, expert_for  # noqa: E402
-from trivla_min.sim.embodiment import CAMERAS, SAWYER, SUPPORTED_IMAGE_SIZES  # noqa: E402
+from trivla_min.sim.embodiment import SAWYER, check_views  # noqa: E402
 from trivla_min.sim.env import TwoViewObservations, _register_renderer  # noqa: E402
 
 U_LIGHT, U_LATCH = 0, 1  # data.userdata slots: the lamp's state and the button's press latch
@@ -121,11 +121,7 @@ class ChainConfig:
     settle_steps: int = 30  # steps of hand motion to the start pose at reset
 
     def __post_init__(self):
-        if self.image_size not in SUPPORTED_IMAGE_SIZES:
-            raise ValueError(f"unsupported image size {self.image_size}; supported: {SUPPORTED_IMAGE_SIZES}")
-        for cam in (self.static_camera, self.wrist_camera):
-            if cam not in CAMERAS:
-                raise ValueError(f"unknown camera {cam!r}; cameras: {CAMERAS}")
+        check_views(self.image_size, self.static_camera, self.wrist_camera)
 
 
 class ChainEnv(TwoViewObservations):

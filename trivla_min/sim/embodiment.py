@@ -11,6 +11,16 @@ SUPPORTED_IMAGE_SIZES = (64, 96, 128, 224)
 ROTATED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
 CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 
+
+def check_views(image_size: int, *cameras: str) -> None:
+    """Raise ValueError if ``image_size`` or one of ``cameras`` is not one the renderer supports."""
+    if image_size not in SUPPORTED_IMAGE_SIZES:
+        raise ValueError(f"unsupported image size {image_size}; supported: {SUPPORTED_IMAGE_SIZES}")
+    for cam in cameras:
+        if cam not in CAMERAS:
+            raise ValueError(f"unknown camera {cam!r}; MetaWorld cameras: {CAMERAS}")
+
+
 STATE_NAMES = ("hand_x", "hand_y", "hand_z", "gripper_open")
 ACTION_NAMES = ("dx", "dy", "dz", "grip")
 

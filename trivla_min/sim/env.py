@@ -42,11 +42,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set bef
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from trivla_min.sim.embodiment import (  # noqa: E402  (re-exported: the env's public constants)
-    CAMERAS,
+from trivla_min.sim.embodiment import (  # noqa: E402
     ROTATED_CAMERAS,
     SAWYER,
-    SUPPORTED_IMAGE_SIZES,
+    check_views,
 )
 from trivla_min.sim.language import canonical_instruction
 from trivla_min.sim.scenes import scene_task  # noqa: E402
@@ -70,11 +69,7 @@ class EnvConfig:
     render: bool = True  # False: state-only episodes (fast, for tests of the physics layer)
 
     def __post_init__(self):
-        if self.image_size not in SUPPORTED_IMAGE_SIZES:
-            raise ValueError(f"unsupported image size {self.image_size}; supported: {SUPPORTED_IMAGE_SIZES}")
-        for cam in (self.static_camera, self.wrist_camera):
-            if cam not in CAMERAS:
-                raise ValueError(f"unknown camera {cam!r}; MetaWorld cameras: {CAMERAS}")
+        check_views(self.image_size, self.static_camera, self.wrist_camera)
         if not 1 <= self.max_steps <= 500:
             raise ValueError(f"max_steps must be in 1..500 (MetaWorld's limit), got {self.max_steps}")
 

@@ -22,11 +22,13 @@ times are computed together in one matmul too).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.system1 import flow
 
@@ -36,7 +38,7 @@ EMBODIMENT_DIMS: dict[str, tuple[int, int]] = {"sawyer": (4, 4), "toy2d": (0, 2)
 
 
 @dataclass
-class DiTConfig:
+class DiTConfig(Presets):
     """Sizes of the action head. GR00T N1 (paper preset): 16 blocks, width 1536, chunk 16."""
 
     width: int = 128  # D; on the 2-core CPU, one thread: width 192 x 4 blocks x 4 steps = 11.5 ms, so 128 for ~5 ms
@@ -50,11 +52,14 @@ class DiTConfig:
     time_scale: float = 1000.0  # sinusoid of 1000 tau, as diffusion timesteps
     dropout: float = 0.0
 
+    PRESETS: ClassVar[dict] = {
+        "tiny": dict(width=32, heads=2, blocks=2, cond_dim=32),
+        "cpu": dict(),
+        "paper": dict(width=1536, heads=32, blocks=16, cond_dim=1536, chunk=16),  # GR00T N1
+    }
+
     def __post_init__(self):
-        for name in ("width", "heads", "blocks", "ff_mult", "cond_dim", "chunk", "euler_steps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"DiTConfig.{name} must be a positive int, got {v!r}")
+        check_positive(self, "width", "heads", "blocks", "ff_mult", "cond_dim", "chunk", "euler_steps")
         if self.width % self.heads:
             raise ValueError(f"DiTConfig.width {self.width} is not divisible by heads {self.heads}")
         if not self.embodiments:
@@ -64,19 +69,6 @@ class DiTConfig:
             raise ValueError(f"unknown embodiments {unknown}; known: {sorted(EMBODIMENT_DIMS)}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"DiTConfig.dropout must be in [0, 1), got {self.dropout}")
-
-
-DIT_PRESETS = {
-    "tiny": dict(width=32, heads=2, blocks=2, cond_dim=32),
-    "cpu": dict(width=128, heads=4, blocks=4, cond_dim=128),
-    "paper": dict(width=1536, heads=32, blocks=16, cond_dim=1536, chunk=16),  # GR00T N1
-}
-
-
-def dit_config(preset: str = "cpu", **overrides) -> DiTConfig:
-    if preset not in DIT_PRESETS:
-        raise KeyError(f"unknown DiT preset {preset!r}; presets: {sorted(DIT_PRESETS)}")
-    return DiTConfig(**{**DIT_PRESETS[preset], **overrides})
 
 
 class Attention(nn.Module):

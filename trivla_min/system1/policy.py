@@ -36,6 +36,7 @@ import time
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -43,17 +44,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from trivla_min.core.checkpoints import verify_if_shipped
+from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.distributed import autocast, resolve_device
 from trivla_min.core.images import random_shift, to_unit_range
 from trivla_min.core.text import TextEncoder
-from trivla_min.core.utils import config_from_dict, load_checkpoint
+from trivla_min.core.utils import load_checkpoint
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.action_head import DiTActionHead, DiTConfig, dit_config
+from trivla_min.system1.action_head import DiTActionHead, DiTConfig
 from trivla_min.system1.sources import load_source as load
 from trivla_min.system1.sources import source_identity as identity
 from trivla_min.system1.sources import source_overrides as overrides
 from trivla_min.system1.state_encoder import StateEncoder
-from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig, video_former_config
+from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig
 
 VARIANTS = {
     "policy_only": ("images", "instruction"),
@@ -67,11 +69,22 @@ ENCODERS = ("images", "instruction", "video", "vlm")
 VIEWS = ("static", "wrist")
 
 
-@dataclass
-class PolicyConfig:
-    """Everything that defines a policy; saved with every checkpoint."""
+def _head_sizes(preset: str, **changes) -> dict:
+    """The action head's sizes of DiT preset ``preset`` that the policy does not set itself (the
+    policy's width D is the head's width and its conditioning width)."""
+    sizes = {k: v for k, v in DiTConfig.PRESETS[preset].items() if k not in ("width", "cond_dim")}
+    return {**sizes, **changes}
 
-    preset: str = "cpu"  # tiny (tests) | cpu (trained here) | paper (published sizes, construct only)
+
+@dataclass
+class PolicyConfig(Presets):
+    """Everything that defines a policy; saved with every checkpoint.
+
+    ``head`` and ``video_former`` are the sub-configs' fields (resolved and checked at
+    construction, so the saved config is complete). The policy decides three of them: the head's
+    width and conditioning width are D (``width``), its embodiments (``embodiment``), and the Video
+    Former's output width ``out_dim`` is D (the Video Former keeps its own width and projects)."""
+
     variant: str = "policy_only"  # policy_only | s3 | s2s3 (Table 4 of the paper) | full (the paper's figure)
     encoders: tuple[str, ...] = ()  # () = the variant's default; see VARIANTS
     embodiment: str = "sawyer"  # chooses the head's state/action encoder and decoder
@@ -82,12 +95,22 @@ class PolicyConfig:
     vl_dim: int = 384  # width of Q_vl from System 2 (projected to D)
     n_action_steps: int = 5  # actions executed per chunk before re-planning; 5 >= 8, 10 on MT10 (docs/POLICY.md)
     shift_augment: int = 4  # random shift of +-k pixels at training (DrQ; diffusion_policy crops)
-    head: dict = field(default_factory=dict)  # DiTConfig overrides on top of the preset
-    video_former: dict = field(default_factory=dict)  # VideoFormerConfig overrides on top of the preset
+    head: dict = field(default_factory=dict)  # DiTConfig fields (defaults: the cpu sizes)
+    video_former: dict = field(default_factory=dict)  # VideoFormerConfig fields (defaults: the cpu sizes)
+
+    # tiny: tests, seconds; cpu: trained here; paper: the published sizes (construct only): the
+    # GR00T N1 head (16 blocks, width 1536) with TriVLA's chunk of 10, VPP's Video Former (width
+    # 384), Eagle-2's 2048-wide tokens
+    PRESETS: ClassVar[dict] = {
+        "tiny": dict(width=32, cnn_channels=(8, 16, 16, 16), head=_head_sizes("tiny"),
+                     video_former=VideoFormerConfig.PRESETS["tiny"]),
+        "cpu": dict(),
+        "paper": dict(width=1536, cnn_channels=(64, 128, 256, 512), vl_dim=2048, head=_head_sizes("paper", chunk=10),
+                      video_former=VideoFormerConfig.PRESETS["paper"]),
+    }  # fmt: skip
+    LEGACY: ClassVar[dict] = {"preset": None}  # configs saved before 2026-12-17 name their preset
 
     def __post_init__(self):
-        if self.preset not in PRESETS:
-            raise ValueError(f"PolicyConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"PolicyConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
         self.encoders = tuple(self.encoders) or VARIANTS[self.variant]
@@ -96,10 +119,7 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.encoders has unknown names {bad}; known: {ENCODERS}")
         if self.image_size % (2 ** len(self.cnn_channels)):
             raise ValueError(f"image_size {self.image_size} is not divisible by 2^{len(self.cnn_channels)}")
-        for name in ("width", "instruction_dim", "vl_dim", "n_action_steps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"PolicyConfig.{name} must be a positive int, got {v!r}")
+        check_positive(self, "width", "instruction_dim", "vl_dim", "n_action_steps")
         if not 0 <= self.shift_augment < self.image_size // 4:
             raise ValueError(
                 f"PolicyConfig.shift_augment must be in [0, {self.image_size // 4}), got {self.shift_augment}"
@@ -111,33 +131,12 @@ class PolicyConfig:
             raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the chunk H = {self.head['chunk']}")
 
     def head_config(self) -> DiTConfig:
-        base = {"cond_dim": self.width, "width": self.width, "embodiments": (self.embodiment,)}
-        h = {**PRESETS[self.preset]["head"], **base, **dict(self.head)}
+        h = {"cond_dim": self.width, "width": self.width, "embodiments": (self.embodiment,), **dict(self.head)}
         h["embodiments"] = tuple(h["embodiments"])
-        return dit_config(PRESETS[self.preset]["head_preset"], **h)
+        return DiTConfig(**h)
 
     def video_former_config(self) -> VideoFormerConfig:
-        v = {**PRESETS[self.preset]["video_former"], "width": self.width, **dict(self.video_former)}
-        return video_former_config(PRESETS[self.preset]["head_preset"], **v)
-
-
-PRESETS = {
-    "tiny": {"head_preset": "tiny", "head": {"heads": 2, "blocks": 2}, "video_former": {"heads": 2}},
-    "cpu": {"head_preset": "cpu", "head": {}, "video_former": {}},
-    "paper": {"head_preset": "paper", "head": {"heads": 32, "blocks": 16}, "video_former": {"heads": 8}},
-}
-PRESET_FIELDS = {
-    "tiny": dict(width=32, cnn_channels=(8, 16, 16, 16)),
-    "cpu": dict(),
-    "paper": dict(width=1536, cnn_channels=(64, 128, 256, 512), vl_dim=2048),
-}
-
-
-def policy_config(preset: str = "cpu", **overrides) -> PolicyConfig:
-    """A :class:`PolicyConfig` of a named preset with field overrides."""
-    if preset not in PRESETS:
-        raise KeyError(f"unknown policy preset {preset!r}; presets: {sorted(PRESETS)}")
-    return PolicyConfig(preset=preset, **{**PRESET_FIELDS[preset], **overrides})
+        return VideoFormerConfig(**{**dict(self.video_former), "out_dim": self.width})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -465,7 +464,7 @@ def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
 
     verify_if_shipped(directory)  # a folder of checkpoints/: every file against MANIFEST.json
     state, cfg_dict, extra = load_checkpoint(directory, CHECKPOINT_KIND, name=name)
-    cfg = config_from_dict(PolicyConfig, cfg_dict)
+    cfg = PolicyConfig.from_dict(cfg_dict)
     policy = TriVLAPolicy(cfg)
     policy.load_state_dict(state)
     norm = extra["normalization"]

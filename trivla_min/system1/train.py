@@ -39,23 +39,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import ClassVar
 
 import numpy as np
 import torch
 
-from trivla_min.core import distributed
-from trivla_min.core.config import apply_overrides, describe, parse_assignments
+from trivla_min.core import distributed, training
+from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
-from trivla_min.core.training import (
-    EMA,
-    check_same_config,
-    live_bar,
-    load_optimizer_tensors,
-    optimizer_tensors,
-    run_steps,
-    set_lr,
-    warmup_cosine,
-)
 from trivla_min.core.utils import (
     DirLock,
     JsonlLogger,
@@ -75,9 +67,9 @@ from trivla_min.system1.flow import sample_tau
 from trivla_min.system1.policy import (
     CHECKPOINT_KIND,
     VARIANTS,
+    PolicyConfig,
     TriVLAPolicy,
     load_source,
-    policy_config,
     policy_from_checkpoint,
     source_identity,
     source_overrides,
@@ -89,10 +81,12 @@ STATE_KIND = "trivla-policy-train-state"
 
 
 @dataclass
-class TrainConfig:
-    """How the policy is trained (saved with the run)."""
+class TrainConfig(Presets):
+    """How the policy is trained (saved with the run). The policy it trains is
+    ``PolicyConfig.preset(policy_preset, variant=variant)`` with the run's ``--set policy.*``
+    changes, saved beside it as the run's policy config."""
 
-    preset: str = "cpu"  # policy and schedule preset: tiny | cpu | paper
+    policy_preset: str = "cpu"  # PolicyConfig preset: tiny | cpu | paper
     variant: str = "policy_only"  # policy_only | s3 | s2s3
     steps: int = 3000  # optimiser steps
     batch_size: int = 64
@@ -109,15 +103,20 @@ class TrainConfig:
     condition_cache: str | None = None  # directory from build_condition_cache (System 2/3 variants)
     cache_draws: int = 1  # versions of every window in the cache: 1 clean + (D-1) shifted, fresh-noise draws
 
+    PRESETS: ClassVar[dict] = {
+        "tiny": dict(policy_preset="tiny", steps=20, batch_size=8, warmup=5, save_every=10, log_every=5),
+        "cpu": dict(),
+        "paper": dict(policy_preset="paper", steps=100_000, batch_size=256, lr=1e-4, warmup=1000, save_every=5000),
+    }
+    LEGACY: ClassVar[dict] = {"preset": "policy_preset"}  # the name before 2026-12-17
+
     def __post_init__(self):
-        if self.preset not in TRAIN_PRESETS:
-            raise ValueError(f"TrainConfig.preset must be one of {sorted(TRAIN_PRESETS)}, got {self.preset!r}")
+        if self.policy_preset not in PolicyConfig.PRESETS:
+            raise ValueError(f"TrainConfig.policy_preset must be one of {sorted(PolicyConfig.PRESETS)}, "
+                             f"got {self.policy_preset!r}")  # fmt: skip
         if self.variant not in VARIANTS:
             raise ValueError(f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
-        for name in ("steps", "batch_size", "save_every", "log_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
+        check_positive(self, "steps", "batch_size", "save_every", "log_every")
         if not 0 < self.lr < 1:
             raise ValueError(f"TrainConfig.lr must be in (0, 1), got {self.lr}")
         if not 0 <= self.ema_decay < 1:
@@ -128,22 +127,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.cache_draws must be a positive int, got {self.cache_draws!r}")
 
 
-TRAIN_PRESETS = {
-    "tiny": dict(steps=20, batch_size=8, warmup=5, save_every=10, log_every=5),
-    "cpu": dict(),
-    "paper": dict(steps=100_000, batch_size=256, lr=1e-4, warmup=1000, save_every=5000),
-}
-
-
-def train_config(preset: str = "cpu", **overrides) -> TrainConfig:
-    if preset not in TRAIN_PRESETS:
-        raise KeyError(f"unknown training preset {preset!r}; presets: {sorted(TRAIN_PRESETS)}")
-    return TrainConfig(preset=preset, **{**TRAIN_PRESETS[preset], **overrides})
-
-
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warm-up to cfg.lr, then cosine decay to 0 at cfg.steps."""
-    return warmup_cosine(step, cfg.steps, cfg.lr, cfg.warmup, floor=0.0)
+    return training.warmup_cosine(step, cfg.steps, cfg.lr, cfg.warmup, floor=0.0)
 
 
 def build_condition_cache(
@@ -189,7 +175,7 @@ def build_condition_cache(
     info = {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root), "meta": meta or {}}
     if draws > 1:
         info.update(draws=draws, shift=shift, seed=seed)
-    atomic_write_json(out / "cache.json", read_json_roundtrip(info))
+    atomic_write_json(out / "cache.json", as_saved(info))
     return out
 
 
@@ -249,7 +235,7 @@ def cache_matches(cache_dir: str | Path, windows: DemoWindows, meta: dict) -> bo
     if not f.is_file():
         return False
     info = read_json(f, what="condition cache")
-    return info.get("windows") == len(windows) and info.get("meta") == read_json_roundtrip(meta)
+    return info.get("windows") == len(windows) and info.get("meta") == as_saved(meta)
 
 
 class CachedWindows:
@@ -331,10 +317,15 @@ LOCATION_ONLY = ("condition_cache",)  # train fields naming where things are, no
 def _trained_fields(c: dict) -> dict:
     """A run's configs up to inference-only policy fields (changing those needs no retraining) and
     the condition cache's location (its contents are checked by :func:`cache_matches`; a run
-    directory may be moved)."""
+    directory may be moved). Both are read through their classes first, so a config saved
+    before a field was renamed or added compares by what it means."""
+
+    def resolved(cls, d):
+        return as_saved(cls.from_dict(d)) if d else {}
+
     return {
-        "policy": {k: v for k, v in (c["policy"] or {}).items() if k not in INFERENCE_ONLY},
-        "train": {k: v for k, v in (c["train"] or {}).items() if k not in LOCATION_ONLY},
+        "policy": {k: v for k, v in resolved(PolicyConfig, c["policy"]).items() if k not in INFERENCE_ONLY},
+        "train": {k: v for k, v in resolved(TrainConfig, c["train"]).items() if k not in LOCATION_ONLY},
     }
 
 
@@ -360,25 +351,17 @@ def train(
     ``source_info``: {kind: source_identity(...)} of the frozen System 2/3 runs, saved in the
     checkpoint's ``extra["sources"]`` (see :func:`train_with_sources`)."""
     out = Path(out)
-    pcfg = policy_config(cfg.preset, variant=cfg.variant, **(policy_overrides or {}))
+    pcfg = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **(policy_overrides or {}))
     dev = distributed.resolve_device(device)
     distributed.resolve_dtype(dtype)
     world = distributed.init(dev)
-    rows = world.shard(cfg.batch_size)  # this rank's rows of each global batch (all rows for one process)
     say = (lambda *a: None) if quiet or not world.is_main else (lambda *a: print(*a, flush=True))
-    configs = {"policy": config_to_dict(pcfg), "train": config_to_dict(cfg), "data": str(Path(data).resolve())}
-    configs = read_json_roundtrip(configs)
+    configs = as_saved({"policy": config_to_dict(pcfg), "train": config_to_dict(cfg),
+                        "data": str(Path(data).resolve())})  # fmt: skip
     configs["threads"] = torch.get_num_threads()  # intra-op threads change the trained weights' last bits
-    recorded_sources = read_json_roundtrip(source_info or {})
-
-    current = _trained_fields(configs)
+    recorded = as_saved(source_info or {})
     if (out / "model.json").is_file():
-        _, saved_cfg, extra = load_checkpoint(out, CHECKPOINT_KIND)
-        check_same_config(_trained_fields({"policy": saved_cfg, "train": extra.get("train_config")}), current,
-                          out, "a finished policy")  # fmt: skip
-        if source_info is not None and extra.get("sources", {}) != recorded_sources:
-            raise ValueError(f"{out} holds a finished policy trained on other System 2/3 runs "
-                             f"({extra.get('sources')}); choose a new --out")  # fmt: skip
+        _check_saved(out, "a finished policy", CHECKPOINT_KIND, "model", configs, recorded, source_info)
         say(f"{out} holds a finished policy with this config: loading it, no training")
         policy = policy_from_checkpoint(out).to(dev)
         policy.config.n_action_steps = pcfg.n_action_steps  # inference-only: the caller's value
@@ -390,56 +373,84 @@ def train(
     windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
     if dataset.image_size != pcfg.image_size:
         raise ValueError(f"dataset {data} has {dataset.image_size} px images, the policy expects {pcfg.image_size}")
-    source = CachedWindows(windows, cfg.condition_cache) if cfg.condition_cache else windows
-
-    torch.manual_seed(cfg.seed)
-    policy = TriVLAPolicy(pcfg).to(dev)
-    policy.set_normalizers(windows.state_norm, windows.action_norm)
-    ema = EMA(policy, cfg.ema_decay)  # before the frozen sources are attached (they are not averaged)
-    _attach(policy, sources)
-    params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start, elapsed = 0, 0.0
-    if (out / "train_state.json").is_file():
-        tensors, saved_cfg, extra = load_checkpoint(out, STATE_KIND, name="train_state")
-        check_same_config(_trained_fields({"policy": saved_cfg, "train": extra["train_config"]}), current,
-                          out, "a partial run")  # fmt: skip
-        if source_info is not None and extra.get("sources", {}) != recorded_sources:
-            raise ValueError(f"{out} holds a partial run on other System 2/3 runs; choose a new --out")
-        policy.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("raw.")})
-        start, elapsed = int(extra["step"]), float(extra["seconds"])
-        ema.load_state_dict({k[4:]: v.to(dev) for k, v in tensors.items() if k.startswith("ema.")}, steps=start)
-        load_optimizer_tensors(opt, tensors)
-        say(f"resuming {out} at step {start}")
+    run = _PolicyRun(out, cfg, pcfg, windows, sources, dev, world, dtype, configs, recorded, say)
+    run.resume(source_info)
     world.barrier()  # every rank has read the run directory before rank 0 writes to it
     if world.is_main:
         atomic_write_json(out / "config.json", configs)
-    norm = {"state": windows.state_norm.to_dict(), "action": windows.action_norm.to_dict()}
-    n_params = sum(p.numel() for p in params)
     say(f"resolved config of {out}:\n{describe({'policy': configs['policy'], 'train': configs['train']})}")
-    say(f"training {cfg.variant} ({n_params / 1e6:.2f}M parameters) on {len(windows)} windows of "
+    say(f"training {cfg.variant} ({run.n_params / 1e6:.2f}M parameters) on {len(windows)} windows of "
         f"{len(dataset)} episodes for {cfg.steps} steps, batch {cfg.batch_size}")  # fmt: skip
-
-    def save_state(step: int) -> None:
-        if world.is_main:  # the ranks hold identical weights; one writes them
-            tensors = {f"raw.{k}": v for k, v in policy.state_dict().items()}
-            tensors.update({f"ema.{k}": v for k, v in ema.state_dict().items()})
-            tensors.update(optimizer_tensors(opt))
-            save_checkpoint(out, tensors, pcfg, STATE_KIND, name="train_state",
-                            extra={"train_config": configs["train"], "step": step, "seconds": elapsed,
-                                   "sources": recorded_sources, "processes": world.size})  # fmt: skip
-        world.barrier()
-
     if "instruction" in pcfg.encoders:  # load MiniLM once, up front
-        policy.instructions(sorted({e["instruction"] for e in dataset.episodes}))
-    policy.train()
-    model = distributed.wrap_ddp(policy, dev, world)
-    log = JsonlLogger(out / "metrics.jsonl") if world.is_main else None
-    live = live_bar(world.is_main and not quiet)
+        run.policy.instructions(sorted({e["instruction"] for e in dataset.episodes}))
+    if not run.run(stop_at, quiet):
+        world.barrier()
+        return None
+    final = run.finish(len(dataset))
+    say(f"saved {out / 'model.json'} after {run.elapsed:.0f} s of training")
+    return _attach(final.eval(), sources)
 
-    def step_fn(step: int) -> dict:
-        nonlocal elapsed
-        t0 = time.perf_counter()
+
+def _check_saved(out: Path, what: str, kind: str, name: str, configs: dict, recorded: dict, source_info) -> tuple:
+    """Refuse a run directory whose ``name`` checkpoint was made with another config or other
+    System 2/3 runs (naming what differs); returns the checkpoint's tensors."""
+    tensors, saved_cfg, extra = load_checkpoint(out, kind, name=name)
+    saved = _trained_fields({"policy": saved_cfg, "train": extra.get("train_config")})
+    training.check_same_config(saved, _trained_fields(configs), out, what)
+    if source_info is not None and extra.get("sources", {}) != recorded:
+        raise ValueError(f"{out} holds {what} trained on other System 2/3 runs ({extra.get('sources')}); "
+                         "choose a new --out")  # fmt: skip
+    return tensors, extra
+
+
+class _PolicyRun:
+    """One ``train`` call's state: policy, EMA, optimiser, the step function and the checkpoints."""
+
+    def __init__(self, out, cfg, pcfg, windows, sources, dev, world, dtype, configs, recorded, say):
+        self.out, self.cfg, self.pcfg, self.windows, self.sources = out, cfg, pcfg, windows, sources
+        self.dev, self.world, self.dtype, self.configs, self.recorded, self.say = (
+            dev, world, dtype, configs, recorded, say)  # fmt: skip
+        self.source = CachedWindows(windows, cfg.condition_cache) if cfg.condition_cache else windows
+        self.rows = world.shard(cfg.batch_size)  # this rank's rows of each global batch (all rows for one process)
+        torch.manual_seed(cfg.seed)
+        self.policy = TriVLAPolicy(pcfg).to(dev)
+        self.policy.set_normalizers(windows.state_norm, windows.action_norm)
+        self.ema = training.EMA(
+            self.policy, cfg.ema_decay
+        )  # before the frozen sources are attached (they are not averaged)
+        _attach(self.policy, sources)
+        self.params = [p for p in self.policy.parameters() if p.requires_grad]
+        self.n_params = sum(p.numel() for p in self.params)
+        self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.start, self.elapsed = 0, 0.0
+
+    def resume(self, source_info) -> None:
+        """Continue from a partial checkpoint (raw and EMA weights, AdamW moments, step, time)."""
+        if not (self.out / "train_state.json").is_file():
+            return
+        tensors, extra = _check_saved(self.out, "a partial run", STATE_KIND, "train_state", self.configs,
+                                      self.recorded, source_info)  # fmt: skip
+        self.policy.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("raw.")})
+        self.start, self.elapsed = int(extra["step"]), float(extra["seconds"])
+        self.ema.load_state_dict({k[4:]: v.to(self.dev) for k, v in tensors.items() if k.startswith("ema.")},
+                                 steps=self.start)  # fmt: skip
+        training.load_optimizer_tensors(self.opt, tensors)
+        self.say(f"resuming {self.out} at step {self.start}")
+
+    def save_state(self, step: int) -> None:
+        if self.world.is_main:  # the ranks hold identical weights; one writes them
+            tensors = {f"raw.{k}": v for k, v in self.policy.state_dict().items()}
+            tensors.update({f"ema.{k}": v for k, v in self.ema.state_dict().items()})
+            tensors.update(training.optimizer_tensors(self.opt))
+            save_checkpoint(self.out, tensors, self.pcfg, STATE_KIND, name="train_state",
+                            extra={"train_config": self.configs["train"], "step": step, "seconds": self.elapsed,
+                                   "sources": self.recorded, "processes": self.world.size})  # fmt: skip
+        self.world.barrier()
+
+    def batch(self, step: int) -> dict:
+        """Step ``step``'s global batch (indices, cached draws, flow noise: functions of (seed,
+        step)), this rank's rows of it, on the device."""
+        cfg, rows, source = self.cfg, self.rows, self.source
         rng = np.random.default_rng(derive_seed(cfg.seed, "batch", step))
         indices = rng.integers(0, len(source), cfg.batch_size)[rows]  # the global batch, this rank's rows
         if isinstance(source, CachedWindows):  # one read per array, a random cached draw per window
@@ -447,57 +458,70 @@ def train(
             batch = source.batch(indices, picks)
         else:
             batch = _collate([source[int(i)] for i in indices])
-        draws = step_draws(pcfg, cfg.batch_size, derive_seed(cfg.seed, "noise", step))
+        draws = step_draws(self.pcfg, cfg.batch_size, derive_seed(cfg.seed, "noise", step))
         batch.update({k: v[rows] for k, v in draws.items()})
-        if world.size > 1:  # DDP averages gradients: divide by the global count / W (distributed.py)
+        if self.world.size > 1:  # DDP averages gradients: divide by the global count / W (distributed.py)
             m = batch.get("action_mask")
             local = batch["actions"][..., 0].numel() if m is None else m.sum()
-            count = world.all_sum(torch.as_tensor(local, dtype=torch.float64)) * batch["actions"].shape[-1]
-            batch["loss_denominator"] = float(count.clamp_min(1.0)) / world.size
-        batch = distributed.to_device(batch, dev)
-        set_lr(opt, lr_at(step, cfg))
-        with distributed.autocast(dev, dtype):
-            loss = model(batch)
-        opt.zero_grad(set_to_none=True)
+            count = self.world.all_sum(torch.as_tensor(local, dtype=torch.float64)) * batch["actions"].shape[-1]
+            batch["loss_denominator"] = float(count.clamp_min(1.0)) / self.world.size
+        return distributed.to_device(batch, self.dev)
+
+    def step(self, step: int) -> dict:
+        t0 = time.perf_counter()
+        batch = self.batch(step)
+        training.set_lr(self.opt, lr_at(step, self.cfg))
+        with distributed.autocast(self.dev, self.dtype):
+            loss = self.model(batch)
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
         check_finite(step + 1, loss, grad_norm, "train-policy")  # before the update; last checkpoint kept
-        opt.step()
-        ema.update(policy)
-        elapsed += time.perf_counter() - t0
-        return {"loss": world.all_sum(loss.detach().float()).item() / world.size}  # the global batch's loss
+        self.opt.step()
+        self.ema.update(self.policy)
+        self.elapsed += time.perf_counter() - t0
+        return {"loss": self.world.all_sum(loss.detach().float()).item() / self.world.size}  # the global batch's
 
-    def on_log(done: int, rows_: list[dict], rate: float) -> None:
-        if log is None:
-            return
-        row = dict(step=done, loss=float(np.mean([r["loss"] for r in rows_])), lr=lr_at(done - 1, cfg),
-                   seconds=elapsed, steps_per_s=rate)  # fmt: skip
-        log.log(**row)
-        if not quiet and not live:  # no live bar: print a line
-            say(f"step {done}/{cfg.steps}  loss {row['loss']:.4f}  lr {row['lr']:.2e}  "
-                f"{rate:.2f} steps/s  {elapsed:.0f} s")  # fmt: skip
+    def run(self, stop_at: int | None, quiet: bool) -> bool:
+        """Train from the start (or resume) step; False if ``stop_at`` stopped it first."""
+        self.policy.train()
+        self.model = distributed.wrap_ddp(self.policy, self.dev, self.world)
+        log = JsonlLogger(self.out / "metrics.jsonl") if self.world.is_main else None
+        live = training.live_bar(self.world.is_main and not quiet)
 
-    finished = run_steps(start, cfg.steps, step_fn, desc="train-policy", log_every=cfg.log_every, on_log=on_log,
-                         save_every=cfg.save_every, save=save_state, stop_at=stop_at,
-                         show=world.is_main and not quiet)  # fmt: skip
-    if log is not None:
-        log.close()
-    if not finished:
-        world.barrier()
-        return None
+        def on_log(done: int, rows_: list[dict], rate: float) -> None:
+            if log is None:
+                return
+            row = dict(step=done, loss=float(np.mean([r["loss"] for r in rows_])), lr=lr_at(done - 1, self.cfg),
+                       seconds=self.elapsed, steps_per_s=rate)  # fmt: skip
+            log.log(**row)
+            if not quiet and not live:  # no live bar: print a line
+                self.say(f"step {done}/{self.cfg.steps}  loss {row['loss']:.4f}  lr {row['lr']:.2e}  "
+                         f"{rate:.2f} steps/s  {self.elapsed:.0f} s")  # fmt: skip
 
-    final = TriVLAPolicy(pcfg).to(dev)
-    final.load_state_dict(ema.state_dict())
-    final.set_normalizers(windows.state_norm, windows.action_norm)
-    extra = {"normalization": norm, "train_config": configs["train"], "data": configs["data"], "steps": cfg.steps,
-             "train_seconds": elapsed, "weights": "ema", "windows": len(windows), "episodes": len(dataset),
-             "params": n_params, "sources": recorded_sources, "processes": world.size}  # fmt: skip
-    extra["threads"] = configs["threads"]
-    if world.is_main:
-        save_checkpoint(out, final.state_dict(), pcfg, CHECKPOINT_KIND, extra=extra)
-    world.barrier()
-    say(f"saved {out / 'model.json'} after {elapsed:.0f} s of training")
-    return _attach(final.eval(), sources)
+        cfg = self.cfg
+        finished = training.run_steps(self.start, cfg.steps, self.step, desc="train-policy", log_every=cfg.log_every,
+                                      on_log=on_log, save_every=cfg.save_every, save=self.save_state, stop_at=stop_at,
+                                      show=self.world.is_main and not quiet)  # fmt: skip
+        if log is not None:
+            log.close()
+        return finished
+
+    def finish(self, episodes: int) -> TriVLAPolicy:
+        """The EMA weights as the finished policy, saved as ``model`` with what made it."""
+        final = TriVLAPolicy(self.pcfg).to(self.dev)
+        final.load_state_dict(self.ema.state_dict())
+        final.set_normalizers(self.windows.state_norm, self.windows.action_norm)
+        norm = {"state": self.windows.state_norm.to_dict(), "action": self.windows.action_norm.to_dict()}
+        c = self.configs
+        extra = {"normalization": norm, "train_config": c["train"], "data": c["data"], "steps": self.cfg.steps,
+                 "train_seconds": self.elapsed, "weights": "ema", "windows": len(self.windows), "episodes": episodes,
+                 "params": self.n_params, "sources": self.recorded, "processes": self.world.size,
+                 "threads": c["threads"]}  # fmt: skip
+        if self.world.is_main:
+            save_checkpoint(self.out, final.state_dict(), self.pcfg, CHECKPOINT_KIND, extra=extra)
+        self.world.barrier()
+        return final
 
 
 def train_with_sources(
@@ -523,30 +547,15 @@ def train_with_sources(
        if complete and made from the same sources (path + config hash), data and windows;
     4. :func:`train` on the cache, recording the sources in the checkpoint's ``extra["sources"]``
        so that :func:`trivla_min.system1.policy.load_policy_with_sources` re-attaches them."""
-    from types import SimpleNamespace
-
-    need = [e for e in VARIANTS[cfg.variant] if e in ("video", "vlm")]
     given = {"video": video, "vlm": vlm}
-    missing = [k for k in need if given[k] is None]
-    if missing:
-        flags = " ".join(f"--{k} RUN" for k in missing)
-        raise ValueError(f"variant {cfg.variant!r} needs the frozen {', '.join(missing)} run(s): pass {flags}")
-    extra_runs = [k for k in ("video", "vlm") if given[k] is not None and k not in need]
-    if extra_runs:
-        raise ValueError(f"variant {cfg.variant!r} does not use {extra_runs}; drop --{' --'.join(extra_runs)}")
+    need = _frozen_runs(cfg.variant, given)
     dev = distributed.resolve_device(device)
     world = distributed.init(dev)
     opts = source_options or {}
     info = {k: source_identity(k, given[k], opts.get(k)) for k in need}
     sources = {k: load_source(k, given[k], device=dev, dtype=dtype, options=opts.get(k)) for k in need}
-    overrides = {**(policy_overrides or {})}
-    image_size = policy_config(cfg.preset, variant=cfg.variant, **overrides).image_size
-    inferred = source_overrides(**sources, image_size=image_size)
-    if "video_former" in inferred:
-        overrides["video_former"] = {**overrides.get("video_former", {}), **inferred["video_former"]}
-    if "vl_dim" in inferred:
-        overrides["vl_dim"] = inferred["vl_dim"]
-    pcfg = policy_config(cfg.preset, variant=cfg.variant, **overrides)
+    overrides = _sized_by_sources(cfg, sources, policy_overrides)
+    pcfg = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **overrides)
     dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
     check_trainable(dataset.spec, data)
     windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
@@ -557,12 +566,46 @@ def train_with_sources(
         meta.update(draws=cfg.cache_draws, seed=cfg.seed)
     quiet = quiet or not world.is_main
     _lock = DirLock(out, "train-policy") if world.is_main else None  # held through the cache and train()
+    _ensure_cache(cache, windows, meta, sources, cfg, dev, dtype, world, quiet)
+    cfg = dataclasses.replace(cfg, condition_cache=str(cache))
+    return train(data, out, cfg, overrides, sources=sources, quiet=quiet, stop_at=stop_at, source_info=info,
+                 device=dev, dtype=dtype)  # fmt: skip
+
+
+def _frozen_runs(variant: str, given: dict) -> list[str]:
+    """The System 2/3 kinds ``variant`` conditions on; an error names a missing or unused run."""
+    need = [e for e in VARIANTS[variant] if e in ("video", "vlm")]
+    missing = [k for k in need if given[k] is None]
+    if missing:
+        flags = " ".join(f"--{k} RUN" for k in missing)
+        raise ValueError(f"variant {variant!r} needs the frozen {', '.join(missing)} run(s): pass {flags}")
+    extra_runs = [k for k in ("video", "vlm") if given[k] is not None and k not in need]
+    if extra_runs:
+        raise ValueError(f"variant {variant!r} does not use {extra_runs}; drop --{' --'.join(extra_runs)}")
+    return need
+
+
+def _sized_by_sources(cfg: TrainConfig, sources: dict, policy_overrides: dict | None) -> dict:
+    """The policy overrides with the Video Former's T, C, H_p and vl_dim set from the loaded sources."""
+    overrides = {**(policy_overrides or {})}
+    image_size = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **overrides).image_size
+    inferred = source_overrides(**sources, image_size=image_size)
+    if "video_former" in inferred:
+        overrides["video_former"] = {**overrides.get("video_former", {}), **inferred["video_former"]}
+    if "vl_dim" in inferred:
+        overrides["vl_dim"] = inferred["vl_dim"]
+    return overrides
+
+
+def _ensure_cache(cache: Path, windows, meta: dict, sources: dict, cfg: TrainConfig, dev, dtype, world,
+                  quiet: bool) -> None:  # fmt: skip
+    """Reuse ``cache`` if it matches ``meta`` and the windows, else build it (rank 0; the others wait)."""
     if cache_matches(cache, windows, meta):
         if not quiet:
             print(f"reusing the condition cache {cache}", flush=True)
     elif world.is_main:  # one process builds it, the others wait (distributed.init's long timeout)
         if not quiet:
-            print(f"building the condition cache {cache} ({len(windows)} windows, {', '.join(need)})", flush=True)
+            print(f"building the condition cache {cache} ({len(windows)} windows, {', '.join(sources)})", flush=True)
         t0 = time.perf_counter()
         with distributed.autocast(dev, dtype):
             build_condition_cache(windows, SimpleNamespace(sources=sources), cache, meta=meta,
@@ -570,34 +613,18 @@ def train_with_sources(
         if not quiet:
             print(f"condition cache built in {time.perf_counter() - t0:.0f} s", flush=True)
     world.barrier()
-    cfg = TrainConfig(**{**config_to_dict(cfg), "condition_cache": str(cache)})
-    return train(data, out, cfg, overrides, sources=sources, quiet=quiet, stop_at=stop_at, source_info=info,
-                 device=dev, dtype=dtype)  # fmt: skip
-
-
-def read_json_roundtrip(obj):
-    """Configs as they read back from JSON (tuples become lists), so saved and new compare equal."""
-    import json
-
-    return json.loads(json.dumps(obj))
 
 
 def parse_source_options(items: list[str]) -> dict:
     """``["vlm.select_layer=12", "video.feature_blocks=[0,1]"]`` -> {kind: {key: value}}; a value is
     read as JSON when it parses (numbers, lists, null), else kept as a string."""
-    import json
-
     out: dict = {}
     for item in items:
-        key, sep, value = item.partition("=")
+        key = item.partition("=")[0]
         kind, dot, name = key.partition(".")
-        if not sep or not dot or kind not in ("video", "vlm") or not name:
+        if "=" not in item or not dot or kind not in ("video", "vlm") or not name:
             raise ValueError(f"--source-option {item!r}: expected video.KEY=VALUE or vlm.KEY=VALUE")
-        try:
-            value = json.loads(value)
-        except ValueError:
-            pass
-        out.setdefault(kind, {})[name] = value
+        out.setdefault(kind, {})[name] = parse_assignments([item], flag="--source-option")[key.strip()]
     return out
 
 
@@ -611,7 +638,7 @@ def resolve_assignments(cfg: TrainConfig, assignments: dict) -> tuple[TrainConfi
             raise ValueError(f"--set {key}: expected train.FIELD=VALUE or policy.FIELD=VALUE")
         (train_set if head == "train" else policy_set)[rest] = value
     cfg = apply_overrides(cfg, train_set)
-    base = policy_config(cfg.preset, variant=cfg.variant)
+    base = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant)
     changed = apply_overrides(base, policy_set)
     return cfg, {f.name: getattr(changed, f.name) for f in dataclasses.fields(changed)
                  if getattr(changed, f.name) != getattr(base, f.name)}  # fmt: skip
@@ -627,7 +654,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min train-policy", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, type=Path, help="dataset directory (data_tools.make_demos)")
     p.add_argument("--out", required=True, type=Path, help="run directory (created, resumed or loaded)")
-    p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_PRESETS))
+    p.add_argument("--preset", default="cpu", choices=sorted(TrainConfig.PRESETS))
     p.add_argument("--variant", default="policy_only", choices=sorted(VARIANTS))
     p.add_argument("--fraction", type=float, help="fraction of the episodes of each task to train on")
     p.add_argument("--steps", type=int)
@@ -656,7 +683,7 @@ def main(argv: list[str] | None = None) -> int:
     given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr, cache_draws=args.cache_draws)
     overrides = {k: v for k, v in given.items() if v is not None}
     try:
-        cfg = train_config(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed, **overrides)
+        cfg = TrainConfig.preset(args.preset, variant=args.variant, fraction=args.fraction, seed=args.seed, **overrides)
         cfg, policy_overrides = resolve_assignments(cfg, parse_assignments(args.assignments))
         run = dict(device=distributed.resolve_device(args.device), dtype=args.dtype, policy_overrides=policy_overrides)
         if cfg.variant == "policy_only":

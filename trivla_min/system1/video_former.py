@@ -7,7 +7,11 @@ Given F_p^static, F_p^wrist (B, T, C, H_p, W_p) each, and learnable queries Q (T
         Q[i] = Q[i] + Attn_spatial(Q[i], keys/values = [X_i ; Q[i]])     per frame i, as VPP does
         Q[:, l] = Q[:, l] + Attn_temporal(Q[:, l] + P_time)           per query index l, over T frames
         Q = Q + FF(Q)
-    Q_p = LN(Q) flattened                                            (B, T * L, D)
+    Q_p = W_out LN(Q) flattened                                      (B, T * L, D_out)
+
+W_out projects to the policy's conditioning width D_out when it differs from the Video
+Former's own D (the paper preset: VPP's width 384 feeding GR00T's 1536); otherwise it is the
+identity.
 
 All sublayers are pre-LayerNorm residual blocks. The spatial attention of each frame's queries
 sees only that frame's tokens of both views (plus the queries themselves); mixing across time
@@ -17,14 +21,17 @@ happens in the temporal attention. VPP: width 384, 6 layers, 16 frames x 14 quer
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.config import Presets, check_positive
+
 
 @dataclass
-class VideoFormerConfig:
+class VideoFormerConfig(Presets):
     """Sizes of the Video Former (VPP's in the paper preset)."""
 
     feature_channels: int = 64  # C of F_p (sum of the collected up-block widths of System 3)
@@ -36,28 +43,21 @@ class VideoFormerConfig:
     layers: int = 2  # 2-core CPU, one thread: 4 layers x 8 frames x 4 queries = 7.8 ms; 2 x 4 for ~3 ms
     views: int = 2  # static + wrist
     ff_mult: int = 4
+    out_dim: int | None = None  # width of Q_p: the policy's D (None: the Video Former's own width)
+
+    PRESETS: ClassVar[dict] = {
+        "tiny": dict(feature_channels=8, feature_size=4, frames=2, queries=2, width=32, heads=2, layers=1),
+        "cpu": dict(),
+        "paper": dict(feature_channels=2560, feature_size=16, frames=16, queries=14, width=384, heads=8, layers=6),
+    }
 
     def __post_init__(self):
-        for name in ("feature_channels", "feature_size", "frames", "queries", "width", "heads", "layers", "views",
-                     "ff_mult"):  # fmt: skip
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"VideoFormerConfig.{name} must be a positive int, got {v!r}")
+        if self.out_dim is None:
+            self.out_dim = self.width
+        names = ("feature_channels", "feature_size", "frames", "queries", "width", "heads", "layers", "views")
+        check_positive(self, *names, "ff_mult", "out_dim")
         if self.width % self.heads:
             raise ValueError(f"VideoFormerConfig.width {self.width} is not divisible by heads {self.heads}")
-
-
-VIDEO_FORMER_PRESETS = {
-    "tiny": dict(feature_channels=8, feature_size=4, frames=2, queries=2, width=32, heads=2, layers=1),
-    "cpu": dict(),
-    "paper": dict(feature_channels=2560, feature_size=16, frames=16, queries=14, width=384, heads=8, layers=6),
-}
-
-
-def video_former_config(preset: str = "cpu", **overrides) -> VideoFormerConfig:
-    if preset not in VIDEO_FORMER_PRESETS:
-        raise KeyError(f"unknown Video Former preset {preset!r}; presets: {sorted(VIDEO_FORMER_PRESETS)}")
-    return VideoFormerConfig(**{**VIDEO_FORMER_PRESETS[preset], **overrides})
 
 
 class _MHA(nn.Module):
@@ -101,7 +101,7 @@ class VideoFormerLayer(nn.Module):
 
 
 class VideoFormer(nn.Module):
-    """(F_p^static, F_p^wrist) each (B, T, C, H_p, W_p) -> Q_p (B, T * L, D)."""
+    """(F_p^static, F_p^wrist) each (B, T, C, H_p, W_p) -> Q_p (B, T * L, D_out)."""
 
     def __init__(self, cfg: VideoFormerConfig):
         super().__init__()
@@ -113,6 +113,7 @@ class VideoFormer(nn.Module):
         self.queries = nn.Parameter(torch.randn(1, cfg.frames, cfg.queries, d) * 0.02)  # Q[T, L, D]
         self.layers = nn.ModuleList([VideoFormerLayer(cfg) for _ in range(cfg.layers)])
         self.norm = nn.LayerNorm(d)
+        self.out = nn.Identity() if cfg.out_dim == d else nn.Linear(d, cfg.out_dim)
 
     def _check(self, f: torch.Tensor, name: str) -> None:
         c = self.cfg
@@ -132,4 +133,4 @@ class VideoFormer(nn.Module):
         q = self.queries.expand(b, -1, -1, -1)  # (B, T, L, D)
         for layer in self.layers:
             q = layer(q, x, self.time_pos)
-        return self.norm(q).reshape(b, -1, self.cfg.width)  # (B, T * L, D)
+        return self.out(self.norm(q)).reshape(b, -1, self.cfg.out_dim)  # (B, T * L, D_out)

@@ -31,30 +31,23 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core import training
 from trivla_min.core.checkpoints import verify_if_shipped
-from trivla_min.core.config import apply_overrides, describe, parse_assignments
+from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.distributed import add_runtime_args, autocast, init, resolve_device, wrap_ddp
 from trivla_min.core.images import random_shift
-from trivla_min.core.training import (
-    check_same_config,
-    load_optimizer_tensors,
-    optimizer_tensors,
-    run_steps,
-    set_lr,
-    warmup_cosine,
-)
 from trivla_min.core.utils import (
     DirLock,
     JsonlLogger,
     atomic_write_json,
     check_finite,
-    config_from_dict,
     config_to_dict,
     load_checkpoint,
     save_checkpoint,
@@ -69,7 +62,7 @@ KIND = "system2-vlm"
 
 
 @dataclass
-class VLMTrainConfig:
+class VLMTrainConfig(Presets):
     """Pretraining settings; ``vlm`` holds the resolved VLMConfig as a dict."""
 
     vlm_preset: str = "cpu"  # VLMConfig preset the run starts from
@@ -86,41 +79,38 @@ class VLMTrainConfig:
     eval_frames: int = 400  # held-out frames used for retrieval during training (all at the end)
     seed: int = 0
 
+    PRESETS: ClassVar[dict] = {
+        "tiny": dict(vlm_preset="tiny", steps=6, batch_size=8, warmup=2, eval_every=3, save_every=3,
+                     eval_frames=32),
+        "cpu": dict(),
+        "cpu64": dict(vlm_preset="cpu64"),
+        # the corpus pretraining of System 2 (trivla-min pretrain): 47 tasks, so more steps
+        "fast": dict(vlm_preset="fast", steps=2000, heldout_fraction=0.1, eval_every=250, save_every=250),
+        "paper": dict(vlm_preset="paper", steps=20000, batch_size=256, lr=3e-4),
+    }  # fmt: skip
+
     def __post_init__(self):
-        for name in ("steps", "batch_size", "eval_every", "save_every", "eval_frames"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"VLMTrainConfig.{name} must be a positive int, got {v!r}")
+        check_positive(self, "steps", "batch_size", "eval_every", "save_every", "eval_frames")
         if self.batch_size < 2:
             raise ValueError(f"batch_size must be >= 2 for a contrastive loss, got {self.batch_size}")
         if not 0 < self.heldout_fraction < 1:
             raise ValueError(f"heldout_fraction must be in (0, 1), got {self.heldout_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> VLMTrainConfig:
-        presets = {
-            "tiny": dict(vlm_preset="tiny", steps=6, batch_size=8, warmup=2, eval_every=3, save_every=3,
-                         eval_frames=32),
-            "cpu": dict(),
-            "cpu64": dict(vlm_preset="cpu64"),
-            # the corpus pretraining of System 2 (trivla-min pretrain): 47 tasks, so more steps
-            "fast": dict(vlm_preset="fast", steps=2000, heldout_fraction=0.1, eval_every=250, save_every=250),
-            "paper": dict(vlm_preset="paper", steps=20000, batch_size=256, lr=3e-4),
-        }  # fmt: skip
-        if name not in presets:
-            raise ValueError(f"unknown train-vlm preset {name!r}; choose from {sorted(presets)}")
-        return cls(**{**presets[name], **overrides}).resolve()
+        if self.vlm_preset not in VLMConfig.PRESETS:
+            raise ValueError(f"VLMTrainConfig.vlm_preset must be one of {sorted(VLMConfig.PRESETS)}, "
+                             f"got {self.vlm_preset!r}")  # fmt: skip
+        self.resolve()
 
     def resolve(self, **vlm_overrides) -> VLMTrainConfig:
+        """``vlm`` completed from ``vlm_preset`` (and ``vlm_overrides``) and checked by VLMConfig."""
         base = config_to_dict(VLMConfig.preset(self.vlm_preset))
         self.vlm = config_to_dict(VLMConfig(**{**base, **self.vlm, **vlm_overrides}))
         self.vlm["views"] = list(self.vlm["views"])
         return self
 
     def vlm_config(self) -> VLMConfig:
-        return config_from_dict(VLMConfig, self.vlm)
+        return VLMConfig.from_dict(self.vlm)
 
 
 class SigLIPHead(nn.Module):
@@ -372,7 +362,7 @@ class _SigLIPLogits(nn.Module):
 
 def lr_at(step: int, cfg: VLMTrainConfig) -> float:
     """Linear warm-up to cfg.lr, then cosine decay to 0 at cfg.steps."""
-    return warmup_cosine(step, cfg.steps, cfg.lr, cfg.warmup, floor=0.0)
+    return training.warmup_cosine(step, cfg.steps, cfg.lr, cfg.warmup, floor=0.0)
 
 
 def train(
@@ -401,111 +391,151 @@ def train(
 
     dev = resolve_device(device)
     world = init(dev)
-    rows = world.shard(cfg.batch_size)  # this rank's rows of each global batch (all rows for one process)
-    say = print if world.is_main else (lambda *a, **k: None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _lock = DirLock(out_dir, "train-vlm") if world.is_main else None  # one writer per run directory
     seed_everything(cfg.seed)
-    vcfg = cfg.vlm_config()
     if world.is_main:
         atomic_write_json(out_dir / "config.json", {"train": config_to_dict(cfg), "data": str(data_dir)})
     check_trainable(read_spec(data_dir), data_dir)
-    train_f, held_f = load_frames(data_dir, cfg.heldout_fraction, vcfg.image_size)
-    vlm, head = VLM(vcfg).to(dev), SigLIPHead(vcfg.lm_width).to(dev)
-    params = _trainable(vlm, head)
-    scalars = {"head.log_t", "head.bias"}  # temperature and bias: a faster rate (they start far from their optimum)
-    decay = [p for n, p in params.items() if p.ndim >= 2]
-    no_decay = [p for n, p in params.items() if p.ndim < 2 and n not in scalars]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay, "scale": 1.0},
-                             {"params": no_decay, "weight_decay": 0.0, "scale": 1.0},
-                             {"params": [params[n] for n in sorted(scalars)], "weight_decay": 0.0, "scale": 20.0}],
-                            lr=cfg.lr)  # fmt: skip
-    start = 0
-    gen, rng = torch.Generator().manual_seed(cfg.seed * 1000), np.random.default_rng(cfg.seed * 1000)
-    if (out_dir / "partial.json").is_file():
+    run = _VLMRun(data_dir, cfg, out_dir, dev, world, dtype)
+    run.resume()
+    world.barrier()  # every rank has read the run directory before rank 0 writes to it
+    run.prepare()
+    finished = training.run_steps(run.start, cfg.steps, run.step, desc="train-vlm", log_every=log_every,
+                                  on_log=run.on_log, save_every=cfg.save_every, save=run.save, stop_at=stop_at,
+                                  show=world.is_main)  # fmt: skip
+    if not finished:
+        if run.logger is not None:
+            run.logger.close()
+        world.barrier()
+        return None
+    return run.finish()
+
+
+class _VLMRun:
+    """One ``train`` call's state: frames, VLM and head, optimiser, random streams, log."""
+
+    def __init__(self, data_dir, cfg: VLMTrainConfig, out_dir: Path, dev, world, dtype: str):
+        self.data_dir, self.cfg, self.out_dir, self.dev, self.world, self.dtype = (
+            data_dir,
+            cfg,
+            out_dir,
+            dev,
+            world,
+            dtype,
+        )
+        self.rows = world.shard(cfg.batch_size)  # this rank's rows of each global batch (all rows for one process)
+        self.say = print if world.is_main else (lambda *a, **k: None)
+        vcfg = cfg.vlm_config()
+        self.train_f, self.held_f = load_frames(data_dir, cfg.heldout_fraction, vcfg.image_size)
+        self.vlm, self.head = VLM(vcfg).to(dev), SigLIPHead(vcfg.lm_width).to(dev)
+        self.params = params = _trainable(self.vlm, self.head)
+        scalars = {"head.log_t", "head.bias"}  # temperature and bias: a faster rate (they start far from their optimum)
+        decay = [p for n, p in params.items() if p.ndim >= 2]
+        no_decay = [p for n, p in params.items() if p.ndim < 2 and n not in scalars]
+        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay, "scale": 1.0},
+                                      {"params": no_decay, "weight_decay": 0.0, "scale": 1.0},
+                                      {"params": [params[n] for n in sorted(scalars)], "weight_decay": 0.0,
+                                       "scale": 20.0}], lr=cfg.lr)  # fmt: skip
+        self.start = 0
+        self.gen, self.rng = torch.Generator().manual_seed(cfg.seed * 1000), np.random.default_rng(cfg.seed * 1000)
+
+    def resume(self) -> None:
+        """Continue from ``partial.*``: weights, AdamW moments, step and both random streams."""
+        out_dir = self.out_dir
+        if not (out_dir / "partial.json").is_file():
+            return
         sd, saved_cfg, extra = load_checkpoint(out_dir, KIND, name="partial")
-        check_same_config(saved_cfg, config_to_dict(cfg), out_dir, "a partial System 2 run")
+        saved = as_saved(VLMTrainConfig.from_dict(saved_cfg))
+        training.check_same_config(saved, as_saved(self.cfg), out_dir, "a partial System 2 run")
         if "rng" not in extra or "rng.torch" not in sd:
             raise ValueError(f"{out_dir} holds a partial run without its random streams (an older version): "
                              "delete partial.* to start again")  # fmt: skip
-        _load_state(vlm, head, sd)
-        load_optimizer_tensors(opt, sd)
-        start = int(extra["step"])
-        rng.bit_generator.state = extra["rng"]  # the streams exactly where the interrupted run left them
-        gen.set_state(sd["rng.torch"].to(torch.uint8))
-        say(f"resuming {out_dir} from step {start}")
-    world.barrier()  # every rank has read the run directory before rank 0 writes to it
-    bank = ClauseBank(vlm, train_f.tasks) if vcfg.freeze_lm else None  # frozen LM: clause embeddings once
-    all_labels = ClauseBank.labels(bank or ClauseBank(vlm, train_f.tasks), train_f.facts)
-    model = wrap_ddp(_SigLIPLogits(vlm, head, train_f.tasks, bank), dev, world)
-    eval_sub = held_f.subset(np.random.default_rng(cfg.seed).permutation(len(held_f))[: cfg.eval_frames])
-    vlm.train()
-    logger = JsonlLogger(out_dir / "metrics.jsonl") if world.is_main else None
-    t0 = time.perf_counter()
+        _load_state(self.vlm, self.head, sd)
+        training.load_optimizer_tensors(self.opt, sd)
+        self.start = int(extra["step"])
+        self.rng.bit_generator.state = extra["rng"]  # the streams exactly where the interrupted run left them
+        self.gen.set_state(sd["rng.torch"].to(torch.uint8))
+        self.say(f"resuming {out_dir} from step {self.start}")
 
-    def step_fn(step: int) -> dict:
-        idx = torch.as_tensor(rng.choice(len(train_f), cfg.batch_size, replace=False))
-        s = random_shift_vlm(train_f.static[idx], cfg.shift, gen)[rows]  # the global batch's draws, this rank's rows
-        w = random_shift_vlm(train_f.wrist[idx], cfg.shift, gen)[rows]
+    def prepare(self) -> None:
+        """Clause labels (embeddings once, for a frozen LM), the DDP-wrapped logits, the log."""
+        cfg, train_f, vcfg = self.cfg, self.train_f, self.vlm.cfg
+        bank = ClauseBank(self.vlm, train_f.tasks) if vcfg.freeze_lm else None  # frozen LM: clause embeddings once
+        self.all_labels = ClauseBank.labels(bank or ClauseBank(self.vlm, train_f.tasks), train_f.facts)
+        self.model = wrap_ddp(_SigLIPLogits(self.vlm, self.head, train_f.tasks, bank), self.dev, self.world)
+        perm = np.random.default_rng(cfg.seed).permutation(len(self.held_f))
+        self.eval_sub = self.held_f.subset(perm[: cfg.eval_frames])
+        self.vlm.train()
+        self.logger = JsonlLogger(self.out_dir / "metrics.jsonl") if self.world.is_main else None
+        self.t0 = time.perf_counter()
+
+    def step(self, step: int) -> dict:
+        cfg, train_f, rows, dev = self.cfg, self.train_f, self.rows, self.dev
+        idx = torch.as_tensor(self.rng.choice(len(train_f), cfg.batch_size, replace=False))
+        s = random_shift_vlm(train_f.static[idx], cfg.shift, self.gen)[rows]  # the global batch's draws, this rank's
+        w = random_shift_vlm(train_f.wrist[idx], cfg.shift, self.gen)[rows]
         idx = idx[rows]
-        with autocast(dev, dtype):
-            logits = model(s, w, torch.as_tensor(train_f.task)[idx].to(dev))
-        losses = {f: siglip_loss(lg, F.one_hot(all_labels[f][idx], lg.shape[1]).bool().to(dev))
+        with autocast(dev, self.dtype):
+            logits = self.model(s, w, torch.as_tensor(train_f.task)[idx].to(dev))
+        losses = {f: siglip_loss(lg, F.one_hot(self.all_labels[f][idx], lg.shape[1]).bool().to(dev))
                   for f, lg in zip(C.CLAUSE_FACTS, logits)}  # fmt: skip
         loss = sum(losses.values())
-        set_lr(opt, lr_at(step, cfg))  # each group at its scale
-        opt.zero_grad(set_to_none=True)
+        training.set_lr(self.opt, lr_at(step, cfg))  # each group at its scale
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(list(params.values()), 1.0)
+        grad_norm = torch.nn.utils.clip_grad_norm_(list(self.params.values()), 1.0)
         check_finite(step + 1, loss, grad_norm, "train-vlm")  # before the update; last checkpoint kept
-        opt.step()
+        self.opt.step()
+        world = self.world
         both = world.all_sum(torch.stack([loss.detach(), *(v.detach() for v in losses.values())])) / world.size
         row = {"loss": float(both[0]), **{f"loss_{f}": float(v) for f, v in zip(losses, both[1:])}}  # global batch
         done = step + 1
         if world.is_main and done % cfg.eval_every == 0 and done < cfg.steps:  # rank 0 alone evaluates
-            metrics = retrieval(vlm, head, eval_sub)
-            logger.log(step=done, split="heldout_subset", **metrics)
+            metrics = retrieval(self.vlm, self.head, self.eval_sub)
+            self.logger.log(step=done, split="heldout_subset", **metrics)
             print(f"step {done}: loss {row['loss']:.3f} held-out top1 {metrics['top1']:.3f} "
                   f"task {metrics['fact_task']:.3f}")  # fmt: skip
         return row
 
-    def on_log(done: int, rows_: list[dict], rate: float) -> None:
-        if logger is not None:
+    def on_log(self, done: int, rows_: list[dict], rate: float) -> None:
+        if self.logger is not None:
             mean = {k: float(np.mean([r[k] for r in rows_])) for k in rows_[0]}
-            logger.log(step=done, lr=lr_at(done - 1, cfg), elapsed_s=time.perf_counter() - t0, **mean)
+            self.logger.log(step=done, lr=lr_at(done - 1, self.cfg), elapsed_s=time.perf_counter() - self.t0, **mean)
 
-    def save(done: int) -> None:
-        if world.is_main:  # the ranks hold identical weights and streams; one writes them
-            sd = {**_state(vlm, head), **optimizer_tensors(opt), "rng.torch": gen.get_state()}
-            save_checkpoint(out_dir, sd, cfg, KIND, extra={"step": done, "rng": rng.bit_generator.state},
+    def save(self, done: int) -> None:
+        if self.world.is_main:  # the ranks hold identical weights and streams; one writes them
+            sd = {
+                **_state(self.vlm, self.head),
+                **training.optimizer_tensors(self.opt),
+                "rng.torch": self.gen.get_state(),
+            }
+            save_checkpoint(self.out_dir, sd, self.cfg, KIND, extra={"step": done, "rng": self.rng.bit_generator.state},
                             name="partial")  # fmt: skip
-        world.barrier()
+        self.world.barrier()
 
-    finished = run_steps(start, cfg.steps, step_fn, desc="train-vlm", log_every=log_every, on_log=on_log,
-                         save_every=cfg.save_every, save=save, stop_at=stop_at, show=world.is_main)  # fmt: skip
-    if not finished:
-        if logger is not None:
-            logger.close()
+    def finish(self) -> tuple[VLM, SigLIPHead, dict]:
+        """Rank 0: the held-out retrieval, the finished checkpoint, the partial one removed."""
+        vlm, head, held_f, out_dir, world = self.vlm, self.head, self.held_f, self.out_dir, self.world
+        vlm.eval()
+        if not world.is_main:  # the other ranks: rank 0 evaluates and writes the run directory
+            world.barrier()
+            return vlm, head, {}
+        metrics = retrieval(vlm, head, held_f)
+        metrics["train_seconds"] = time.perf_counter() - self.t0
+        metrics["threads"] = torch.get_num_threads()
+        metrics["train_frames"], metrics["heldout_episodes"] = len(self.train_f), len(set(held_f.episode.tolist()))
+        self.logger.log(step=self.cfg.steps, split="heldout", **metrics)
+        self.logger.close()
+        extra = {"finished": True, "step": self.cfg.steps, "data": str(self.data_dir), "heldout": metrics,
+                 "threads": torch.get_num_threads()}  # fmt: skip
+        save_checkpoint(out_dir, _state(vlm, head), self.cfg, KIND, extra=extra)
+        atomic_write_json(out_dir / "retrieval.json", metrics)
+        for p in (out_dir / "partial.json", out_dir / "partial.safetensors"):
+            p.unlink(missing_ok=True)
         world.barrier()
-        return None
-    vlm.eval()
-    if not world.is_main:  # the other ranks: rank 0 evaluates and writes the run directory
-        world.barrier()
-        return vlm, head, {}
-    metrics = retrieval(vlm, head, held_f)
-    metrics["train_seconds"] = time.perf_counter() - t0
-    metrics["threads"] = torch.get_num_threads()
-    metrics["train_frames"], metrics["heldout_episodes"] = len(train_f), len(set(held_f.episode.tolist()))
-    logger.log(step=cfg.steps, split="heldout", **metrics)
-    logger.close()
-    save_checkpoint(out_dir, _state(vlm, head), cfg, KIND, extra={"finished": True, "step": cfg.steps,
-                    "data": str(data_dir), "heldout": metrics, "threads": torch.get_num_threads()})  # fmt: skip
-    atomic_write_json(out_dir / "retrieval.json", metrics)
-    for p in (out_dir / "partial.json", out_dir / "partial.safetensors"):
-        p.unlink(missing_ok=True)
-    world.barrier()
-    return vlm, head, metrics
+        return vlm, head, metrics
 
 
 def load_vlm(out_dir) -> tuple[VLM, SigLIPHead, dict]:
@@ -513,7 +543,7 @@ def load_vlm(out_dir) -> tuple[VLM, SigLIPHead, dict]:
     MANIFEST.json first): (vlm in eval mode, head, extra with held-out metrics)."""
     verify_if_shipped(out_dir)
     sd, cfg_d, extra = load_checkpoint(out_dir, KIND)
-    cfg = config_from_dict(VLMTrainConfig, cfg_d)
+    cfg = VLMTrainConfig.from_dict(cfg_d)
     vlm, head = VLM(cfg.vlm_config()), SigLIPHead(cfg.vlm_config().lm_width)
     _load_state(vlm, head, sd)
     return vlm.eval(), head.eval(), extra
@@ -530,10 +560,14 @@ def train_or_load_vlm(
     out_dir = Path(out_dir or Path("runs") / f"vlm_{preset}")
     if (out_dir / "model.json").is_file():
         _, saved_cfg, extra = load_checkpoint(out_dir, KIND)
-        if saved_cfg == config_to_dict(cfg) and extra.get("finished") and extra.get("data") == str(data_dir):
-            vlm, _, extra = load_vlm(out_dir)
-            return vlm, extra
-        print(f"{out_dir} holds a different VLM run: retraining")
+        training.check_same_config(
+            as_saved(VLMTrainConfig.from_dict(saved_cfg)), as_saved(cfg), out_dir, "a System 2 model"
+        )
+        if extra.get("data") != str(data_dir):
+            raise ValueError(f"{out_dir} holds a System 2 model trained on {extra.get('data')}, not {data_dir}; "
+                             "choose a new --out")  # fmt: skip
+        vlm, _, extra = load_vlm(out_dir)
+        return vlm, extra
     vlm, _, metrics = train(data_dir, cfg, out_dir)
     return vlm.eval(), {"finished": True, "heldout": metrics}
 
@@ -569,9 +603,15 @@ def main(argv: list[str] | None = None) -> int:
         (out / "model.json").unlink(missing_ok=True)  # missing_ok: under torchrun every rank unlinks
     if (out / "model.json").is_file():
         _, saved, extra = load_checkpoint(out, KIND)
-        if saved == config_to_dict(cfg) and extra.get("finished"):
-            print(f"{out} already holds this finished run; held-out retrieval: {extra['heldout']}")
-            return 0
+        try:
+            training.check_same_config(
+                as_saved(VLMTrainConfig.from_dict(saved)), as_saved(cfg), out, "a finished System 2 run"
+            )
+        except ValueError as e:
+            print(f"error: {e} (or pass --force to retrain it)", file=sys.stderr)
+            return 2
+        print(f"{out} already holds this finished run; held-out retrieval: {extra['heldout']}")
+        return 0
     try:
         device = resolve_device(a.device)
     except ValueError as e:

@@ -31,10 +31,12 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
 
+from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.images import to_unit_range
 from trivla_min.core.text import load_minilm, load_tokenizer
 
@@ -47,7 +49,7 @@ LM_KINDS = ("minilm", "tiny", "scratch")
 
 
 @dataclass
-class VLMConfig:
+class VLMConfig(Presets):
     """System 2's sizes. Paper values (Eagle-2 in GR00T N1) in brackets."""
 
     image_size: int = 64  # H = W of each view [224]; the demos are 64 px
@@ -66,11 +68,27 @@ class VLMConfig:
     max_text_tokens: int = 24  # instruction word pieces kept (the longest instruction has 15)
     views: tuple = ("static", "wrist")  # view names, in sequence order
 
+    PRESETS: ClassVar[dict] = {
+        # tests: 64 px, patch 16 -> 4x4 patches -> 4 tokens per view, a random 2-layer BERT of width 32
+        "tiny": dict(image_size=64, patch_size=16, vit_width=32, vit_layers=1, vit_heads=2, lm="tiny",
+                     lm_width=32, lm_layers=2, lm_heads=2, select_layer=1),
+        # chapters: 64 px, patch 8 -> 64 patches -> 16 tokens per view, frozen MiniLM cut at 3 of 6.
+        # 16 rather than the paper's 64 tokens: measured latency (docs/SYSTEM2.md)
+        "cpu": dict(),
+        # the paper's 64 tokens per view at 64 px (patch 4 -> 16x16 patches -> 64 tokens)
+        "cpu64": dict(patch_size=4),
+        # sized for the full system's 28 ms chunk budget (docs/SYSTEM2.md, "The fast preset"):
+        # a 2-layer ViT of width 96 and MiniLM cut at layer 2 of 6 (the cpu preset's layer 3
+        # costs ~4 ms more per chunk); pretrained on the 47-task corpus (trivla-min pretrain)
+        "fast": dict(vit_width=96, vit_layers=2, select_layer=2),
+        # Eagle-2's vision side: SigLIP so400m at 224 px, patch 14 -> 64 tokens; MiniLM as the LM
+        # (the full-size LM path is the SmolVLM/Idefics3 adapter in trivla_min.system2.vlm_hf)
+        "paper": dict(image_size=224, patch_size=14, vit_width=1152, vit_layers=27, vit_heads=16,
+                      vit_mlp_ratio=4304 / 1152),
+    }  # fmt: skip
+
     def __post_init__(self):
-        for name in ("image_size", "patch_size", "vit_width", "vit_layers", "vit_heads", "shuffle", "lm_width"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"VLMConfig.{name} must be a positive int, got {v!r}")
+        check_positive(self, "image_size", "patch_size", "vit_width", "vit_layers", "vit_heads", "shuffle", "lm_width")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         grid = self.image_size // self.patch_size
@@ -106,30 +124,6 @@ class VLMConfig:
     def num_image_tokens(self) -> int:
         """Image tokens plus one marker per view."""
         return len(self.views) * (self.tokens_per_view + 1)
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> VLMConfig:
-        presets = {
-            # tests: 64 px, patch 16 -> 4x4 patches -> 4 tokens per view, a random 2-layer BERT of width 32
-            "tiny": dict(image_size=64, patch_size=16, vit_width=32, vit_layers=1, vit_heads=2, lm="tiny",
-                         lm_width=32, lm_layers=2, lm_heads=2, select_layer=1),
-            # chapters: 64 px, patch 8 -> 64 patches -> 16 tokens per view, frozen MiniLM cut at 3 of 6.
-            # 16 rather than the paper's 64 tokens: measured latency (docs/SYSTEM2.md)
-            "cpu": dict(),
-            # the paper's 64 tokens per view at 64 px (patch 4 -> 16x16 patches -> 64 tokens)
-            "cpu64": dict(patch_size=4),
-            # sized for the full system's 28 ms chunk budget (docs/SYSTEM2.md, "The fast preset"):
-            # a 2-layer ViT of width 96 and MiniLM cut at layer 2 of 6 (the cpu preset's layer 3
-            # costs ~4 ms more per chunk); pretrained on the 47-task corpus (trivla-min pretrain)
-            "fast": dict(vit_width=96, vit_layers=2, select_layer=2),
-            # Eagle-2's vision side: SigLIP so400m at 224 px, patch 14 -> 64 tokens; MiniLM as the LM
-            # (the full-size LM path is the SmolVLM/Idefics3 adapter in trivla_min.system2.vlm_hf)
-            "paper": dict(image_size=224, patch_size=14, vit_width=1152, vit_layers=27, vit_heads=16,
-                          vit_mlp_ratio=4304 / 1152),
-        }  # fmt: skip
-        if name not in presets:
-            raise ValueError(f"unknown VLM preset {name!r}; choose from {sorted(presets)}")
-        return cls(**{**presets[name], **overrides})
 
 
 # ---------------------------------------------------------------------------------------------

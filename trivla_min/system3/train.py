@@ -23,31 +23,24 @@ command on a finished run loads it; on a partial run it resumes.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import io
-import json
 import math
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from trivla_min.core import training
 from trivla_min.core.checkpoints import verify_if_shipped
-from trivla_min.core.config import apply_overrides, describe, parse_assignments
+from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.distributed import add_runtime_args, autocast, init, resolve_device, world, wrap_ddp
 from trivla_min.core.images import to_uint8
-from trivla_min.core.training import (
-    check_same_config,
-    load_optimizer_tensors,
-    optimizer_tensors,
-    run_steps,
-    set_lr,
-    warmup_cosine,
-)
 from trivla_min.core.utils import (
     DirLock,
     JsonlLogger,
@@ -65,10 +58,86 @@ from trivla_min.data.dataset import VIEWS, DemoDataset, check_trainable
 from trivla_min.data.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.system3.latency import measure
 from trivla_min.system3.probes import run_probes
-from trivla_min.system3.video import VideoConfig, VideoModel, diffusion_loss, psnr
-from trivla_min.system3.video import preset as video_preset
+from trivla_min.system3.video import TRAINING_KEYS, VideoConfig, VideoModel, diffusion_loss, psnr
 
 KIND = "trivla-video"
+
+
+@dataclass
+class VideoTrainConfig(Presets):
+    """How System 3 is trained (saved with the run); ``video`` holds the resolved
+    :class:`VideoConfig` of the model it trains (preset ``video_preset`` with any changes), as a
+    dict so that ``--set video.unet.feature_size=8`` reaches it."""
+
+    video_preset: str = "cpu"  # VideoConfig preset the model starts from
+    video: dict = field(default_factory=dict)  # changes to that preset's fields (resolved at construction)
+    ae_steps: int = 600  # stage 1, the autoencoder: ~0.4 s per step on one loaded core
+    ae_batch: int = 16
+    ae_lr: float = 2e-3
+    unet_steps: int = 1000  # stage 2, the video UNet: ~1 s per step on one loaded core
+    unet_batch: int = 16
+    unet_lr: float = 1e-3
+    language_dropout: float = 0.1  # p of replacing l_emb by the learned null embedding while training
+    heldout_slots: int = 2  # the last K episode slots of every task are held out (never trained on)
+    data_tasks: tuple[str, ...] = ()  # train on these tasks only (empty: all tasks of the dataset)
+    data_episodes_per_task: int = 0  # use the first K episodes of each task (0: all)
+    seed: int = 0
+    save_every: int = 250  # steps between resumable checkpoints
+
+    PRESETS: ClassVar[dict] = {
+        "tiny": dict(video_preset="tiny", ae_steps=30, ae_batch=8, unet_steps=30, unet_batch=4, heldout_slots=1,
+                     save_every=20),
+        "cpu": dict(),
+        "fast": dict(video_preset="fast", ae_steps=1000, unet_steps=2500),  # the corpus pretraining
+        "paper": dict(video_preset="paper"),
+    }  # fmt: skip
+
+    def __post_init__(self):
+        if self.video_preset not in VideoConfig.PRESETS:
+            raise ValueError(f"VideoTrainConfig.video_preset must be one of {sorted(VideoConfig.PRESETS)}, "
+                             f"got {self.video_preset!r}")  # fmt: skip
+        base = config_to_dict(VideoConfig.preset(self.video_preset))
+        self.video = as_saved(VideoConfig.from_dict(_merge(base, as_saved(self.video))))
+        self.data_tasks = tuple(self.data_tasks)  # JSON gives a list
+        check_positive(self, "ae_batch", "unet_batch", "save_every")
+        if self.ae_steps < 0 or self.unet_steps < 0:
+            raise ValueError(f"training steps must be >= 0, got ae={self.ae_steps} unet={self.unet_steps}")
+        if not 0 <= self.language_dropout < 1:
+            raise ValueError(f"language_dropout must be in [0, 1), got {self.language_dropout}")
+        if self.data_episodes_per_task < 0:
+            raise ValueError(f"data_episodes_per_task must be >= 0, got {self.data_episodes_per_task}")
+        if self.heldout_slots < 0:
+            raise ValueError(f"heldout_slots must be >= 0, got {self.heldout_slots}")
+
+    @property
+    def model(self) -> VideoConfig:
+        return VideoConfig.from_dict(self.video)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VideoTrainConfig:
+        """A saved config; one saved before 2026-12-17 is flat (model and training fields in one
+        dict, as the model's checkpoint config), and is split here."""
+        if "video" not in d and "autoencoder" in d:
+            d = {"video": {k: v for k, v in d.items() if k not in TRAINING_KEYS},
+                 **{k: v for k, v in d.items() if k in TRAINING_KEYS}}  # fmt: skip
+        return super().from_dict(d)
+
+
+def _merge(base: dict, changes: dict) -> dict:
+    """``base`` with ``changes`` applied, nested dicts key by key."""
+    out = dict(base)
+    for k, v in changes.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _same_training(saved: dict) -> dict:
+    """A saved training config (either layout) as it compares: resolved, without the preset's
+    name (what matters is the model it resolved to)."""
+    d = as_saved(VideoTrainConfig.from_dict(saved))
+    d.pop("video_preset")
+    return d
+
 
 # ---------------------------------------------------------------------------------------------
 # Data: frames and latents of the demonstrations, split by episode slot
@@ -82,13 +151,14 @@ class VideoData:
     Windows follow ``dataset.DemoWindows``: future frames t + stride k, k = 1..T, clamped at the end.
     """
 
-    def __init__(self, root: str | os.PathLike, cfg: VideoConfig):
+    def __init__(self, root: str | os.PathLike, cfg: VideoTrainConfig):
+        model = cfg.model
         self.ds = DemoDataset(
             root, tasks=list(cfg.data_tasks) or None, episodes_per_task=cfg.data_episodes_per_task or None
         )
-        if self.ds.image_size != cfg.autoencoder.image_size:
+        if self.ds.image_size != model.autoencoder.image_size:
             raise ValueError(
-                f"dataset {root} has {self.ds.image_size}px frames, the config expects {cfg.autoencoder.image_size}"
+                f"dataset {root} has {self.ds.image_size}px frames, the config expects {model.autoencoder.image_size}"
             )
         epp = cfg.data_episodes_per_task or self.ds.spec["episodes_per_task"]
         if cfg.heldout_slots >= epp:
@@ -104,7 +174,7 @@ class VideoData:
         cut = epp - cfg.heldout_slots
         self.train = [i for i, e in enumerate(self.ds.episodes) if e["slot"] < cut]
         self.heldout = [i for i, e in enumerate(self.ds.episodes) if e["slot"] >= cut]
-        self.frames_T, self.stride = cfg.unet.frames, cfg.video_stride
+        self.frames_T, self.stride = model.unet.frames, model.video_stride
         self.latents: list[dict[str, torch.Tensor]] | None = None
 
     def future_index(self, ep: int, t: int) -> np.ndarray:
@@ -157,14 +227,9 @@ class VideoData:
 # ---------------------------------------------------------------------------------------------
 
 
-def _jsonable(cfg) -> dict:
-    """The config as it reads back from JSON (tuples become lists), for comparing runs."""
-    return json.loads(json.dumps(config_to_dict(cfg)))
-
-
 def lr_at(step: int, total: int, base: float, warmup: int = 50) -> float:
     """Linear warm-up then cosine decay to 10% of ``base`` (both stages)."""
-    return warmup_cosine(step, total, base, warmup, floor=0.1)
+    return training.warmup_cosine(step, total, base, warmup, floor=0.1)
 
 
 def load_video_model(run_dir: str | os.PathLike) -> VideoModel:
@@ -174,9 +239,15 @@ def load_video_model(run_dir: str | os.PathLike) -> VideoModel:
     state, cfg, extra = load_checkpoint(run_dir, KIND)
     if not extra.get("done"):
         raise ValueError(f"{run_dir}/model.json is not a finished System 3 model")
-    model = VideoModel(VideoConfig(**cfg))
+    model = VideoModel(VideoConfig.from_dict(cfg))  # a config saved before 2026-12-17 holds training fields too
     model.load_state_dict(state)
     return model.eval()
+
+
+def training_config(run_dir: str | os.PathLike) -> VideoTrainConfig:
+    """How the finished model of ``run_dir`` was trained (either layout of its ``model.json``)."""
+    meta = read_json(Path(run_dir) / "model.json", what="System 3 checkpoint")
+    return VideoTrainConfig.from_dict(meta.get("extra", {}).get("train_config") or meta["config"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -209,7 +280,7 @@ def _null_language(model: VideoModel, ctx, mask, drop: torch.Tensor):
 
 def train_video(
     data_dir: str | os.PathLike,
-    cfg: VideoConfig,
+    cfg: VideoTrainConfig,
     out_dir: str | os.PathLike,
     threads: int | None = None,
     log_every: int = 25,
@@ -254,7 +325,7 @@ def train_video(
 class _VideoRun:
     """The state of one ``train_video`` call: model, optimisers, run directory, log."""
 
-    def __init__(self, out: Path, cfg: VideoConfig, dev, world, dtype: str, log_every: int, verbose: bool):
+    def __init__(self, out: Path, cfg: VideoTrainConfig, dev, world, dtype: str, log_every: int, verbose: bool):
         self.out, self.cfg, self.dev, self.world, self.dtype, self.log_every = out, cfg, dev, world, dtype, log_every
         out.mkdir(parents=True, exist_ok=True)
         self._lock = DirLock(out, "train-video") if world.is_main else None  # one writer per run directory
@@ -262,7 +333,7 @@ class _VideoRun:
         self.show = verbose and world.is_main
         if world.is_main:
             atomic_write_json(out / "config.json", config_to_dict(cfg))
-        self.model = VideoModel(cfg).to(dev)
+        self.model = VideoModel(cfg.model).to(dev)
         self.ae_opt = torch.optim.AdamW(self.model.autoencoder.parameters(), lr=cfg.ae_lr, weight_decay=0.0)
         self.un_opt = torch.optim.AdamW(self.model.unet.parameters(), lr=cfg.unet_lr, weight_decay=0.01)
         self.logger = JsonlLogger(out / "metrics.jsonl") if world.is_main else None
@@ -273,10 +344,11 @@ class _VideoRun:
         stage, step = "autoencoder", 0
         if (self.out / "train_state.json").is_file():
             state, saved_cfg, extra = load_checkpoint(self.out, KIND, name="train_state")
-            check_same_config(saved_cfg, _jsonable(self.cfg), self.out, "a partial System 3 run")
+            saved, current = _same_training(saved_cfg), _same_training(as_saved(self.cfg))
+            training.check_same_config(saved, current, self.out, "a partial System 3 run")
             self.model.load_state_dict({k: v for k, v in state.items() if not k.startswith("opt.")})
             stage, step = extra["stage"], extra["step"]
-            load_optimizer_tensors(self.ae_opt if stage == "autoencoder" else self.un_opt, state)
+            training.load_optimizer_tensors(self.ae_opt if stage == "autoencoder" else self.un_opt, state)
             self.say(f"resuming {self.out}: stage {stage}, step {step}")
         self.world.barrier()  # every rank has read the run directory before rank 0 writes to it
         return stage, step
@@ -292,7 +364,7 @@ class _VideoRun:
 
     def checkpoint(self, stage: str, step: int, opt, done: bool = False) -> None:
         if self.world.is_main:  # the ranks hold identical weights; one writes them
-            sd = {**self.model.state_dict(), **optimizer_tensors(opt)}
+            sd = {**self.model.state_dict(), **training.optimizer_tensors(opt)}
             save_checkpoint(self.out, sd, self.cfg, KIND, extra={"stage": stage, "step": step, "done": done},
                             name="train_state")  # fmt: skip
         self.world.barrier()
@@ -313,7 +385,7 @@ class _VideoRun:
         ae_loss = wrap_ddp(_AutoencoderLoss(ae), dev, self.world)
 
         def step_fn(step: int) -> dict:
-            set_lr(self.ae_opt, lr_at(step, cfg.ae_steps, cfg.ae_lr))
+            training.set_lr(self.ae_opt, lr_at(step, cfg.ae_steps, cfg.ae_lr))
             rng, _ = self.rngs("autoencoder", step)
             x = ae.to_float(data.random_frames(cfg.ae_batch, rng)[rows].to(dev))  # the global batch, this rank's rows
             with autocast(dev, self.dtype):
@@ -331,10 +403,10 @@ class _VideoRun:
             loss = self.log("autoencoder", done, rows_, {"psnr_db": psnr_db})
             self.say(f"[ae {done:5d}/{cfg.ae_steps}] loss {loss:.5f} psnr {psnr_db:.2f} dB")
 
-        finished = run_steps(start, cfg.ae_steps, step_fn, desc="autoencoder", log_every=self.log_every,
-                             on_log=on_log, save_every=cfg.save_every,
-                             save=lambda done: self.checkpoint("autoencoder", done, self.ae_opt), stop_at=stop_at,
-                             show=self.show)  # fmt: skip
+        finished = training.run_steps(start, cfg.ae_steps, step_fn, desc="autoencoder", log_every=self.log_every,
+                                      on_log=on_log, save_every=cfg.save_every,
+                                      save=lambda done: self.checkpoint("autoencoder", done, self.ae_opt),
+                                      stop_at=stop_at, show=self.show)  # fmt: skip
         if not finished:
             return False
         ae.eval()
@@ -354,7 +426,7 @@ class _VideoRun:
         unet = wrap_ddp(model.unet, dev, self.world)
 
         def step_fn(step: int) -> dict:
-            set_lr(self.un_opt, lr_at(step, cfg.unet_steps, cfg.unet_lr))
+            training.set_lr(self.un_opt, lr_at(step, cfg.unet_steps, cfg.unet_lr))
             rng, gen = self.rngs("unet", step)
             n = cfg.unet_batch  # the global batch: every rank draws all of it and keeps its rows
             x0, z0, texts = data.latent_batch(data.windows(data.train, n, rng)[rows])
@@ -376,17 +448,19 @@ class _VideoRun:
             loss = self.log("unet", done, rows_, {"lr": self.un_opt.param_groups[0]["lr"]})
             self.say(f"[unet {done:5d}/{cfg.unet_steps}] loss {loss:.5f}")
 
-        return run_steps(start, cfg.unet_steps, step_fn, desc="video unet", log_every=self.log_every, on_log=on_log,
-                         save_every=cfg.save_every, save=lambda done: self.checkpoint("unet", done, self.un_opt),
-                         stop_at=stop_at, show=self.show)  # fmt: skip
+        return training.run_steps(start, cfg.unet_steps, step_fn, desc="video unet", log_every=self.log_every,
+                                  on_log=on_log, save_every=cfg.save_every,
+                                  save=lambda done: self.checkpoint("unet", done, self.un_opt),
+                                  stop_at=stop_at, show=self.show)  # fmt: skip
 
     def finish(self) -> VideoModel:
         self.model.eval()
         elapsed = time.perf_counter() - self.t_start
         if self.world.is_main:
-            save_checkpoint(self.out, self.model.state_dict(), self.cfg, KIND,
-                            extra={"done": True, "train_seconds_this_call": elapsed,
-                                   "threads": torch.get_num_threads(), "processes": self.world.size})  # fmt: skip
+            save_checkpoint(self.out, self.model.state_dict(), self.cfg.model, KIND,
+                            extra={"done": True, "train_config": as_saved(self.cfg),
+                                   "train_seconds_this_call": elapsed, "threads": torch.get_num_threads(),
+                                   "processes": self.world.size})  # fmt: skip
         self.checkpoint("unet", self.cfg.unet_steps, self.un_opt, done=True)
         if self.logger is not None:
             self.logger.log(stage="done", elapsed_s=elapsed)
@@ -405,16 +479,18 @@ def set_latent_stats(model: VideoModel, data: VideoData, rng: np.random.Generato
 
 
 def train_or_load_video(
-    data_dir: str | os.PathLike, preset: str | VideoConfig, out_dir: str | os.PathLike, **kwargs
+    data_dir: str | os.PathLike, preset: str | VideoTrainConfig, out_dir: str | os.PathLike, **kwargs
 ) -> VideoModel:
     """Load ``out_dir/model`` if it is a finished run of the same config; otherwise train/resume."""
-    cfg = video_preset(preset) if isinstance(preset, str) else preset
+    cfg = VideoTrainConfig.preset(preset) if isinstance(preset, str) else preset
     out = Path(out_dir)
     if (out / "model.json").is_file():
         meta = read_json(out / "model.json", what="checkpoint config")
-        if meta.get("config") == _jsonable(cfg) and meta.get("extra", {}).get("done"):
-            return load_video_model(out)
-        raise ValueError(f"{out} holds a System 3 model with a different config; delete it or use another --out")
+        saved = meta.get("extra", {}).get("train_config") or meta.get("config") or {}  # before 2026-12-17: one dict
+        if not meta.get("extra", {}).get("done"):
+            raise ValueError(f"{out}/model.json is not a finished System 3 model; delete it or use another --out")
+        training.check_same_config(_same_training(saved), _same_training(as_saved(cfg)), out, "a System 3 model")
+        return load_video_model(out)
     return train_video(data_dir, cfg, out, **kwargs)
 
 
@@ -527,7 +603,7 @@ def log_figure_inputs(
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min train-video", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="dataset directory (trivla-min-demos)")
-    p.add_argument("--preset", default="cpu", choices=["tiny", "cpu", "fast", "paper"])
+    p.add_argument("--preset", default="cpu", choices=sorted(VideoTrainConfig.PRESETS))
     p.add_argument("--out", required=True, help="run directory (resumed / loaded if it exists)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: faster than 2 on a shared 2-core machine)"
@@ -536,14 +612,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unet-steps", type=int, help="override the preset's UNet steps")
     p.add_argument("--eval-windows", type=int, default=48, help="held-out windows for eval.json (0: skip)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="assignments",
-                   help="any config field, nested ones dotted, e.g. unet_lr=2e-4 (trivla_min.core.config)")  # fmt: skip
+                   help="any config field, nested ones dotted, e.g. unet_lr=2e-4 or video.unet.feature_size=8 "
+                        "(trivla_min.core.config)")  # fmt: skip
     add_runtime_args(p)
     a = p.parse_args(argv)
     a.data = str(resolve_lerobot(a.data))  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
-    cfg = video_preset(a.preset)
     over = {k: v for k, v in [("ae_steps", a.ae_steps), ("unet_steps", a.unet_steps)] if v is not None}
     try:
-        cfg = apply_overrides(dataclasses.replace(cfg, **over), parse_assignments(a.assignments))
+        cfg = apply_overrides(VideoTrainConfig.preset(a.preset, **over), parse_assignments(a.assignments))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

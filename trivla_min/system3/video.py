@@ -35,11 +35,13 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.core.images import to_unit_range
 from trivla_min.core.text import TextEncoder
@@ -47,13 +49,6 @@ from trivla_min.core.text import TextEncoder
 # ---------------------------------------------------------------------------------------------
 # Configs and presets
 # ---------------------------------------------------------------------------------------------
-
-
-def _check_positive(obj, *names):
-    for n in names:
-        v = getattr(obj, n)
-        if not isinstance(v, int) or v < 1:
-            raise ValueError(f"{type(obj).__name__}.{n} must be a positive int, got {v!r}")
 
 
 @dataclass
@@ -70,7 +65,7 @@ class AutoencoderConfig:
     res_blocks: int = 1  # residual blocks at the latent resolution (encoder and decoder)
 
     def __post_init__(self):
-        _check_positive(self, "image_size", "latent_channels")
+        check_positive(self, "image_size", "latent_channels")
         if len(self.widths) < 1 or any(int(w) < 1 for w in self.widths):
             raise ValueError(f"AutoencoderConfig.widths must be positive ints, got {self.widths!r}")
         if self.image_size % self.factor:
@@ -103,8 +98,8 @@ class VideoUNetConfig:
     feature_size: int = 8  # H_p = W_p (VPP: 16 for 32x32 latents, i.e. half the latent size)
 
     def __post_init__(self):
-        _check_positive(self, "latent_channels", "frames", "layers_per_block", "head_dim", "text_dim", "time_dim")
-        _check_positive(self, "feature_size")
+        check_positive(self, "latent_channels", "frames", "layers_per_block", "head_dim", "text_dim", "time_dim")
+        check_positive(self, "feature_size")
         n = len(self.widths)
         if n < 4:
             raise ValueError(f"VideoUNetConfig.widths needs >= 4 levels (>= 3 up-sampling blocks), got {self.widths}")
@@ -124,49 +119,55 @@ class VideoUNetConfig:
         return sum(self.widths[n - 1 - m] for m in self.feature_blocks)
 
 
+# the training settings that configs saved before 2026-12-17 held beside the model's (now in
+# trivla_min.system3.train.VideoTrainConfig); dropped when such a config is read as a model's
+TRAINING_KEYS = ("ae_steps", "ae_batch", "ae_lr", "unet_steps", "unet_batch", "unet_lr", "heldout_slots",
+                 "data_tasks", "data_episodes_per_task", "seed", "save_every", "language_dropout")  # fmt: skip
+
+
 @dataclass
-class VideoConfig:
-    """The whole System 3: autoencoder, UNet, diffusion and training settings."""
+class VideoConfig(Presets):
+    """The whole System 3 model: autoencoder, UNet, the video it predicts and its sampler.
+    How it is trained is :class:`trivla_min.system3.train.VideoTrainConfig`."""
 
     autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
     unet: VideoUNetConfig = field(default_factory=VideoUNetConfig)
     video_stride: int = 4  # frames s_{t + stride k}: T=4, stride 4 covers 16 steps (~1/4 of an MT10 demo)
     sample_steps: int = 20  # N for the full DDIM sampler (paper/VPP: tens of steps)
-    language_dropout: float = 0.1  # p of replacing l_emb by the learned null embedding while training
     language: str = "minilm"  # source of l_emb: MiniLM token states (trivla_min.core.text), see docs/SYSTEM3.md
     max_text_tokens: int = 24  # MiniLM tokens kept per instruction (MT10 instructions are <= 16)
     feature_noise_seed: int = 0  # seed of the frozen noise x_{t'} used by ``features`` (deterministic F_p)
-    # training (train_video reads these)
-    ae_steps: int = 600  # ~0.4 s per step on one loaded core
-    ae_batch: int = 16
-    ae_lr: float = 2e-3
-    unet_steps: int = 1000  # ~1 s per step on one loaded core
-    unet_batch: int = 16
-    unet_lr: float = 1e-3
-    heldout_slots: int = 2  # the last K episode slots of every task are held out (never trained on)
-    data_tasks: tuple[str, ...] = ()  # train on these tasks only (empty: all tasks of the dataset)
-    data_episodes_per_task: int = 0  # use the first K episodes of each task (0: all)
-    seed: int = 0
-    save_every: int = 250  # steps between resumable checkpoints
+
+    PRESETS: ClassVar[dict] = {
+        # tests, seconds
+        "tiny": dict(autoencoder=dict(widths=(8, 16, 16), res_blocks=0),
+                     unet=dict(frames=3, widths=(8, 16, 16, 16), head_dim=8, time_dim=32, feature_size=4),
+                     video_stride=2, sample_steps=4),
+        # MT10-trained, minutes
+        "cpu": dict(),
+        # the corpus-pretrained System 3, sized for the full system's 28 ms chunk budget
+        # (docs/PRETRAINING.md, section 2): an 8x downsampling autoencoder (64 px -> 8 x 8 latents
+        # of 8 channels); F_p at 4 x 4 gives the Video Former 4x fewer tokens. Its one pass
+        # measured 13.3 ms against the cpu preset's 14.7 (python -m trivla_min.bench presets).
+        "fast": dict(autoencoder=dict(latent_channels=8, widths=(16, 32, 64, 64)),
+                     unet=dict(latent_channels=8, feature_size=4)),
+        # SVD-XT / VPP: 256 px frames -> 32x32x4 latents, 16 frames, widths 320..1280, two layers
+        # per block, cross-attention width 1024; F_p from up blocks 0 and 1 at 16x16
+        "paper": dict(autoencoder=dict(image_size=256, widths=(128, 256, 512, 512), res_blocks=2),
+                      unet=dict(frames=16, widths=(320, 640, 1280, 1280), layers_per_block=2, attn_levels=(0, 1, 2),
+                                head_dim=64, time_dim=1280, feature_size=16),
+                      video_stride=1, sample_steps=25),
+    }  # fmt: skip
+    LEGACY: ClassVar[dict] = dict.fromkeys(TRAINING_KEYS)
 
     def __post_init__(self):
         if isinstance(self.autoencoder, dict):
             self.autoencoder = AutoencoderConfig(**_tuples(self.autoencoder))
         if isinstance(self.unet, dict):
             self.unet = VideoUNetConfig(**_tuples(self.unet))
-        self.data_tasks = tuple(self.data_tasks)  # JSON gives a list
-        _check_positive(self, "video_stride", "sample_steps", "ae_batch", "unet_batch", "save_every")
-        _check_positive(self, "max_text_tokens")
-        if self.ae_steps < 0 or self.unet_steps < 0:
-            raise ValueError(f"training steps must be >= 0, got ae={self.ae_steps} unet={self.unet_steps}")
-        if not 0 <= self.language_dropout < 1:
-            raise ValueError(f"language_dropout must be in [0, 1), got {self.language_dropout}")
+        check_positive(self, "video_stride", "sample_steps", "max_text_tokens")
         if self.language not in ("minilm",):
             raise ValueError(f"language must be 'minilm' (the only pretrained text model here), got {self.language!r}")
-        if self.data_episodes_per_task < 0:
-            raise ValueError(f"data_episodes_per_task must be >= 0, got {self.data_episodes_per_task}")
-        if self.heldout_slots < 0:
-            raise ValueError(f"heldout_slots must be >= 0, got {self.heldout_slots}")
         if self.unet.latent_channels != self.autoencoder.latent_channels:
             raise ValueError(
                 f"unet.latent_channels {self.unet.latent_channels} != autoencoder.latent_channels "
@@ -177,59 +178,6 @@ class VideoConfig:
 def _tuples(d: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
-
-def preset(name: str) -> VideoConfig:
-    """Named presets: ``tiny`` (tests, seconds), ``cpu`` (MT10-trained, minutes), ``fast`` (the
-    corpus-pretrained System 3 sized for the latency budget), ``paper`` (SVD sizes)."""
-    if name == "tiny":
-        return VideoConfig(
-            autoencoder=AutoencoderConfig(widths=(8, 16, 16), res_blocks=0),
-            unet=VideoUNetConfig(frames=3, widths=(8, 16, 16, 16), head_dim=8, time_dim=32, feature_size=4),
-            video_stride=2,
-            sample_steps=4,
-            ae_steps=30,
-            ae_batch=8,
-            unet_steps=30,
-            unet_batch=4,
-            heldout_slots=1,
-            save_every=20,
-        )
-    if name == "cpu":
-        return VideoConfig()
-    if name == "fast":
-        # For the full system's 28 ms chunk budget (docs/PRETRAINING.md, section 2): an 8x
-        # downsampling autoencoder (64 px -> 8 x 8 latents of 8 channels); F_p at 4 x 4 gives the
-        # Video Former 4x fewer tokens. Its one pass measured 13.3 ms against the cpu preset's 14.7
-        # (python -m trivla_min.bench presets): within noise. Pretrained by trivla-min pretrain.
-        return VideoConfig(
-            autoencoder=AutoencoderConfig(latent_channels=8, widths=(16, 32, 64, 64)),
-            unet=VideoUNetConfig(latent_channels=8, feature_size=4),
-            ae_steps=1000,
-            unet_steps=2500,
-            heldout_slots=2,
-            save_every=250,
-        )
-    if name == "paper":
-        # SVD-XT / VPP: 256 px frames -> 32x32x4 latents, 16 frames, widths 320..1280, two
-        # layers per block, cross-attention width 1024; F_p from up blocks 0 and 1 at 16x16.
-        return VideoConfig(
-            autoencoder=AutoencoderConfig(image_size=256, widths=(128, 256, 512, 512), res_blocks=2),
-            unet=VideoUNetConfig(
-                frames=16,
-                widths=(320, 640, 1280, 1280),
-                layers_per_block=2,
-                attn_levels=(0, 1, 2),
-                head_dim=64,
-                time_dim=1280,
-                feature_size=16,
-            ),
-            video_stride=1,
-            sample_steps=25,
-        )
-    raise ValueError(f"unknown video preset {name!r}; choose tiny, cpu, fast or paper")
-
-
-PRESETS = ("tiny", "cpu", "fast", "paper")
 
 # ---------------------------------------------------------------------------------------------
 # Building blocks

@@ -120,6 +120,25 @@ def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | No
 
     rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("/instruction", rr.TextDocument(_summary(log), media_type=rr.MediaType.MARKDOWN), static=True)
+    _send_series(rec, log, step_col)
+    sc, moving_idx = _log_scene(rec, log) if scene and log.sim_state else (None, None)
+    path_xyz = log.ee_path()  # (L, 3)
+
+    for t in range(n):
+        rec.set_time("step", sequence=t)
+        _log_step(rec, log, t, path_xyz)
+        if sc is not None:
+            for i in moving_idx:
+                rec.log(f"/scene/{sc.geoms[i].name}",
+                        rr.Transform3D(translation=sc.pos[t, i], quaternion=_xyzw(sc.wxyz[t, i])))  # fmt: skip
+    rec.flush()
+    rec.disconnect()
+    return path
+
+
+def _send_series(rec, log, step_col) -> None:
+    """Log state, action and success as time series, one column per dimension."""
+    import rerun as rr
 
     # Time series, one column per dimension (send_columns: one chunk per series, not L logs).
     for prefix, names, rows in (("/state", STATE_NAMES, log.state), ("/action", ACTION_NAMES, log.action)):
@@ -130,42 +149,40 @@ def record_rrd(log, path: str | Path, scene: bool = True, recording_id: str | No
     rec.log("/success", rr.SeriesPoints(markers="circle", marker_sizes=2.0), static=True)
     rec.send_columns("/success", indexes=[step_col], columns=rr.Scalars.columns(scalars=np.asarray(log.success, float)))
 
-    sc = None
-    if scene and log.sim_state:
-        sc = EpisodeScene(log)
-        moving = sc.moving()
-        for i, g in enumerate(sc.geoms):
-            entity = f"/scene/{g.name}"
-            rgba = (np.clip(g.rgba, 0, 1) * 255).round().astype(np.uint8)
-            rec.log(entity, rr.Mesh3D(vertex_positions=g.vertices, triangle_indices=g.faces, albedo_factor=rgba),
-                    static=True)  # fmt: skip
-            if not moving[i]:
-                rec.log(entity, rr.Transform3D(translation=sc.pos[0, i], quaternion=_xyzw(sc.wxyz[0, i])), static=True)
-        moving_idx = np.flatnonzero(moving)
-    path_xyz = log.ee_path()  # (L, 3)
 
-    for t in range(n):
-        rec.set_time("step", sequence=t)
-        rec.log("/camera/static", rr.Image(log.static[t]))
-        rec.log("/camera/wrist", rr.Image(log.wrist[t]))
-        rec.log("/ee/executed", rr.LineStrips3D([path_xyz[: t + 1]], colors=[EXECUTED_RGB], radii=0.004))
-        rec.log("/ee/hand", rr.Points3D(path_xyz[t : t + 1], colors=[EXECUTED_RGB], radii=0.008))
-        if t in log.predicted_paths:
-            plan = log.predicted_paths[t]
-            rec.log("/ee/predicted", rr.LineStrips3D([plan], colors=[PREDICTED_RGB], radii=0.005))
-            rec.log(f"/ee/chunks/t{t:04d}", rr.LineStrips3D([plan], colors=[PAST_RGB], radii=0.003))
-        if t in log.feature_images:
-            rec.log("/features/system3", rr.Image(log.feature_images[t]))
-        for view, frames in log.predicted_frames.get(t, {}).items():
-            tiled = np.concatenate(list(frames), axis=1)  # (H, T*W, 3)
-            rec.log(f"/prediction/{view}", rr.Image(tiled))
-        if sc is not None:
-            for i in moving_idx:
-                rec.log(f"/scene/{sc.geoms[i].name}",
-                        rr.Transform3D(translation=sc.pos[t, i], quaternion=_xyzw(sc.wxyz[t, i])))  # fmt: skip
-    rec.flush()
-    rec.disconnect()
-    return path
+def _log_scene(rec, log) -> tuple[EpisodeScene, np.ndarray]:
+    """Log every MuJoCo geom's mesh (static), and the pose of those that never move; return (scene, moving geoms)."""
+    import rerun as rr
+
+    sc = EpisodeScene(log)
+    moving = sc.moving()
+    for i, g in enumerate(sc.geoms):
+        entity = f"/scene/{g.name}"
+        rgba = (np.clip(g.rgba, 0, 1) * 255).round().astype(np.uint8)
+        rec.log(entity, rr.Mesh3D(vertex_positions=g.vertices, triangle_indices=g.faces, albedo_factor=rgba),
+                static=True)  # fmt: skip
+        if not moving[i]:
+            rec.log(entity, rr.Transform3D(translation=sc.pos[0, i], quaternion=_xyzw(sc.wxyz[0, i])), static=True)
+    return sc, np.flatnonzero(moving)
+
+
+def _log_step(rec, log, t: int, path_xyz: np.ndarray) -> None:
+    """Log step t: camera images, executed path and hand, and the plan, features, predicted frames made at t."""
+    import rerun as rr
+
+    rec.log("/camera/static", rr.Image(log.static[t]))
+    rec.log("/camera/wrist", rr.Image(log.wrist[t]))
+    rec.log("/ee/executed", rr.LineStrips3D([path_xyz[: t + 1]], colors=[EXECUTED_RGB], radii=0.004))
+    rec.log("/ee/hand", rr.Points3D(path_xyz[t : t + 1], colors=[EXECUTED_RGB], radii=0.008))
+    if t in log.predicted_paths:
+        plan = log.predicted_paths[t]
+        rec.log("/ee/predicted", rr.LineStrips3D([plan], colors=[PREDICTED_RGB], radii=0.005))
+        rec.log(f"/ee/chunks/t{t:04d}", rr.LineStrips3D([plan], colors=[PAST_RGB], radii=0.003))
+    if t in log.feature_images:
+        rec.log("/features/system3", rr.Image(log.feature_images[t]))
+    for view, frames in log.predicted_frames.get(t, {}).items():
+        tiled = np.concatenate(list(frames), axis=1)  # (H, T*W, 3)
+        rec.log(f"/prediction/{view}", rr.Image(tiled))
 
 
 def _xyzw(wxyz: np.ndarray) -> list[float]:
