@@ -8,7 +8,8 @@
 Nothing is trained or evaluated: every number comes from a record in ``results/`` written by the
 command that measured it (``--record``, trivla_min.core.record). Figures: success per task of every
 MT10 evaluation record, System 3's probe R^2 of every prior-probe record, the latency per chunk
-split by system of every bench record, and Table 4 of every ablation record.
+split by system of every bench record, Table 4 of every ablation record, and the architecture
+figure (every tensor's shape, from the configs: figures/architecture.py).
 """
 
 from __future__ import annotations
@@ -145,6 +146,9 @@ def main(argv: list[str] | None = None) -> int:
             from figures.table4_ablation import draw
 
             written.append(draw(r["figures"], args.out / f"table4_{n}.png"))
+    from figures.architecture import draw as draw_architecture  # from the configs, not from records
+
+    written += draw_architecture(args.out)
     if args.docs:
         for f in rt.doc_files():
             text = f.read_text(encoding="utf-8")
