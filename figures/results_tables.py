@@ -80,6 +80,12 @@ def eval_table(*names: str, results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _run_label(path: str) -> str:
+    """A compared run's name: a record's stem, or the run above an ``eval_*`` result directory."""
+    p = Path(path)
+    return str(p.parent) if p.name.startswith("eval_") else p.stem
+
+
 def compare_table(*names: str, results: Path = RESULTS) -> str:
     """Paired comparisons (``trivla-min compare --record``): A, B, A - B with intervals."""
     lines = ["| A | B | A | B | A - B, paired on the same scenes (95% CI) | A better in | seeds A / B |",
@@ -87,7 +93,7 @@ def compare_table(*names: str, results: Path = RESULTS) -> str:
     for n in names:
         f = load(n, results, "compare")["figures"]
         sa, sb, d = f["success_a"], f["success_b"], f["paired"]
-        a, b = (", ".join(Path(x).stem for x in f[k]) for k in ("a", "b"))
+        a, b = (", ".join(_run_label(x) for x in f[k]) for k in ("a", "b"))
         lines.append(f"| {a} | {b} | {sa['success']:.3f} ({sa['ci95'][0]:.2f}-{sa['ci95'][1]:.2f}) | "
                      f"{sb['success']:.3f} ({sb['ci95'][0]:.2f}-{sb['ci95'][1]:.2f}) | **{d['difference']:+.3f}** "
                      f"({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f}) | {d['p_a_better']:.0%} of replicates | "

@@ -72,10 +72,13 @@ class ReproPreset(Presets):
     pretrained: bool = True  # System 2/3 from checkpoints/ (corpus-pretrained) when shipped; else trained here
 
     PRESETS: ClassVar[dict] = {
-        # three MT10 tasks with short expert episodes; every system trained for a few minutes
-        "quick": dict(name="quick", tasks="drawer-close,window-close,button-press-topdown", episodes_per_task=10,
+        # three MT10 tasks whose object position varies from scene to scene and that a small policy
+        # solves only partly (drawer-open, window-open and the button at 10% of the data: 0.24-0.88
+        # success, docs/EVALUATION.md), so the rows can differ; 10 held-out scenes per task. The
+        # step counts of System 2/3 apply only when they are trained here (TRIVLA_RETRAIN_SYSTEMS=1)
+        "quick": dict(name="quick", tasks="button-press-topdown,window-open,drawer-open", episodes_per_task=10,
                       vlm_steps=60, video_ae_steps=100, video_unet_steps=150, policy_steps=300,
-                      eval_episodes_per_task=5),
+                      eval_episodes_per_task=10),
         # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
         # two rows on the same data and runs: two more trainings and evaluations)
         "cpu": dict(name="cpu", tasks="mt10", episodes_per_task=30, variants=("s2s3",)),
