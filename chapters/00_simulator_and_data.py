@@ -28,12 +28,12 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.core.utils import chapter_setup, exercise_solution
+from trivla_min.core.utils import chapter_setup, exercise_solution, save_figure, show_image
 from trivla_min.data import dataset as ds
 from trivla_min.sim.embodiment import CAMERAS, ROTATED_CAMERAS
 from trivla_min.sim.env import MetaWorldEnv
 
-QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 
 # %% [markdown]
 # ## 1. One task, one observation
@@ -83,8 +83,7 @@ axes[0, 0].set_ylabel("as defined", fontsize=8)
 axes[1, 0].set_ylabel("as we render", fontsize=8)
 fig.suptitle("MetaWorld cameras at 64 px: we use corner3 (static) and gripperPOV (wrist)", fontsize=9)
 fig.tight_layout()
-fig.savefig(FIG / "00_cameras.png", dpi=110)
-plt.close(fig)
+save_figure(fig, FIG / "00_cameras.png", dpi=110)
 print("wrote", FIG / "00_cameras.png")
 
 # %% [markdown]
@@ -139,8 +138,7 @@ ax.plot(actions[:, 3], label="gripper command (action)", alpha=0.7)
 ax.set_xlabel("step"), ax.legend(fontsize=7)
 fig.suptitle("the pick-place expert: static view, hand path and gripper", fontsize=9)
 fig.tight_layout()
-fig.savefig(FIG / "00_expert_episode.png", dpi=110)
-plt.close(fig)
+save_figure(fig, FIG / "00_expert_episode.png", dpi=110)
 env.close()
 print("wrote", FIG / "00_expert_episode.png")
 
@@ -169,7 +167,7 @@ assert inspect_dataset([str(data_dir)]) == 0
 # %%
 from data_tools.contact_sheet import draw  # noqa: E402
 
-print("wrote", draw(data_dir, FIG / "00_contact_sheet.png", frames=6))
+print("wrote", show_image(draw(data_dir, FIG / "00_contact_sheet.png", frames=6)))
 
 # %% [markdown]
 # ## 5. One training window
@@ -204,8 +202,7 @@ axes[5].axvspan(item["action_mask"].sum() - 0.5, 9.5, color="grey", alpha=0.2, l
 axes[5].set_title("action chunk a_t..a_t+9 (normalised)", fontsize=8)
 axes[5].legend(fontsize=6, ncol=5)
 fig.tight_layout()
-fig.savefig(FIG / "00_window.png", dpi=110)
-plt.close(fig)
+save_figure(fig, FIG / "00_window.png", dpi=110)
 print("wrote", FIG / "00_window.png")
 
 # %% [markdown]

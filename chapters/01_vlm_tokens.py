@@ -36,18 +36,15 @@
 # %%
 import time
 
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
 from data_tools.make_demos import chapter_dataset
-from trivla_min.core.utils import chapter_setup, exercise_solution
+from trivla_min.core.utils import chapter_setup, exercise_solution, save_figure
 from trivla_min.data import captions as C
 
-QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 DATA = chapter_dataset("reach,drawer-open", 2, OUT) if QUICK else chapter_dataset("mt10", 10, OUT)  # or $TRIVLA_DATA
 print("data:", DATA)
 
@@ -196,7 +193,7 @@ for ax, k in zip(axes, (0, 3)):
     ax.set_xticks([])
     ax.set_yticks([])
 fig.tight_layout()
-fig.savefig(FIG / "01_token_similarity.png", dpi=110, bbox_inches="tight")
+save_figure(fig, FIG / "01_token_similarity.png", dpi=110, bbox_inches="tight")
 print("wrote", FIG / "01_token_similarity.png")
 
 # %% [markdown]
@@ -273,7 +270,7 @@ ax.legend(loc="upper left", bbox_to_anchor=(1.15, 1.0), fontsize=8)
 ax2.legend(loc="upper left", bbox_to_anchor=(1.15, 0.6), fontsize=8)
 ax.set_title("Q_vl by layer: linear probes (held-out episodes) and latency")
 fig.tight_layout()
-fig.savefig(FIG / "01_probes_by_layer.png", dpi=110, bbox_inches="tight")
+save_figure(fig, FIG / "01_probes_by_layer.png", dpi=110, bbox_inches="tight")
 print("wrote", FIG / "01_probes_by_layer.png")
 
 # %% [markdown]
@@ -386,7 +383,7 @@ ax.set_xticks([])
 fig.colorbar(im, ax=ax, fraction=0.04)
 ax.set_title("held-out paraphrases (2 per MT10 task), cosine of text-pooled Q_vl, layer 3", fontsize=9)
 fig.tight_layout()
-fig.savefig(FIG / "01_paraphrase_similarity.png", dpi=110, bbox_inches="tight")
+save_figure(fig, FIG / "01_paraphrase_similarity.png", dpi=110, bbox_inches="tight")
 print("wrote", FIG / "01_paraphrase_similarity.png")
 
 # %% [markdown]

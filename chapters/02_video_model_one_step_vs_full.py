@@ -33,20 +33,17 @@
 import dataclasses
 import time
 
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
 from data_tools.make_demos import chapter_dataset
 from trivla_min.core.images import to_uint8
-from trivla_min.core.utils import chapter_setup, read_jsonl
+from trivla_min.core.utils import chapter_setup, read_jsonl, save_figure, show_image
 from trivla_min.system3.train import VideoData, VideoTrainConfig, log_figure_inputs, train_or_load_video
 from trivla_min.system3.video import count_parameters, psnr
 
-QUICK, RUNS, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+QUICK, RUNS, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 thread, MUJOCO_GL=egl, Agg outside IPython
 DATA = chapter_dataset("reach,drawer-close", 3, RUNS) if QUICK else chapter_dataset("mt10", 10, RUNS)  # or $TRIVLA_DATA
 # how System 3 is trained (VideoTrainConfig); cfg.video is the model's config (VideoConfig)
 cfg = VideoTrainConfig.preset("cpu")
@@ -79,7 +76,7 @@ for ax, stage in zip(axes, ["autoencoder", "unet"]):
     ax.plot([x["step"] for x in r], [x["loss"] for x in r])
     ax.set(title=f"{stage} loss", xlabel="step", yscale="log")
 fig.tight_layout()
-fig.savefig(FIG / "video_training.png", dpi=100)
+save_figure(fig, FIG / "video_training.png", dpi=100)
 print(f"training time logged: {train_s:.0f} s (last call)")
 
 # %% [markdown]
@@ -99,7 +96,7 @@ for i in range(len(x)):
     axes[1, i].imshow(rec[i].permute(1, 2, 0))
     for a in axes[:, i]:
         a.axis("off")
-fig.savefig(FIG / "video_autoencoder.png", dpi=100)
+save_figure(fig, FIG / "video_autoencoder.png", dpi=100)
 print(f"held-out episode {ep}: PSNR {psnr(rec, x):.1f} dB on these frames; {len(data.heldout)} held-out episodes")
 
 # %% [markdown]
@@ -132,7 +129,7 @@ ex = dict(np.load(RUN / "fig_video_one_step.npz"))  # current, truth, full, one_
 from figures.fig_video_one_step import figure_from_run  # noqa: E402
 
 out_png = figure_from_run(RUN, FIG / ("video_one_step_quick.png" if QUICK else "video_one_step.png"))
-print("wrote", out_png)
+print("wrote", show_image(out_png))
 
 # %% [markdown]
 # ## 5. Future-frame error against copying the current frame

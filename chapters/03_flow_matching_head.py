@@ -20,11 +20,14 @@
 # **Prerequisites.** Chapter 00 (the data). `pip install -e .`; no GPU.
 #
 # **Runtime on a 2-core CPU.** About 1-2 minutes in quick mode (`TRIVLA_QUICK=1`), about
-# 5 minutes otherwise (longer toy training and a few hundred policy steps on real chunks).
+# 7 minutes otherwise (longer toy training and a few hundred policy steps on real chunks).
 #
-# **What you should see.** Parity checks that pass, a figure in which the flow samples sit on
-# both modes and the MSE prediction sits between them, and sampled action chunks that follow
-# the demonstrated one.
+# **What you should see.** Parity checks that pass; a figure in which most flow samples sit on
+# the two modes (with K = 4 Euler steps about one in ten still lies between them) and the MSE
+# prediction sits at their mean; a grid of K = 1, 4, 16 steps after a short and a three times
+# longer training, which shows that one step lands every sample on the mean and that the
+# samples between the modes go with more steps (at K times the cost), hardly with more
+# training; and sampled action chunks next to the demonstrated one.
 
 # %%
 import time
@@ -34,11 +37,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from trivla_min.core.utils import chapter_setup
+from trivla_min.core.utils import chapter_setup, save_figure
 from trivla_min.system1 import flow
 from trivla_min.system1.action_head import DiTActionHead, DiTConfig
 
-QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 TOY_STEPS = 600 if QUICK else 2000
 print(f"quick mode: {QUICK}; toy training steps {TOY_STEPS}; figures in {FIG}/")
 
@@ -207,8 +210,84 @@ for ax in axes:
     ax.set_xlabel("action x")
 axes[0].set_ylabel("action y")
 fig.tight_layout()
-fig.savefig(FIG / "03_flow_vs_mse.png", dpi=120)
+save_figure(fig, FIG / "03_flow_vs_mse.png", dpi=120)
 print("saved", FIG / "03_flow_vs_mse.png")
+
+# %% [markdown]
+# ## 4b. How many Euler steps, and how much training
+#
+# Look closely at the middle panel: most samples sit on the two modes, but some lie strung along
+# the line between them. Two things decide how many: the number K of Euler steps and how well
+# the velocity field is learned. One step is the extreme case. At tau = 0 the input is pure
+# noise and tells the network nothing about which mode the sample will reach, so the flow loss
+# makes v(eps, 0) = E[a] - eps, and a single step from tau = 0 lands every sample on
+# eps + (E[a] - eps) = E[a], the mean of the demonstrations: the regression head's answer. More
+# steps let the field, re-read along the way, bend each sample towards one mode. Below, the same
+# head after the training above and after three times as much, sampled with K = 1, 4 and 16; each
+# panel gives the share of samples farther than 0.25 from both modes (3 standard deviations of
+# a demonstration cluster) and the time of one chunk on one thread (a chunk costs K network
+# evaluations after the cached conditioning). In quick mode here (AMD EPYC, one thread): 100%,
+# about 10% and 3-4% off both modes at K = 1, 4 and 16, whether trained 600 or 1,800 steps. The
+# samples between the modes are the price of few steps, not of a short training; TriVLA and
+# GR00T N1 take K = 4 because a chunk must come fast, and chapter 04's closed loop tells how much
+# a few off-mode actions cost when a chunk is one of many.
+
+# %%
+import copy  # noqa: E402
+
+
+def off_mode_share(samples: torch.Tensor) -> float:
+    return (near(samples) > 0.25).float().mean().item()
+
+
+def chunk_ms(model, steps: int, repeats: int = 20) -> float:
+    c1 = torch.zeros(1, 1, model.cfg.cond_dim)
+    with torch.no_grad():
+        model.sample(None, c1, embodiment="toy2d", steps=steps)  # warm-up
+        t = time.perf_counter()
+        for _ in range(repeats):
+            model.sample(None, c1, embodiment="toy2d", steps=steps)
+    return (time.perf_counter() - t) / repeats * 1e3
+
+
+longer_head = copy.deepcopy(flow_head)
+opt_l = torch.optim.Adam(longer_head.parameters(), lr=1e-3)
+t0 = time.time()
+for _ in range(2 * TOY_STEPS):  # 3 x TOY_STEPS in all
+    a = demos(256, g)[:, None]
+    loss = longer_head.loss(a, None, torch.zeros(256, 1, longer_head.cfg.cond_dim), embodiment="toy2d", generator=g)
+    opt_l.zero_grad()
+    loss.backward()
+    opt_l.step()
+print(f"trained {2 * TOY_STEPS} more steps in {time.time() - t0:.1f} s")
+STEPS_K = (1, 4, 16)
+grid = {}
+for name, model in ((f"{TOY_STEPS} steps", flow_head), (f"{3 * TOY_STEPS} steps", longer_head)):
+    for k in STEPS_K:
+        with torch.no_grad():
+            smp = model.sample(None, c, embodiment="toy2d", steps=k, generator=torch.Generator().manual_seed(1))[:, 0]
+        grid[name, k] = (smp, off_mode_share(smp), chunk_ms(model, k))
+        print(f"trained {name:>11}, K = {k:2d}: {grid[name, k][1]:.0%} of samples off both modes, "
+              f"{grid[name, k][2]:.2f} ms per chunk")  # fmt: skip
+
+# %%
+fig, axes = plt.subplots(2, len(STEPS_K), figsize=(11, 6.4), sharex=True, sharey=True)
+for row, name in enumerate(dict.fromkeys(n for n, _ in grid)):
+    for col, k in enumerate(STEPS_K):
+        smp, share, ms = grid[name, k]
+        ax = axes[row, col]
+        ax.scatter(*data[:500].T, s=4, c="0.85")
+        ax.scatter(*smp.T, s=4, c="tab:blue")
+        ax.set_title(f"K = {k}, trained {name}\n{share:.0%} off both modes, {ms:.1f} ms per chunk", fontsize=9)
+        ax.set_xlim(-2, 2)
+        ax.set_ylim(-0.5, 2.0)
+    axes[row, 0].set_ylabel("action y")
+for ax in axes[-1]:
+    ax.set_xlabel("action x")
+fig.suptitle("flow samples (blue) over the demonstrations (grey): Euler steps K and training length")
+fig.tight_layout()
+save_figure(fig, FIG / "03_steps_and_training.png", dpi=110)
+print("saved", FIG / "03_steps_and_training.png")
 
 # %% [markdown]
 # ## 5. Real action chunks
@@ -258,7 +337,7 @@ axes[0].legend(fontsize=8)
 axes[0].set_ylabel("action")
 fig.suptitle(f"{item['task']}: 12 sampled chunks (blue) vs the demonstrated chunk (black)")
 fig.tight_layout()
-fig.savefig(FIG / "03_chunks.png", dpi=120)
+save_figure(fig, FIG / "03_chunks.png", dpi=120)
 print("saved", FIG / "03_chunks.png")
 
 # %% [markdown]
@@ -270,15 +349,18 @@ print("saved", FIG / "03_chunks.png")
 # - The package's flow functions and DiT head reproduce the from-scratch code exactly; the head
 #   caches the conditioning's keys/values and the time modulations across its K steps.
 # - A regression head answers a bimodal demonstration set with the mean, an action nobody
-#   demonstrated; a flow head samples one of the modes.
+#   demonstrated; a flow head samples one of the modes. With one Euler step it too returns the
+#   mean; a few steps put most samples on a mode, and the rest move there with more steps, at
+#   K network evaluations per chunk.
 # - On real MetaWorld chunks the same head, conditioned on images, instruction and state,
 #   samples chunks around the demonstrated one; how well that does in closed loop is
 #   `trivla-min eval` (docs/POLICY.md).
 #
 # ## Exercises
 #
-# 1. Set K = 1 in `head.sample(..., steps=1)` on the toy. Where do the samples land, and why is
-#    one Euler step on a *learned* field not the same as on the straight path of one pair?
+# 1. Section 4b shows K = 1 landing on the mean. Why is one Euler step on a *learned* field not
+#    the same as one step on the straight path of a single (eps, a) pair, which reaches a exactly?
+#    Check the claim v(eps, 0) = E[a] - eps numerically on `flow_head`.
 # 2. Flip the convention (tau = 1 as noise): which three lines of section 2 change? Check your
 #    version against `flow` with the substitution tau -> 1 - tau, v -> -v.
 # 3. Make the toy's modes unequal (80% left). Does the flow head keep the ratio? The MSE head?

@@ -37,9 +37,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from trivla_min.core.utils import chapter_setup, read_jsonl
+from trivla_min.core.utils import chapter_setup, read_jsonl, save_figure
 
-QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 
 # %% [markdown]
 # ## 1. Demonstrations and the two frozen systems
@@ -163,8 +163,7 @@ for variant, run in runs.items():
 ax.set_xlabel("step"), ax.set_ylabel("flow-matching loss"), ax.set_yscale("log"), ax.legend()
 ax.set_title(f"{len(TASKS)} tasks, same data / seed / budget", fontsize=9)
 fig.tight_layout()
-fig.savefig(FIG / "04_losses.png", dpi=110)
-plt.close(fig)
+save_figure(fig, FIG / "04_losses.png", dpi=110)
 print("wrote", FIG / "04_losses.png")
 
 # %% [markdown]

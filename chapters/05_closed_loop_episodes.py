@@ -38,9 +38,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.core.utils import chapter_setup, exercise_solution
+from trivla_min.core.utils import chapter_setup, exercise_solution, save_figure
 
-QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg
+QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 
 # %% [markdown]
 # ## 1. A policy: load one, or train a small one
@@ -122,8 +122,7 @@ axes[2].set_title(f"step {t_mid}: static | wrist", fontsize=9), axes[2].axis("of
 fig.suptitle(f"{log.task}, held-out variation {log.variation}: '{log.instruction}' "
              f"({'success' if log.succeeded else 'failure'} in {len(log)} steps)", fontsize=9)  # fmt: skip
 fig.tight_layout()
-fig.savefig(FIG / "05_paths.png", dpi=110)
-plt.close(fig)
+save_figure(fig, FIG / "05_paths.png", dpi=110)
 print("wrote", FIG / "05_paths.png", "|", len(log.predicted_paths), "chunks predicted over", len(log), "steps")
 
 # %% [markdown]

@@ -41,10 +41,7 @@ def sheet_array(data: ds.DemoDataset, frames: int = 6, slot: int = 0, gap: int =
 
 
 def draw(root: Path, out: Path, frames: int = 6, slot: int = 0) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # the caller's backend (a chapter in an editor keeps its inline one)
 
     data = ds.DemoDataset(root)
     img, labels = sheet_array(data, frames, slot)
@@ -73,6 +70,9 @@ def draw(root: Path, out: Path, frames: int = 6, slot: int = 0) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")  # a command: files only
     p = argparse.ArgumentParser(prog="python -m data_tools.contact_sheet", description=__doc__.split("\n\n")[0])
     p.add_argument("root", type=Path)
     p.add_argument("--out", type=Path, required=True)

@@ -8,8 +8,9 @@
 Nothing is trained or evaluated: every number comes from a record in ``results/`` written by the
 command that measured it (``--record``, trivla_min.core.record). Figures: success per task of every
 MT10 evaluation record, System 3's probe R^2 of every prior-probe record, the latency per chunk
-split by system of every bench record, Table 4 of every ablation record, and the architecture
-figure (every tensor's shape, from the configs: figures/architecture.py).
+split by system of every bench record, Table 4 of every ablation record, the data-efficiency
+rows (figures/data_efficiency.py), Table 3 beside the paper's (figures/table3_metaworld.py), and
+the architecture figure (every tensor's shape, from the configs: figures/architecture.py).
 """
 
 from __future__ import annotations
@@ -110,6 +111,24 @@ def fig_latency(name: str, rec: dict, out: Path) -> Path:
     return out
 
 
+def paper_tables(results: Path, out: Path) -> list[Path]:
+    """Table 3 beside the paper's (every 50-task record; none: the paper's rows) and the
+    data-efficiency rows (when their records exist)."""
+    from figures import data_efficiency as de
+    from figures import table3_metaworld as t3
+
+    mine = t3.ours(results)
+    written = [t3.draw(mine, out / "table3.png")]
+    atomic_write_bytes(out / "table3.md", t3.table(mine).encode())
+    written.append(out / "table3.md")
+    cells, _ = de.cells(results)
+    if cells:
+        written.append(de.draw(cells, out / "data_efficiency.png"))
+        atomic_write_bytes(out / "data_efficiency.md", de.table(cells).encode())
+        written.append(out / "data_efficiency.md")
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m figures", description=__doc__.split("\n\n")[0])
     p.add_argument("--results", type=Path, default=rt.RESULTS, help="folder of result records (default results/)")
@@ -146,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             from figures.table4_ablation import draw
 
             written.append(draw(r["figures"], args.out / f"table4_{n}.png"))
+    written += paper_tables(args.results, args.out)
     from figures.architecture import draw as draw_architecture  # from the configs, not from records
 
     written += draw_architecture(args.out)

@@ -20,9 +20,7 @@ import json
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
+import matplotlib.pyplot as plt  # the caller's backend: chapter 02 in an editor keeps its inline one
 import numpy as np
 
 COLORS = {"truth": "tab:green", "full": "tab:blue", "one_step": "tab:red", "copy": "0.4", "copy_ae": "0.7"}
@@ -156,6 +154,7 @@ def figure_from_run(run: str | Path, out: str | Path) -> Path:
 
 
 def main(argv=None) -> int:
+    matplotlib.use("Agg")  # a script: files only
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", default="runs/video_cpu")
     p.add_argument("--out", default="figures/out/video_one_step.png")

@@ -209,7 +209,15 @@ def pretrain_table(*names: str, results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
-GENERATORS = {"pretrain_table": pretrain_table, "scenes_table": scenes_table, "eval_table": eval_table,
+def data_efficiency(results: Path = RESULTS) -> str:
+    """Success at 100% and 10% of the demonstrations per variant (figures/data_efficiency.py)."""
+    from figures import data_efficiency as de
+
+    return de.table(de.cells(results)[0])
+
+
+GENERATORS = {"pretrain_table": pretrain_table, "data_efficiency": data_efficiency, "scenes_table": scenes_table,
+              "eval_table": eval_table,
               "compare_table": compare_table,
               "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
 

@@ -51,3 +51,53 @@ def test_architecture_shapes_match_a_forward_pass(tmp_path):
     assert paper["action chunk"] == (1, 10, 4) and paper["Q_p"] == (1, 16 * 14, 1536)
     png, md = draw(tmp_path)
     assert png.stat().st_size > 10_000 and md.read_text() == markdown()
+
+
+def test_data_efficiency_cells_come_from_the_records(tmp_path):
+    """Each cell of the data-efficiency rows is what the statistics give for its named records;
+    a record that is absent is reported as not run, never filled in."""
+    import shutil
+
+    from figures import data_efficiency as de
+    from trivla_min.experiments import stats
+
+    for names in de.ROWS.values():
+        for n in names:
+            if (de.ROOT / "results" / f"{n}.json").is_file():
+                shutil.copy(de.ROOT / "results" / f"{n}.json", tmp_path)
+    cells, missing = de.cells(tmp_path)
+    assert cells, "no data-efficiency record in results/"
+    key, names = next((k, v) for k, v in de.ROWS.items() if k in cells)
+    expect = stats.success([stats.load_run(tmp_path / f"{n}.json") for n in names], n_boot=2000)
+    assert cells[key]["success"] == expect["success"] and cells[key]["ci95"] == expect["ci95"]
+    for n in names:
+        (tmp_path / f"{n}.json").unlink()
+    cells2, missing2 = de.cells(tmp_path)
+    assert key not in cells2 and set(names) <= set(missing2)
+    label = de.LABELS[key[0]]
+    row = next(line for line in de.table(cells2).splitlines() if line.startswith(f"| {label} |"))
+    assert "not run" in row
+    assert de.draw(cells2 or cells, tmp_path / "de.png").stat().st_size > 1000
+
+
+def test_table3_takes_only_50_task_records(tmp_path):
+    """Table 3 sets ours beside the paper's only for records of all 50 tasks: an MT10 record is
+    left out, a 50-task one (here an MT10 record relabelled, to test the drawing only) appears
+    with its group means and intervals."""
+    import copy
+    import json
+
+    from figures import table3_metaworld as t3
+
+    src = json.loads((t3.ROOT / "results" / "eval25_policy_only_mt10.json").read_text())
+    (tmp_path / "mt10.json").write_text(json.dumps(src))
+    assert t3.ours(tmp_path) == {}
+    assert "no 50-task evaluation record yet" in t3.table({})
+    fake = copy.deepcopy(src)
+    fake["figures"]["meta"]["tasks"] = [f"task-{i}" for i in range(50)]
+    (tmp_path / "mt50_fake.json").write_text(json.dumps(fake))
+    mine = t3.ours(tmp_path)
+    assert list(mine) == ["mt50_fake"]
+    easy = fake["figures"]["per_difficulty"]["easy"]["success_rate"]
+    assert mine["mt50_fake"]["easy"][0] == easy and f"{easy:.3f}" in t3.table(mine)
+    assert t3.draw(mine, tmp_path / "t3.png").stat().st_size > 1000

@@ -49,7 +49,8 @@ def test_no_notebooks_or_generated_artefacts_tracked():
         assert total <= 40 * 2**20, f"checkpoints/ holds {total / 2**20:.1f} MiB, over 40 MiB"
 
 
-JUPYTER_PACKAGES = ("jupyter", "jupytext", "nbconvert", "nbformat", "ipykernel", "notebook", "jupyterlab", "nbclient")
+JUPYTER_PACKAGES = ("jupyter", "jupytext", "nbconvert", "nbformat", "ipykernel", "notebook", "jupyterlab", "nbclient",
+                    "jupyter_core", "jupyter_client")  # fmt: skip
 
 
 def test_jupyter_free():
@@ -70,9 +71,21 @@ def test_jupyter_free():
             hits = [p for p in JUPYTER_PACKAGES if re.search(rf"\b(pip|install)\b.*\b{p}\b", text)]
             assert not hits, f"{script.name} installs {hits}"
     assert not (ROOT / "jupytext.toml").exists()
-    pattern = re.compile(rf"^\s*(import|from)\s+({'|'.join(JUPYTER_PACKAGES)}|IPython)\b", re.M)
+    # IPython alone is not Jupyter (no kernel, no notebook format): the chapters show figures
+    # inline when an editor's IPython shell runs them, and tests/ipython_cells.py runs them so
+    pattern = re.compile(rf"^\s*(import|from)\s+({'|'.join(JUPYTER_PACKAGES)})\b", re.M)
     for folder in ("trivla_min", "data_tools", "chapters", "figures", "tests", "scripts"):
         for f in (ROOT / folder).rglob("*.py"):
             assert not pattern.search(f.read_text(encoding="utf-8")), (
                 f"{f.relative_to(ROOT)} imports a notebook package"
             )
+
+
+def test_installed_environment_is_jupyter_free():
+    """What ``pip show`` would list: no notebook package installed beside the project (IPython,
+    the chapters' test shell, brings none)."""
+    import importlib.metadata as md
+
+    installed = {(d.metadata["Name"] or "").lower().replace("-", "_") for d in md.distributions()}
+    hits = installed & {p.replace("-", "_") for p in JUPYTER_PACKAGES}
+    assert not hits, f"notebook packages installed: {sorted(hits)}"

@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import random
+import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -375,14 +376,18 @@ def chapter_setup(seed: int = 0, threads: int | None = 1) -> tuple[bool, Path, P
 
     QUICK: ``TRIVLA_QUICK=1`` (the tests' mode: seconds, barely trained models). OUT:
     ``$TRIVLA_OUT`` or ``runs/``, where artefacts go. FIG: ``figures/out/`` (created). Also sets
-    ``MUJOCO_GL=egl`` unless set (headless rendering; before mujoco is imported), matplotlib's
-    file-only Agg backend, the seeds, and torch's thread count (1: the fastest for these small
-    models on a shared 2-core CPU, and the setting every latency here is reported with)."""
+    ``MUJOCO_GL=egl`` unless set (headless rendering; before mujoco is imported), the seeds, and
+    torch's thread count (1: the fastest for these small models on a shared 2-core CPU, and the
+    setting every latency here is reported with). Matplotlib's file-only Agg backend is chosen
+    only when no IPython shell runs the chapter (plain ``python``, CI): run cell by cell in an
+    editor (VS Code, PyCharm, Spyder: an IPython shell with the inline backend) the backend is
+    left as the editor set it, and :func:`save_figure` shows each figure under its cell."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import matplotlib
     import torch
 
-    matplotlib.use("Agg")
+    if not in_ipython():
+        matplotlib.use("Agg")  # plain `python`: figures go to files only, no window blocks the script
     quick = os.environ.get("TRIVLA_QUICK", "0") == "1"
     out = Path(os.environ.get("TRIVLA_OUT", "runs"))
     fig = Path("figures/out")
@@ -392,6 +397,40 @@ def chapter_setup(seed: int = 0, threads: int | None = 1) -> tuple[bool, Path, P
         torch.set_num_threads(threads)
     print(f"quick mode: {quick}; artefacts in {out}/, figures in {fig}/; torch threads {torch.get_num_threads()}")
     return quick, out, fig
+
+
+def in_ipython() -> bool:
+    """True when an IPython shell runs this code (an editor's interactive window, a console)."""
+    ipython = sys.modules.get("IPython")  # never imported here: only a running shell has loaded it
+    return ipython is not None and getattr(ipython, "get_ipython", lambda: None)() is not None
+
+
+def save_figure(fig, path: Path, **savefig_kw) -> Path:
+    """Write ``fig`` to ``path`` atomically (a temporary file, then a rename), show it under the
+    cell when an IPython shell runs the chapter, and close it. Returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, **savefig_kw)
+    tmp.replace(path)
+    if in_ipython():
+        from IPython.display import display
+
+        display(fig)
+    plt.close(fig)
+    return path
+
+
+def show_image(path: Path) -> Path:
+    """Show a saved image under the cell when an IPython shell runs the chapter (figures drawn
+    by library functions that return a path); in plain ``python`` only return ``path``."""
+    if in_ipython():
+        from IPython.display import Image, display
+
+        display(Image(filename=str(path)))
+    return Path(path)
 
 
 def exercise_solution(name: str, *args):
