@@ -154,6 +154,13 @@ def test_chain_demos_are_a_dataset_and_resume(tmp_path):
         assert m["instruction"] in ct.train_instructions(m["subtask"])
     first = ds.DemoDataset(out).episode(1)
     assert first["success"][-1] and not first["success"][:-1].any()
+    # the action history of the second subtask continues from the first's last actions
+    w = ds.DemoWindows(out, ds.WindowConfig(with_video=False, normalize=False, history=3))
+    seg0 = np.array(w.data.array(0, "action"))
+    at_start = w[int(w.lengths[0])]  # step 0 of segment 1
+    assert at_start["episode"] == 1 and at_start["t"] == 0 and at_start["past_mask"].all()
+    np.testing.assert_array_equal(at_start["past_actions"].numpy(), seg0[-3:])
+    assert not w[0]["past_mask"].any()  # the chain's first step has no past
     import shutil
 
     shutil.rmtree(out / ds.episode_dirname("chains", 1))  # as if killed between segments

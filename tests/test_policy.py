@@ -308,3 +308,56 @@ def test_source_errors_name_what_is_missing(tiny_dataset, tmp_path):
     run = tmp_path / "p"
     train(tiny_dataset, run, TrainConfig.preset("tiny", steps=2), quiet=True)
     assert load_policy_with_sources(run).sources == {}  # policy_only: nothing to attach
+
+
+def test_action_history_windows_right_aligned_and_masked(tiny_dataset):
+    """WindowConfig(history=k): a_{t-k} .. a_{t-1}, normalised like the actions, zeros and
+    False before the episode's start."""
+    from trivla_min.data.dataset import DemoWindows, WindowConfig
+
+    w = DemoWindows(tiny_dataset, WindowConfig(with_video=False, history=4))
+    raw = np.array(w.data.array(0, "action"))
+    start, later = w[0], w[2]
+    assert start["past_actions"].shape == (4, 4) and not start["past_mask"].any()
+    assert torch.equal(start["past_actions"], torch.zeros(4, 4))
+    assert later["past_mask"].tolist() == [False, False, True, True]
+    np.testing.assert_allclose(later["past_actions"][2:].numpy(), w.action_norm.normalize(raw[:2]), rtol=1e-6)
+    assert "past_actions" not in DemoWindows(tiny_dataset, WindowConfig(with_video=False))[2]
+    with pytest.raises(ValueError, match="history must be an int >= 0"):
+        WindowConfig(history=-1)
+
+
+def test_action_history_token_select_action_and_chains():
+    """The history is what select_action returned since the episode began, oldest first; it
+    changes the chunk; a chain's next subtask (reset(new_episode=False)) keeps it."""
+    p = _policy(action_history=3, n_action_steps=2)
+    for prm in p.parameters():  # adaLN-Zero starts at the identity; make the head non-trivial
+        torch.nn.init.normal_(prm, std=0.1)
+    p.reset(seed=0)
+    assert not p._past()["past_mask"].any()
+    acts = [p.select_action(_obs(), INSTR) for _ in range(4)]
+    past = p._past()
+    assert past["past_mask"].all()
+    np.testing.assert_allclose(past["past_actions"][0].numpy(), np.stack(acts[1:]), rtol=1e-6)  # _norm(): identity
+    p.reset(seed=1, new_episode=False)
+    assert p._past()["past_mask"].all()
+    kept = p.predict_action_chunk(_obs(), INSTR)
+    p.reset(seed=1)  # a new episode: no history
+    fresh = p.predict_action_chunk(_obs(), INSTR)
+    assert np.abs(kept - fresh).max() > 1e-4
+    b = _batch()
+    with pytest.raises(KeyError, match="needs 'past_actions'"):
+        p.train()(b)
+    b.update(past_actions=torch.zeros(4, 3, 4), past_mask=torch.zeros(4, 3, dtype=torch.bool))
+    assert torch.isfinite(p(b))
+    with pytest.raises(ValueError, match="action_history must be an int >= 0"):
+        PolicyConfig.preset("tiny", action_history=-2)
+
+
+def test_action_history_trains_and_loads(tiny_dataset, tmp_path):
+    cfg = TrainConfig.preset("tiny", steps=2, save_every=2, log_every=1)
+    p = train(tiny_dataset, tmp_path / "h", cfg, policy_overrides={"action_history": 3}, quiet=True)
+    assert p.config.action_history == 3 and hasattr(p, "history_encoder")
+    loaded = policy_from_checkpoint(tmp_path / "h")
+    assert loaded.config.action_history == 3
+    torch.testing.assert_close(loaded.history_encoder[0].weight, p.history_encoder[0].weight)

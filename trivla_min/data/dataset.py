@@ -518,6 +518,7 @@ class DemoDataset:
             if e["task"] in self.tasks and (episodes_per_task is None or e["slot"] < episodes_per_task)
         ]
         self.episodes = [self.index["episodes"][i] for i in keep]
+        self.metas = [metas[i] for i in keep]  # each episode's episode.json (chain segments: chain, position)
         self._sha256 = [metas[i]["sha256"] for i in keep]
         self._cache: dict[tuple[int, str], np.ndarray] = {}
 
@@ -605,9 +606,12 @@ class WindowConfig:
     with_video: bool = True
     with_privileged: bool = False  # simulator truth for captions / probes; never a policy input
     normalize: bool = True  # state and actions min-max normalised to [-1, 1]
+    history: int = 0  # k: past actions a_{t-k} .. a_{t-1} (the policy's episodic context option); 0 = none
 
     def __post_init__(self):
         check_positive(self, "chunk", "video_frames", "video_stride")
+        if not isinstance(self.history, int) or self.history < 0:
+            raise ValueError(f"WindowConfig.history must be an int >= 0, got {self.history!r}")
 
 
 class DemoWindows:
@@ -626,6 +630,13 @@ class DemoWindows:
         episode, t        int                     where the window comes from
         progress          float32                 t / (L - 1)
         privileged        float32 (39,)           only with config.with_privileged
+        past_actions      float32 (k, 4)          only with config.history = k > 0: a_{t-k} .. a_{t-1}
+                                                  (normalised like actions; 0 where there is none)
+        past_mask         bool (k,)               False before the episode's start
+
+    A chain demonstration (data_tools.make_chain_demos: one episode per subtask segment) continues
+    its history across segments: at the start of subtask j the past actions are the last ones
+    of subtask j - 1 of the same chain, as the robot executed them in one scene.
     """
 
     def __init__(self, data: DemoDataset | str | os.PathLike, config: WindowConfig | None = None, **ds_kwargs):
@@ -637,6 +648,32 @@ class DemoWindows:
         lengths = np.array([e["length"] for e in self.data.episodes], dtype=np.int64)
         self._offsets = np.concatenate([[0], np.cumsum(lengths)])
         self.lengths = lengths
+        self._previous = self._previous_segments()
+
+    def _previous_segments(self) -> list[int | None]:
+        """For each episode, the episode of the chain segment before it, or None (not a chain
+        segment, the first of its chain, or its predecessor not in this selection)."""
+        metas = getattr(self.data, "metas", None) or [{} for _ in self.data.episodes]
+        key = {(e["task"], m["chain"], m["position"]): i
+               for i, (e, m) in enumerate(zip(self.data.episodes, metas)) if "chain" in m and "position" in m}  # fmt: skip
+        return [key.get((e["task"], m["chain"], m["position"] - 1)) if "chain" in m and "position" in m else None
+                for e, m in zip(self.data.episodes, metas)]  # fmt: skip
+
+    def past_actions(self, ep: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(k, 4) actions before step ``t`` of episode ``ep`` (raw; through earlier chain segments)
+        and their (k,) validity mask; filled from the right, zeros where there is none."""
+        k = self.config.history
+        out, mask = np.zeros((k, 4), dtype=np.float32), np.zeros(k, dtype=bool)
+        need, e, end = k, ep, t
+        while need > 0 and e is not None:
+            n = min(need, end)
+            if n:
+                out[need - n : need] = self.data.array(e, "action")[end - n : end]
+                mask[need - n : need] = True
+                need -= n
+            e = self._previous[e]
+            end = int(self.lengths[e]) if e is not None else 0
+        return out, mask
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
@@ -674,6 +711,11 @@ class DemoWindows:
         item["state"] = torch.from_numpy(state)
         item["actions"] = torch.from_numpy(actions)
         item["action_mask"] = torch.from_numpy(mask)
+        if cfg.history:
+            past, valid = self.past_actions(ep, t)
+            if cfg.normalize:
+                past = np.where(valid[:, None], self.action_norm.normalize(past), 0.0).astype(np.float32)
+            item["past_actions"], item["past_mask"] = torch.from_numpy(past), torch.from_numpy(valid)
         if cfg.with_video:
             fut = t + cfg.video_stride * np.arange(1, cfg.video_frames + 1)
             item["future_mask"] = torch.from_numpy(fut <= length - 1)

@@ -51,7 +51,7 @@ class ExpertAgent:
         self.last_clean = np.zeros(4, np.float32)  # the expert's action before noise, for labels
         self.rng = np.random.default_rng(0)
 
-    def reset(self, seed: int) -> None:
+    def reset(self, seed: int, new_episode: bool = True) -> None:
         self.rng = np.random.default_rng(seed)
 
     def act(self, env, obs: dict, instruction: str) -> np.ndarray:
@@ -62,13 +62,15 @@ class ExpertAgent:
 
 
 class PolicyAgent:
-    """A trained TriVLA policy (trivla_min.system1.policy), reset at every subtask."""
+    """A trained TriVLA policy (trivla_min.system1.policy), reset at every subtask: a new action
+    queue and flow seed; its executed-action history (``action_history``) runs over the whole
+    chain, since the chain is one episode in one scene."""
 
     def __init__(self, policy, name: str = "policy"):
         self.policy, self.name = policy, name
 
-    def reset(self, seed: int) -> None:
-        self.policy.reset(seed=seed)
+    def reset(self, seed: int, new_episode: bool = True) -> None:
+        self.policy.reset(seed=seed, new_episode=new_episode)
 
     def act(self, env, obs: dict, instruction: str) -> np.ndarray:
         return self.policy.select_action(obs, instruction)
@@ -95,7 +97,7 @@ def run_chain(env, agent, chain: dict, budget: int = DEFAULT_BUDGET, instruction
         start = env.symbolic()
         env.set_instruction(text, sub)
         obs = dict(obs, instruction=text)
-        agent.reset(derive_seed(chain["scene_seed"], "agent", k))
+        agent.reset(derive_seed(chain["scene_seed"], "agent", k), new_episode=k == 0)
         ok, side, steps = False, [], 0
         for t in range(budget):
             action = agent.act(env, obs, text)

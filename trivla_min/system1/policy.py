@@ -95,6 +95,9 @@ class PolicyConfig(Presets):
     vl_dim: int = 384  # width of Q_vl from System 2 (projected to D)
     n_action_steps: int = 5  # actions executed per chunk before re-planning; 5 >= 8, 10 on MT10 (docs/POLICY.md)
     shift_augment: int = 4  # random shift of +-k pixels at training (DrQ; diffusion_policy crops)
+    # episodic context (an option, not the paper's code): the last k executed actions as one more
+    # conditioning token, kept across the subtasks of a chain; 0 = none (docs/CHAINS.md)
+    action_history: int = 0
     head: dict = field(default_factory=dict)  # DiTConfig fields (defaults: the cpu sizes)
     video_former: dict = field(default_factory=dict)  # VideoFormerConfig fields (defaults: the cpu sizes)
 
@@ -120,6 +123,8 @@ class PolicyConfig(Presets):
         if self.image_size % (2 ** len(self.cnn_channels)):
             raise ValueError(f"image_size {self.image_size} is not divisible by 2^{len(self.cnn_channels)}")
         check_positive(self, "width", "instruction_dim", "vl_dim", "n_action_steps")
+        if not isinstance(self.action_history, int) or self.action_history < 0:
+            raise ValueError(f"PolicyConfig.action_history must be an int >= 0, got {self.action_history!r}")
         if not 0 <= self.shift_augment < self.image_size // 4:
             raise ValueError(
                 f"PolicyConfig.shift_augment must be in [0, {self.image_size // 4}), got {self.shift_augment}"
@@ -290,6 +295,11 @@ class TriVLAPolicy(nn.Module):
             self.video_former = VideoFormer(cfg.video_former_config())
         if "vlm" in cfg.encoders:
             self.vl_proj = nn.Sequential(nn.Linear(cfg.vl_dim, d), nn.LayerNorm(d))
+        if cfg.action_history:  # k past actions and their validity flags -> one token
+            a_dim = self.head.io[cfg.embodiment].action_dim
+            self.history_encoder = nn.Sequential(nn.Linear(cfg.action_history * (a_dim + 1), d), nn.SiLU(),
+                                                 nn.Linear(d, d), nn.LayerNorm(d))  # fmt: skip
+        self._history: deque = deque(maxlen=max(1, cfg.action_history))  # executed actions, normalised
         self.instructions = InstructionEmbeddings()
         self.sources: dict = {}  # frozen System 2 / 3, NOT registered (not in the state dict)
         self.state_norm = None  # dataset.Normalizer for q_t and actions, set by training / loading
@@ -362,6 +372,9 @@ class TriVLAPolicy(nn.Module):
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
             tokens.append(self.vl_proj(q_vl.to(dev).float()))
             masks.append(None if vl_mask is None else vl_mask.to(dev))
+        if cfg.action_history:
+            tokens.append(self._history_token(batch, dev))
+            masks.append(None)
         with tm.section("state_encoder"):
             q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
         cond = torch.cat(tokens, dim=1)
@@ -370,6 +383,20 @@ class TriVLAPolicy(nn.Module):
         full = [torch.ones(t.shape[:2], dtype=torch.bool, device=dev) if m is None else m.bool()
                 for t, m in zip(tokens, masks)]  # fmt: skip
         return q_s, cond, torch.cat(full, dim=1)
+
+    def _history_token(self, batch: dict, dev) -> torch.Tensor:
+        """(B, 1, D) from past_actions (B, k, D_a) normalised and past_mask (B, k) bool."""
+        if "past_actions" not in batch or "past_mask" not in batch:
+            raise KeyError(f"action_history = {self.config.action_history} needs 'past_actions' and 'past_mask' in "
+                           "the batch (DemoWindows with WindowConfig(history=k))")  # fmt: skip
+        past, valid = batch["past_actions"].to(dev).float(), batch["past_mask"].to(dev).float()
+        if past.shape[1] != self.config.action_history:
+            raise ValueError(
+                f"past_actions holds {past.shape[1]} actions, the policy takes {self.config.action_history}"
+            )
+        with self.timer.section("history"):
+            x = torch.cat([past * valid[..., None], valid[..., None]], dim=-1).flatten(1)
+            return self.history_encoder(x).unsqueeze(1)
 
     def _source(self, name: str):
         if name not in self.sources:
@@ -393,9 +420,13 @@ class TriVLAPolicy(nn.Module):
 
     # -- inference ---------------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None) -> None:
-        """Start an episode: empty the action queue; ``seed`` seeds the flow noise."""
+    def reset(self, seed: int | None = None, new_episode: bool = True) -> None:
+        """Start an episode: empty the action queue; ``seed`` seeds the flow noise. With
+        ``new_episode=False`` (the next subtask of a chain, in the same scene) the executed-action
+        history is kept, as the robot's past in that scene."""
         self._queue.clear()
+        if new_episode:
+            self._history.clear()
         if seed is not None:
             self.generator.manual_seed(int(seed))
 
@@ -435,6 +466,8 @@ class TriVLAPolicy(nn.Module):
             "state": state,
             "instruction": [instruction],
         }
+        if self.config.action_history:
+            batch.update({k: v.to(dev) for k, v in self._past().items()})
 
         with self.timer.section("chunk"), autocast(dev, self.compute_dtype):
             q_s, cond, cond_mask = self.encode(batch)
@@ -444,12 +477,27 @@ class TriVLAPolicy(nn.Module):
         a = self.action_norm.unnormalize(a[0].float().cpu().numpy())  # to the CPU before NumPy
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
+    def _past(self) -> dict:
+        """past_actions (1, k, D_a) and past_mask (1, k) of the actions executed since the episode
+        began (oldest first, right-aligned as DemoWindows has them)."""
+        k, have = self.config.action_history, list(self._history)
+        a_dim = self.head.io[self.config.embodiment].action_dim
+        past, valid = torch.zeros(1, k, a_dim), torch.zeros(1, k, dtype=torch.bool)
+        if have:
+            past[0, k - len(have) :] = torch.as_tensor(np.stack(have), dtype=torch.float32)
+            valid[0, k - len(have) :] = True
+        return {"past_actions": past, "past_mask": valid}
+
     def select_action(self, obs: dict, instruction: str | None = None) -> np.ndarray:
-        """The next action (D_a,): pops the current chunk; re-plans every ``n_action_steps``."""
+        """The next action (D_a,): pops the current chunk; re-plans every ``n_action_steps``. The
+        action returned is taken as executed: with ``action_history`` it joins the history."""
         if not self._queue:
             chunk = self.predict_action_chunk(obs, instruction)
             self._queue.extend(chunk[: self.config.n_action_steps])
-        return self._queue.popleft()
+        action = self._queue.popleft()
+        if self.config.action_history:
+            self._history.append(self.action_norm.normalize(action).astype(np.float32))
+        return action
 
 
 # ---------------------------------------------------------------------------------------------

@@ -370,7 +370,7 @@ def train(
     _lock = DirLock(out, "train-policy") if world.is_main else None  # one writer per run directory
     dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
     check_trainable(dataset.spec, data)
-    windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
+    windows = _windows(dataset, pcfg)
     if dataset.image_size != pcfg.image_size:
         raise ValueError(f"dataset {data} has {dataset.image_size} px images, the policy expects {pcfg.image_size}")
     run = _PolicyRun(out, cfg, pcfg, windows, sources, dev, world, dtype, configs, recorded, say)
@@ -389,6 +389,11 @@ def train(
     final = run.finish(len(dataset))
     say(f"saved {out / 'model.json'} after {run.elapsed:.0f} s of training")
     return _attach(final.eval(), sources)
+
+
+def _windows(dataset: DemoDataset, pcfg: PolicyConfig) -> DemoWindows:
+    """The training windows of a policy: its chunk, no future frames, its action history."""
+    return DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False, history=pcfg.action_history))
 
 
 def _check_saved(out: Path, what: str, kind: str, name: str, configs: dict, recorded: dict, source_info) -> tuple:
@@ -558,7 +563,7 @@ def train_with_sources(
     pcfg = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **overrides)
     dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
     check_trainable(dataset.spec, data)
-    windows = DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False))
+    windows = _windows(dataset, pcfg)
     cache = Path(out) / "condition_cache"
     meta = {"sources": info, "data": str(Path(data).resolve()), "chunk": pcfg.head["chunk"],
             "episodes_per_task": cfg.episodes_per_task, "fraction": cfg.fraction}  # fmt: skip
