@@ -296,9 +296,12 @@ print("saved", FIG / "03_steps_and_training.png")
 # min-max normalised to [-1, 1]), conditioned on the views, the instruction and the state. We
 # train the "policy only" variant of `trivla_min.system1.policy` for a few hundred steps with
 # `trivla_min.system1.train` (train-or-load: a second run loads the checkpoint) and sample
-# several chunks for one demonstration window with different flow noise. In quick mode the
-# policy is the tiny preset after 60 steps: its chunks are still mostly noise (that is what an
-# untrained flow head samples); the default run trains the cpu preset for 400 steps.
+# several chunks for one demonstration window with different flow noise. The default run trains
+# the cpu preset for 400 steps and samples from it. Quick mode trains only the tiny preset for 60
+# steps, whose chunks are still mostly noise (what an untrained flow head samples), so there the
+# chunks come from the policy that ships with the repository, `checkpoints/policy_only_mt10`
+# (the cpu preset, 2,400 steps on MT10; hashes checked on load; `TRIVLA_RETRAIN=1` uses the
+# 60-step one instead), and the 60-step policy's error is printed beside it.
 
 # %%
 from data_tools.make_demos import chapter_dataset  # noqa: E402
@@ -312,17 +315,36 @@ policy = train(DATA, OUT / f"ch03_policy_{preset}", TrainConfig.preset(preset, s
 print(f"policy ({preset}, {steps} steps) ready in {time.time() - t0:.0f} s, data {DATA}")
 
 # %%
+import os  # noqa: E402
+
+from trivla_min.core import checkpoints as ck  # noqa: E402
+from trivla_min.system1.policy import policy_from_checkpoint  # noqa: E402
+
 windows = DemoWindows(DATA, WindowConfig(with_video=False, normalize=False))
 item = windows[len(windows) // 3]
 obs = {v: item[v].numpy().transpose(1, 2, 0).copy() for v in ("static", "wrist")}  # uint8 (H, W, 3)
 obs["state"] = item["state"].numpy().astype(np.float32)
-chunks = []
-for s in range(12):
-    policy.reset(seed=s)
-    chunks.append(policy.predict_action_chunk(obs, item["instruction"]))
-chunks = np.stack(chunks)  # (12, H, 4)
 demo = item["actions"].numpy()
-print(f"task {item['task']!r}, t = {item['t']}: {chunks.shape[0]} sampled chunks {chunks.shape[1:]}")
+
+
+def sample_chunks(model, n: int = 12) -> np.ndarray:
+    out = []
+    for seed in range(n):
+        model.reset(seed=seed)
+        out.append(model.predict_action_chunk(obs, item["instruction"]))
+    return np.stack(out)  # (n, H, 4)
+
+
+shipped = ck.default_dir() / "policy_only_mt10"
+sampler, who = policy, f"{preset}, {steps} steps"
+if QUICK and os.environ.get("TRIVLA_RETRAIN") != "1" and (shipped / "model.json").is_file():
+    own = sample_chunks(policy)
+    err = np.abs(own - demo).mean((0, 1)).round(3)
+    print(f"the {steps}-step {preset} policy: mean |sample - demo| per action dimension {err}")
+    ck.verify_if_shipped(shipped)
+    sampler, who = policy_from_checkpoint(shipped), "shipped policy_only_mt10, cpu, 2400 steps"
+chunks = sample_chunks(sampler)
+print(f"task {item['task']!r}, t = {item['t']}: {chunks.shape[0]} sampled chunks {chunks.shape[1:]} from {who}")
 print("mean |sample - demo| per action dimension:", np.abs(chunks - demo).mean((0, 1)).round(3))
 
 # %%
@@ -335,7 +357,7 @@ for d, name in enumerate(("dx", "dy", "dz", "grip")):
     axes[d].set_xlabel("chunk step")
 axes[0].legend(fontsize=8)
 axes[0].set_ylabel("action")
-fig.suptitle(f"{item['task']}: 12 sampled chunks (blue) vs the demonstrated chunk (black)")
+fig.suptitle(f"{item['task']}: 12 sampled chunks (blue, {who}) vs the demonstrated chunk (black)")
 fig.tight_layout()
 save_figure(fig, FIG / "03_chunks.png", dpi=120)
 print("saved", FIG / "03_chunks.png")
