@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trivla_min.core.utils import save_figure
 from trivla_min.data import dataset as ds
 
 
@@ -61,12 +62,7 @@ def draw(root: Path, out: Path, frames: int = 6, slot: int = 0) -> Path:
     ax.set_title(f"{root.name}: static ({spec['static_camera']}) | wrist ({spec['wrist_camera']}) views, "
                  f"{spec['image_size']}px, episode slot {slot}", fontsize=9)  # fmt: skip
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out, show=False)  # chapter 00 shows the file (show_image)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.core.utils import atomic_write_bytes
+from trivla_min.core.utils import atomic_write_bytes, save_figure
 from trivla_min.experiments import stats
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -85,12 +85,7 @@ def draw(c: dict, out: Path) -> Path:
     ax.set_title("MT10: success with all and with 10% of the demonstrations", fontsize=10)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out, dpi=120)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from trivla_min.core.record import read_record
-from trivla_min.core.utils import atomic_write_bytes
+from trivla_min.core.utils import atomic_write_bytes, save_figure
 from trivla_min.experiments.paper import TABLE3, VPP_MULTITASK
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -80,12 +80,7 @@ def draw(mine: dict, out: Path) -> Path:
     ax.set_title(title + ("" if mine else ": ours not run yet (no 50-task evaluation record)"), fontsize=10)
     ax.legend(fontsize=6.5, ncol=2, loc="upper right")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out, dpi=120)
 
 
 def main(argv: list[str] | None = None) -> int:

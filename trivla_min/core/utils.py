@@ -405,9 +405,10 @@ def in_ipython() -> bool:
     return ipython is not None and getattr(ipython, "get_ipython", lambda: None)() is not None
 
 
-def save_figure(fig, path: Path, **savefig_kw) -> Path:
+def save_figure(fig, path: Path, show: bool = True, **savefig_kw) -> Path:
     """Write ``fig`` to ``path`` atomically (a temporary file, then a rename), show it under the
-    cell when an IPython shell runs the chapter, and close it. Returns ``path``."""
+    cell when an IPython shell runs the chapter (unless ``show=False``: a library function whose
+    caller shows the file), and close it. Returns ``path``."""
     import matplotlib.pyplot as plt
 
     path = Path(path)
@@ -415,7 +416,7 @@ def save_figure(fig, path: Path, **savefig_kw) -> Path:
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     fig.savefig(tmp, **savefig_kw)
     tmp.replace(path)
-    if in_ipython():
+    if show and in_ipython():
         from IPython.display import display
 
         display(fig)

@@ -653,7 +653,7 @@ class DemoWindows:
     def _previous_segments(self) -> list[int | None]:
         """For each episode, the episode of the chain segment before it, or None (not a chain
         segment, the first of its chain, or its predecessor not in this selection)."""
-        metas = getattr(self.data, "metas", None) or [{} for _ in self.data.episodes]
+        metas = self.data.metas
         key = {(e["task"], m["chain"], m["position"]): i
                for i, (e, m) in enumerate(zip(self.data.episodes, metas)) if "chain" in m and "position" in m}  # fmt: skip
         return [key.get((e["task"], m["chain"], m["position"] - 1)) if "chain" in m and "position" in m else None
