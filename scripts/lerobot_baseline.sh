@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# LeRobot baseline, step 1 of 2: LeRobot in an environment of its own, reading our export.
+# LeRobot baseline: LeRobot in an environment of its own, reading our export, training ACT on it.
 #
 #   bash scripts/lerobot_baseline.sh setup            # create the env (Python 3.12, lerobot 0.6.1)
 #   bash scripts/lerobot_baseline.sh check DATA_LR [DATA]  # LeRobot reads an export [vs its source]
-#   bash scripts/lerobot_baseline.sh train DATA_LR    # NOT DONE: prints what is missing
+#   bash scripts/lerobot_baseline.sh train DATA_LR [OUT]   # ACT on the export (resumes when rerun)
+#   bash scripts/lerobot_baseline.sh eval [MODEL] [NAME]   # our evaluator, held-out scenes, a record
 #
 # Why a separate env: lerobot 0.6.1 needs Python >= 3.12 and torch < 2.12 (with torchvision);
 # this project's venv is Python 3.11 with torch 2.13 (CPU). PyPI's torch 2.11 for Linux is the
@@ -37,7 +38,7 @@ setup() {
     echo "creating $ENV_DIR with $py ($("$py" --version))"
     "$py" -m venv "$ENV_DIR"
     "$ENV_DIR/bin/pip" install --quiet --upgrade pip
-    "$ENV_DIR/bin/pip" install "lerobot[dataset]==$LEROBOT_VERSION"
+    "$ENV_DIR/bin/pip" install "lerobot[dataset,training]==$LEROBOT_VERSION"
     "$ENV_DIR/bin/python" -c "import lerobot, torch; print('lerobot', lerobot.__version__, 'torch', torch.__version__)"
     echo "setup took $(( $(date +%s) - start )) s; env size $(du -sh "$ENV_DIR" | cut -f1)"
 }
@@ -82,24 +83,47 @@ print(f"{time.perf_counter() - t0:.1f} s")
 EOF
 }
 
+# ACT as LeRobot ships it, sized to a 2-core CPU (docs/LEROBOT.md, "LeRobot as a baseline" says why each
+# setting): ResNet-18 from scratch (no hub weights), chunk 10 like ours, transformer width 256 / FF 1024,
+# batch 32, constant lr 1e-4 (the 1e-5 default assumes an ImageNet backbone and 100k steps).
 train() {
-    cat >&2 <<'EOF'
-not done: training LeRobot's ACT or Diffusion Policy on the export and evaluating it with our
-closed-loop evaluator through an adapter is step 2 of issue 14 and is not written yet. The
-command it would start from (ACT, ResNet-18 backbone from scratch, no hub weights):
+    local data=${1:?usage: lerobot_baseline.sh train DATA_LR [OUT] (an export of data_tools.export_lerobot)}
+    local out=${2:-runs/lerobot/act_mt10_30n} steps=${STEPS:-1200} threads=${THREADS:-1}
+    [[ -x $ENV_DIR/bin/lerobot-train ]] || { echo "error: no env at $ENV_DIR; run: bash $0 setup" >&2; exit 2; }
+    [[ -f $data/meta/info.json ]] || { echo "error: $data is not a LeRobot dataset (no meta/info.json)" >&2; exit 2; }
+    local last=$out/checkpoints/last/pretrained_model/train_config.json start
+    start=$(date +%s)
+    export OMP_NUM_THREADS=$threads MKL_NUM_THREADS=$threads HF_HUB_OFFLINE=1 WANDB_MODE=disabled
+    if [[ -f $last ]]; then  # a rerun of the same command continues from the last checkpoint
+        echo "resuming $out from $(readlink -f "$out/checkpoints/last")"
+        "$ENV_DIR/bin/lerobot-train" --config_path="$last" --resume=true
+    else
+        [[ ! -e $out ]] || { echo "error: $out exists but has no checkpoint to resume; remove it" >&2; exit 2; }
+        "$ENV_DIR/bin/lerobot-train" --dataset.repo_id=local/trivla-export --dataset.root="$data" \
+            --policy.type=act --policy.pretrained_backbone_weights=null --policy.device=cpu \
+            --policy.push_to_hub=false --policy.chunk_size=10 --policy.n_action_steps=10 \
+            --policy.dim_model=256 --policy.dim_feedforward=1024 \
+            --policy.optimizer_lr=1e-4 --policy.optimizer_lr_backbone=1e-4 \
+            --batch_size=32 --steps="$steps" --save_freq=200 --log_freq=50 --num_workers=0 --seed=0 \
+            --wandb.enable=false --output_dir="$out"
+    fi
+    echo "train took $(( $(date +%s) - start )) s on $threads thread(s); model: $out/checkpoints/last/pretrained_model"
+}
 
-  $LEROBOT_ENV/bin/lerobot-train --dataset.repo_id=local/trivla-export --dataset.root=DATA_LR \
-      --policy.type=act --policy.pretrained_backbone_weights=null --policy.device=cpu \
-      --policy.push_to_hub=false --output_dir=runs/lerobot_act
-
-See docs/LEROBOT.md, "LeRobot as a baseline".
-EOF
-    exit 3
+# Our closed-loop evaluator on the held-out scene protocol (25 distinct scenes per MT10 task, seed 0,
+# re-planning every 5 actions), through trivla_min.experiments.lerobot_policy; run in this project's
+# venv (trivla-min on PATH). Resumable per task like every evaluation.
+evaluate() {
+    local model=${1:-runs/lerobot/act_mt10_30n/checkpoints/last/pretrained_model} name=${2:-lerobot_act_mt10}
+    command -v trivla-min >/dev/null || { echo "error: trivla-min not on PATH: source .venv/bin/activate" >&2; exit 2; }
+    LEROBOT_ENV=$ENV_DIR trivla-min eval --ckpt "$model" --suite mt10 --episodes-per-task 25 --seed 0 \
+        --n-action-steps 5 --workers "${WORKERS:-1}" --out "runs/eval25/$name" --record "results/eval25_$name.json"
 }
 
 case ${1:-} in
     setup) setup ;;
     check) shift; check "$@" ;;
-    train) train ;;
-    *) echo "usage: bash $0 setup | check DATA_LR [DATA] | train DATA_LR" >&2; exit 2 ;;
+    train) shift; train "$@" ;;
+    eval) shift; evaluate "$@" ;;
+    *) echo "usage: bash $0 setup | check DATA_LR [DATA] | train DATA_LR [OUT] | eval [MODEL] [NAME]" >&2; exit 2 ;;
 esac

@@ -54,6 +54,7 @@ from trivla_min.core.utils import (
     write_results_dir,
 )
 from trivla_min.experiments import chain_eval
+from trivla_min.experiments.lerobot_policy import LeRobotPolicy, is_lerobot_policy
 from trivla_min.sim.env import MetaWorldEnv
 from trivla_min.sim.language import canonical_instruction, heldout_instructions
 from trivla_min.sim.scenes import N_EVAL_SCENES, eval_scenes
@@ -105,6 +106,11 @@ def _load_policy(
     on ``device``, computing in ``dtype`` (bfloat16 = autocast; trivla_min.core.distributed)."""
 
     key = (ckpt, n_action_steps, video, vlm, device, dtype)
+    if key not in _POLICY and is_lerobot_policy(ckpt):  # LeRobot's policy, in LeRobot's Python
+        if video is not None or vlm is not None or device != "cpu" or dtype != "float32":
+            raise ValueError("a LeRobot policy takes no --video/--vlm and runs on the CPU in float32")
+        _POLICY.clear()
+        _POLICY[key] = LeRobotPolicy(ckpt, n_action_steps)
     if key not in _POLICY:
         _POLICY.clear()
         policy = load_policy_with_sources(ckpt, video=video, vlm=vlm, device=device, dtype=dtype)
@@ -310,8 +316,9 @@ def evaluate(
     if not 1 <= max_steps <= 500:
         raise ValueError(f"max steps must be in 1..500 (MetaWorld's limit), got {max_steps}")
     ckpt = str(Path(ckpt).resolve())
-    if not (Path(ckpt) / "model.json").is_file():
-        raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing): train it with train-policy")
+    if not (Path(ckpt) / "model.json").is_file() and not is_lerobot_policy(ckpt):
+        raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing): train it with train-policy "
+                                "(or give a LeRobot pretrained_model directory)")  # fmt: skip
     video, vlm = (str(Path(v).resolve()) if v is not None else None for v in (video, vlm))
     _POLICY.clear()  # load afresh: fail here, clearly, if a recorded System 2/3 run is missing now
     _load_policy(ckpt, n_action_steps, video, vlm, device, dtype)
@@ -432,6 +439,9 @@ def _eval_chains(args, argv) -> int:
 def _train_seed(ckpt: Path) -> int | None:
     """The training seed recorded in a policy checkpoint (None for an older one)."""
 
+    if is_lerobot_policy(ckpt):  # lerobot-train writes its whole config beside the model
+        f = Path(ckpt) / "train_config.json"
+        return read_json(f, what="LeRobot train config").get("seed") if f.is_file() else None
     return ((read_json(Path(ckpt) / "model.json", what="policy checkpoint").get("extra") or {}).get("train_config")
             or {}).get("seed")  # fmt: skip
 
@@ -439,6 +449,8 @@ def _train_seed(ckpt: Path) -> int | None:
 def _sources_used(ckpt: Path, video: Path | None, vlm: Path | None) -> dict:
     """{kind: resolved run directory} of the System 2/3 runs the evaluated policy ran with."""
 
+    if is_lerobot_policy(ckpt):
+        return {}
     _, cfg, extra = load_checkpoint(ckpt, CHECKPOINT_KIND)
     recorded = {k: v["path"] for k, v in (extra.get("sources") or {}).items()}
     given = {k: str(Path(v).resolve()) for k, v in (("video", video), ("vlm", vlm)) if v is not None}
@@ -447,7 +459,8 @@ def _sources_used(ckpt: Path, video: Path | None, vlm: Path | None) -> dict:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trivla-min eval", description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", required=True, type=Path, help="run directory of train-policy (model.json)")
+    p.add_argument("--ckpt", required=True, type=Path,
+                   help="train-policy run directory (model.json), or a LeRobot pretrained_model directory")  # fmt: skip
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--suite", help="mt10, mt50, easy, middle, hard, or chains (the long-horizon set, docs/CHAINS.md)")
     g.add_argument("--tasks", help="comma-separated task names")
@@ -516,7 +529,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: list[dict], wall: float) -> None:
     """results.{json,md} and episodes.jsonl in ``out`` (and the ``--record`` file) with what made them."""
-    n_steps = args.n_action_steps or policy_from_checkpoint(args.ckpt).config.n_action_steps
+    n_steps = args.n_action_steps or (LeRobotPolicy(args.ckpt) if is_lerobot_policy(args.ckpt) else
+                                      policy_from_checkpoint(args.ckpt)).config.n_action_steps  # fmt: skip
     note = repeats_note(args.episodes_per_task)
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = {"ckpt": str(args.ckpt), "command": command,
