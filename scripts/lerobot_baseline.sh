@@ -5,6 +5,7 @@
 #   bash scripts/lerobot_baseline.sh check DATA_LR [DATA]  # LeRobot reads an export [vs its source]
 #   bash scripts/lerobot_baseline.sh train DATA_LR [OUT]   # ACT on the export (resumes when rerun)
 #   bash scripts/lerobot_baseline.sh eval [MODEL] [NAME]   # our evaluator, held-out scenes, a record
+#   bash scripts/lerobot_baseline.sh bench [MODEL]         # chunk latency p50/p90, one thread
 #
 # Why a separate env: lerobot 0.6.1 needs Python >= 3.12 and torch < 2.12 (with torchvision);
 # this project's venv is Python 3.11 with torch 2.13 (CPU). PyPI's torch 2.11 for Linux is the
@@ -120,10 +121,19 @@ evaluate() {
         --n-action-steps 5 --workers "${WORKERS:-1}" --out "runs/eval25/$name" --record "results/eval25_$name.json"
 }
 
+# Chunk latency on one torch thread, the machine otherwise quiet: 10 warm-up + 100 timed calls.
+bench() {
+    local model=${1:-runs/lerobot/act_mt10_30n/checkpoints/last/pretrained_model}
+    command -v trivla-min >/dev/null || { echo "error: trivla-min not on PATH: source .venv/bin/activate" >&2; exit 2; }
+    echo "$(lscpu | sed -n 's/^Model name: *//p'), $(nproc) cores, load $(cut -d' ' -f1 /proc/loadavg)"
+    LEROBOT_ENV=$ENV_DIR python -m trivla_min.experiments.lerobot_policy "$model" 100
+}
+
 case ${1:-} in
     setup) setup ;;
     check) shift; check "$@" ;;
     train) shift; train "$@" ;;
     eval) shift; evaluate "$@" ;;
-    *) echo "usage: bash $0 setup | check DATA_LR [DATA] | train DATA_LR [OUT] | eval [MODEL] [NAME]" >&2; exit 2 ;;
+    bench) shift; bench "$@" ;;
+    *) echo "usage: bash $0 setup | check DATA_LR [DATA] | train DATA_LR [OUT] | eval [MODEL] [NAME] | bench [MODEL]" >&2; exit 2 ;;
 esac

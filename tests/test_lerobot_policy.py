@@ -130,6 +130,16 @@ def test_actions_are_clipped_and_bad_input_is_refused(bridge):
         policy.predict_action_chunk(obs(), "  ")
 
 
+def test_bench_times_only_the_timed_calls(bridge):
+    policy, _ = bridge
+    got = lp.bench(policy, n=6, warmup=2)
+    assert len(policy.timer.samples["chunk"]) == 6 and len(policy.timer.samples["roundtrip"]) == 6
+    assert got["n"] == 6 and got["threads"] == 1 and got["policy"] == "act"
+    assert 0 <= got["chunk_p50_ms"] <= got["chunk_p90_ms"] and got["chunk_p50_ms"] <= got["roundtrip_p90_ms"]
+    with pytest.raises(ValueError, match="n >= 1"):
+        lp.bench(policy, n=0)
+
+
 def test_server_errors_come_back_and_the_server_stays_up(bridge, monkeypatch):
     policy, fake = bridge
     monkeypatch.setattr(fake, "predict_action_chunk", lambda b: (_ for _ in ()).throw(RuntimeError("boom")))

@@ -196,9 +196,32 @@ class LeRobotPolicy:
         return self._queue.popleft()
 
 
-if __name__ == "__main__":  # a quick check: python -m trivla_min.experiments.lerobot_policy DIR
-    p = LeRobotPolicy(sys.argv[1])
-    z = np.zeros((p.config.image_size, p.config.image_size, 3), np.uint8)
-    p.reset(seed=0)
-    print(p.predict_action_chunk({"static": z, "wrist": z, "state": np.zeros(4, np.float32)}, "reach the goal"))
-    p.close()
+def bench(p: LeRobotPolicy, n: int = 100, warmup: int = 10, seed: int = 0) -> dict:
+    """Latency of one chunk of ``p`` (p50/p90 ms): ``chunk`` inside LeRobot's process on one torch
+    thread (pre-processor, predict_action_chunk, post-processor), ``roundtrip`` with the pipe too.
+    Random images and state: the cost does not depend on their content."""
+    if n < 1 or warmup < 0:
+        raise ValueError(f"need n >= 1 timed calls and warmup >= 0, got n={n}, warmup={warmup}")
+    rng = np.random.default_rng(seed)
+    s = p.config.image_size
+    p.reset(seed=seed)
+    p.timer.clear()
+    for i in range(warmup + n):
+        p.timer.enabled = i >= warmup
+        obs = {v: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for v in VIEWS}
+        obs["state"] = rng.uniform(-1, 1, 4).astype(np.float32)
+        p.predict_action_chunk(obs, "reach the goal")
+    p.timer.enabled = False
+    out = {"policy": p.config.type, "threads": 1, "n": n}
+    for part in ("chunk", "roundtrip"):
+        ms = 1000 * np.asarray(p.timer.samples[part])
+        out[f"{part}_p50_ms"], out[f"{part}_p90_ms"] = (round(float(np.percentile(ms, q)), 1) for q in (50, 90))
+    return out
+
+
+if __name__ == "__main__":  # python -m trivla_min.experiments.lerobot_policy DIR [N]: chunk latency
+    policy = LeRobotPolicy(sys.argv[1])
+    try:
+        print(json.dumps(bench(policy, int(sys.argv[2]) if len(sys.argv) > 2 else 100)))
+    finally:
+        policy.close()
