@@ -30,10 +30,8 @@ read with ``allow_pickle=False``): strings travel as numpy unicode arrays, so no
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import struct
 import subprocess
 import sys
 import time
@@ -43,6 +41,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from trivla_min.core.utils import percentiles_ms
+from trivla_min.experiments.lerobot_server import pack, read
 from trivla_min.system1.policy import VIEWS, Timer
 
 SERVER = Path(__file__).with_name("lerobot_server.py")
@@ -72,25 +72,12 @@ def lerobot_python() -> Path:
     return py
 
 
-def pack(arrays: dict) -> bytes:
-    """One message: length prefix + npz of the arrays (strings as unicode arrays)."""
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    data = buf.getvalue()
-    return struct.pack(">Q", len(data)) + data
-
-
 def read_message(stream) -> dict:
-    """The next message on ``stream``; EOFError when the other side has gone."""
-    head = stream.read(8)
-    if len(head) < 8:
+    """The next message from the server; EOFError when it has gone."""
+    msg = read(stream)
+    if msg is None:
         raise EOFError("the LeRobot policy server closed its output (see its error above)")
-    (n,) = struct.unpack(">Q", head)
-    data = stream.read(n)
-    if len(data) < n:
-        raise EOFError(f"the LeRobot policy server sent {len(data)} of {n} bytes and stopped")
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    return msg
 
 
 class LeRobotPolicy:
@@ -214,8 +201,8 @@ def bench(p: LeRobotPolicy, n: int = 100, warmup: int = 10, seed: int = 0) -> di
     p.timer.enabled = False
     out = {"policy": p.config.type, "threads": 1, "n": n}
     for part in ("chunk", "roundtrip"):
-        ms = 1000 * np.asarray(p.timer.samples[part])
-        out[f"{part}_p50_ms"], out[f"{part}_p90_ms"] = (round(float(np.percentile(ms, q)), 1) for q in (50, 90))
+        got = percentiles_ms(p.timer.samples[part])
+        out[f"{part}_p50_ms"], out[f"{part}_p90_ms"] = round(got["p50_ms"], 1), round(got["p90_ms"], 1)
     return out
 
 

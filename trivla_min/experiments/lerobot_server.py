@@ -5,11 +5,11 @@
 Started by ``LeRobotPolicy``, never by hand. It loads the policy and its pre/post-processors with
 LeRobot's own functions (as ``lerobot-eval`` does), then answers messages on stdin until stdin
 closes: ``hello``; ``reset`` (policy.reset(), torch seeded with ``seed``); ``chunk`` (one chunk of
-actions for one observation, un-normalised by LeRobot's post-processor). Wire format as in
-lerobot_policy.py: 8-byte big-endian length + ``.npz``, nothing pickled. This file imports
-nothing from trivla_min (that package is not installed in LeRobot's environment) and the standard
-library, numpy, torch and lerobot only inside ``main`` and ``serve``, so that trivla_min's own
-tests can import it without LeRobot. Everything LeRobot prints goes to stderr: the protocol
+actions for one observation, un-normalised by LeRobot's post-processor). The wire format is
+written here once (``pack``, ``read``; lerobot_policy.py imports both): 8-byte big-endian length
++ ``.npz``, nothing pickled. This file imports nothing from trivla_min (that package is not
+installed in LeRobot's environment), and numpy, torch and lerobot only inside its functions, so
+that trivla_min's own tests can import it without LeRobot. Everything LeRobot prints goes to stderr: the protocol
 owns stdout.
 """
 
@@ -22,24 +22,36 @@ import sys
 import time
 
 
-def _read(stream):
+def read(stream):
+    """The next message on ``stream`` as {name: array}; None when the stream ends between
+    messages, EOFError when it ends inside one. The one reader of the wire format: the client
+    (trivla_min.experiments.lerobot_policy) uses it too."""
     import numpy as np
 
     head = stream.read(8)
     if len(head) < 8:
         return None
     (n,) = struct.unpack(">Q", head)
-    with np.load(io.BytesIO(stream.read(n)), allow_pickle=False) as z:
+    data = stream.read(n)
+    if len(data) < n:
+        raise EOFError(f"the other side sent {len(data)} of {n} bytes of a message and stopped")
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
 
 
-def _write(stream, arrays: dict) -> None:
+def pack(arrays: dict) -> bytes:
+    """One message: length prefix + npz of the arrays (strings as unicode arrays). The one
+    writer of the wire format, used by both sides."""
     import numpy as np
 
     buf = io.BytesIO()
     np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     data = buf.getvalue()
-    stream.write(struct.pack(">Q", len(data)) + data)
+    return struct.pack(">Q", len(data)) + data
+
+
+def _write(stream, arrays: dict) -> None:
+    stream.write(pack(arrays))
     stream.flush()
 
 
@@ -85,7 +97,7 @@ def serve(path: str, inp, out) -> None:
     except Exception as e:  # report why, then stop: the client raises with this message
         _write(out, {"error": f"could not load {path}: {type(e).__name__}: {e}"})
         return
-    while (msg := _read(inp)) is not None:
+    while (msg := read(inp)) is not None:
         op = str(msg.get("op"))
         try:
             if op == "hello":
