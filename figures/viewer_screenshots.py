@@ -1,6 +1,11 @@
 """Regenerate docs/img/rerun.png and docs/img/viser.png: real screenshots of both viewers.
 
     python figures/viewer_screenshots.py [--data data/mt10_dev] [--task pick-place] [--episode 0]
+    python figures/viewer_screenshots.py --chain 0     # docs/img/chain_rerun.png, chain_viser.png
+
+With ``--chain I`` the picture is evaluation chain I (trivla_min.sim.chain_tasks) run by the
+scripted expert in the composed scene, as ``trivla-min eval-chains --record-rrd / --record-html``
+records it: the instruction changes on rerun's timeline and the 3-D chain scene in viser.
 
 One demonstration episode is recorded with trivla_min.viz.rerun_log and exported with
 trivla_min.viz.viser_app. There is no trained policy in these pictures: the orange "predicted" paths
@@ -51,7 +56,10 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="pick-place")
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("docs/img"))
+    p.add_argument("--chain", type=int, metavar="I", help="instead: evaluation chain I, by the expert")
     args = p.parse_args(argv)
+    if args.chain is not None:
+        return chain_pictures(args.chain, args.out)
 
     log = EpisodeLog.from_dataset(DemoDataset(args.data, tasks=[args.task]), args.episode)
     actions = np.stack(log.action)
@@ -63,28 +71,55 @@ def main(argv=None) -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        # rerun: the real web viewer, fed by `rerun --web-viewer FILE.rrd` on local ports.
-        rrd = record_rrd(log, tmp / "episode.rrd")
-        web, grpc = free_port(), free_port()
-        rerun = Path(sys.executable).with_name("rerun")
-        proc = subprocess.Popen(
-            [str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc),
-             "--hide-welcome-screen", str(rrd)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        try:
-            time.sleep(3)
-            url = f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
-            screenshot_url(url, tmp / "rerun.png", size=(1280, 720), wait_s=40, hide_notifications=False)
-        finally:
-            proc.terminate()
-            proc.wait(timeout=10)
+        shoot_rerun(record_rrd(log, tmp / "episode.rrd"), tmp / "rerun.png")
         save_small(tmp / "rerun.png", args.out / "rerun.png", 1100)
-
         # Slow playback (4 steps/s) so that the shot falls mid-episode.
         html = export_html(log, tmp / "episode.html", fps=4)
         screenshot_html(html, tmp / "viser.png", size=(1000, 700), wait_s=12)
         save_small(tmp / "viser.png", args.out / "viser.png", 900)
+    return 0
+
+
+def shoot_rerun(rrd: Path, png: Path) -> Path:
+    """The real rerun web viewer, fed by `rerun --web-viewer FILE.rrd` on local ports."""
+    web, grpc = free_port(), free_port()
+    rerun = Path(sys.executable).with_name("rerun")
+    proc = subprocess.Popen(
+        [str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc),
+         "--hide-welcome-screen", str(rrd)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        time.sleep(3)
+        url = f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        return screenshot_url(url, png, size=(1280, 720), wait_s=40, hide_notifications=False)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def chain_pictures(index: int, out: Path) -> int:
+    """Evaluation chain ``index`` by the expert, recorded and screenshot in both viewers."""
+    from trivla_min.experiments.chain_eval import ExpertAgent, chain_instructions, run_chain
+    from trivla_min.sim.chain_scene import ChainEnv
+    from trivla_min.sim.chain_tasks import sample_chains
+    from trivla_min.viz.chain import ChainRecorder, chain_episode_log
+    from trivla_min.viz.chain import record_rrd as record_chain_rrd
+
+    chain = sample_chains(index + 1, 0, "eval")[index]
+    steps = ChainRecorder()
+    with ChainEnv(render=True, image_size=64) as env:
+        record = run_chain(env, ExpertAgent(), chain, instructions=chain_instructions(chain), on_step=steps)
+        steps.finish(env)
+    print(f"chain {index}: {record['subtasks']}, completed {record['completed']}, {len(steps.state)} steps")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        shoot_rerun(record_chain_rrd(steps, record, tmp / "chain.rrd"), tmp / "rerun.png")
+        save_small(tmp / "rerun.png", out / "chain_rerun.png", 1100)
+        # 20 steps/s: the shot, 22 s in, falls in the chain's third or fourth subtask
+        html = export_html(chain_episode_log(steps, record), tmp / "chain.html", fps=20)
+        screenshot_html(html, tmp / "viser.png", size=(1000, 700), wait_s=22)
+        save_small(tmp / "viser.png", out / "chain_viser.png", 900)
     return 0
 
 

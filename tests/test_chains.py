@@ -161,6 +161,12 @@ def test_chain_demos_are_a_dataset_and_resume(tmp_path):
     assert at_start["episode"] == 1 and at_start["t"] == 0 and at_start["past_mask"].all()
     np.testing.assert_array_equal(at_start["past_actions"].numpy(), seg0[-3:])
     assert not w[0]["past_mask"].any()  # the chain's first step has no past
+    from trivla_min.data.episode_log import EpisodeLog
+    from trivla_min.viz.viser_app import EpisodeScene
+
+    seg1 = EpisodeLog.from_dataset(ds.DemoDataset(out), 1)  # data_tools.view rebuilds a segment's scene
+    assert seg1.meta["layout"] == metas[1]["layout"] and seg1.meta["subtask"] == metas[1]["subtask"]
+    assert EpisodeScene(seg1).pos.shape[0] == len(seg1)
     import shutil
 
     shutil.rmtree(out / ds.episode_dirname("chains", 1))  # as if killed between segments
@@ -176,21 +182,69 @@ def test_cli_registers_eval_chains():
     assert COMMANDS["eval-chains"][0] == "trivla_min.experiments.chain_eval"
 
 
-def test_chain_recording_shows_instruction_changes(tmp_path):
-    from trivla_min.viz.chain import ChainRecorder, record_rrd
-    from trivla_min.viz.rerun_log import read_rrd_summary
+@pytest.fixture(scope="module")
+def recorded_chain():
+    """The first evaluation chain cut to its first two subtasks (move the puck left, then turn the
+    light on), run by the expert with rendering and recorded step by step."""
+    from trivla_min.viz.chain import ChainRecorder
 
     chain = dict(ct.sample_chains(1, seed=0)[0])
     chain["subtasks"] = chain["subtasks"][:2]
+    assert chain["subtasks"] == ["move-puck-left", "turn-on-light"]  # the light test below needs it
     steps = ChainRecorder()
     with ChainEnv(render=True, image_size=64) as env:
         rec = run_chain(env, ExpertAgent(), chain, budget=360, on_step=steps)
+        steps.finish(env)
     assert rec["completed"] == 2
+    return steps, rec
+
+
+def test_chain_recording_shows_instruction_changes(recorded_chain, tmp_path):
+    from trivla_min.viz.chain import record_rrd
+    from trivla_min.viz.rerun_log import read_rrd_summary
+
+    steps, rec = recorded_chain
     path = record_rrd(steps, rec, tmp_path / "chain.rrd")
     s = read_rrd_summary(path)
     second = steps.starts[1][0]
     assert sorted(s["/instruction"]["steps"]) == [0, second]  # the instruction changes on the timeline
     assert len(s["/camera/static"]["steps"]) == len(steps.state)
+
+
+def test_chain_viser_scene_follows_the_chain(recorded_chain, tmp_path):
+    """The viser page of a chain: the composed scene rebuilt from the recorded layout and states,
+    the puck moving, the lamp recoloured when the light goes on, the label naming the subtask."""
+    from trivla_min.viz.chain import chain_episode_log
+    from trivla_min.viz.viser_app import EpisodeScene, SceneHandles, export_html, free_port
+
+    steps, rec = recorded_chain
+    log = chain_episode_log(steps, rec)
+    second = steps.starts[1][0]
+    assert len(log) == len(steps.state) == sum(r["steps"] for r in rec["results"]) + 1  # + the final scene
+    assert [seg["start"] for seg in log.meta["segments"]] == [0, second]
+    assert [t for t, ok in enumerate(log.success) if ok] == [second - 1, len(log) - 2]
+    sc = EpisodeScene(log)
+    names = [g.name for g in sc.geoms]
+    puck = next(i for i, n in enumerate(names) if n.endswith("_objGeom") and "/" not in n)  # not the drawer's
+    assert np.linalg.norm(sc.pos[second, puck] - sc.pos[0, puck]) > 0.05  # the puck went to the other slot
+    lamp = names.index(next(n for n in names if n.endswith("_lamp_bulb")))
+    assert sc.rgba is not None and not np.allclose(sc.rgba[0, lamp], sc.rgba[-1, lamp])  # light off -> on
+    assert np.allclose(sc.rgba[:second, lamp], sc.rgba[0, lamp])  # unchanged while moving the puck
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        handles = SceneHandles(server, sc)
+        handles.show(second + 3)
+        assert tuple(handles.meshes[lamp].color) == handles._rgb(sc.rgba[second + 3, lamp])
+        assert "subtask 2/2 turn-on-light" in handles.label.text and "running" in handles.label.text
+        handles.show(len(log) - 1)
+        assert handles.label.text.endswith("success")
+    finally:
+        server.stop()
+    html = export_html(log, tmp_path / "chain.html")
+    assert "__VISER_EMBED_DATA__" in html.read_text(encoding="utf-8")
 
 
 def test_evaluation_scenes_reset_to_their_state(env):

@@ -18,4 +18,11 @@ system1 <- experiments; viz and bench use any of them, nothing below imports the
 Importing the package is cheap: submodules load torch or mujoco only when imported.
 """
 
+import os
+
+# Headless MuJoCo rendering (EGL) unless the user chose a backend: mujoco reads MUJOCO_GL when it is
+# first imported, and a module that imports mujoco before trivla_min.sim.env (viz.viser_app does)
+# would otherwise bind GLFW and fail to render without a display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 __version__ = "0.1.0"

@@ -49,7 +49,10 @@ Two ways to build one:
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+
+from pathlib import Path
 
 import numpy as np
 
@@ -282,6 +285,9 @@ class EpisodeLog:
                 "wrist_camera": data.spec.get("wrist_camera", "gripperPOV"),
             },
         )
+        if rec["task"] == "chains":  # a chain segment (data_tools.make_chain_demos): the composed scene's layout
+            seg = json.loads((Path(data.root) / rec["path"] / "episode.json").read_text(encoding="utf-8"))
+            log.meta.update({k: seg[k] for k in ("layout", "subtask", "chain", "position", "scene_seed") if k in seg})
         arrays = {name: np.asarray(data.array(episode, name)) for name in ("static", "wrist", "state", "action")}
         success = np.asarray(data.array(episode, "success"))
         sim = np.asarray(data.array(episode, "sim_state"))

@@ -3,6 +3,7 @@
     trivla-min eval-chains --expert --chains 1000                      # the scripted expert
     trivla-min eval-chains --expert --chains 1000 --action-noise 0.3
     trivla-min eval-chains --ckpt runs/policy_chains --chains 100 --out runs/policy_chains/chains
+    trivla-min eval-chains --expert --chains 1 --record-rrd runs/chain0.rrd --record-html runs/chain0.html
 
 Protocol (a pure function of the command line):
 - chain i is ``chain_tasks.sample_chains(N, seed, "eval")[i]``: its scene seed fixes the jittered
@@ -34,7 +35,8 @@ from trivla_min.core.utils import derive_seed, write_results_dir
 from trivla_min.sim.chain_scene import ChainEnv
 from trivla_min.sim.chain_tasks import canonical_instruction, heldout_instructions, judge, sample_chains, subtask_starts
 from trivla_min.system1.policy import load_policy_with_sources
-from trivla_min.viz.chain import ChainRecorder, record_rrd
+from trivla_min.viz.chain import ChainRecorder, chain_episode_log, record_rrd
+from trivla_min.viz.viser_app import export_html
 
 DEFAULT_BUDGET = 360  # steps per subtask, CALVIN's EP_LEN
 
@@ -206,18 +208,25 @@ def write_results(out: str | Path, summary: dict, records: list[dict], meta: dic
     return md
 
 
-def record_first(agent, chain: dict, args: argparse.Namespace, image_size: int) -> Path:
-    """Re-run ``chain`` rendered (the expert's runs are not) and record it for the viewers."""
+def record_first(agent, chain: dict, args: argparse.Namespace, image_size: int) -> list[Path]:
+    """Re-run ``chain`` rendered (the expert's runs are not) and record it for the viewers: a rerun
+    recording (``args.record_rrd``) and/or a viser page of the 3-D scene (``args.record_html``)."""
 
     steps = ChainRecorder()
     with ChainEnv(render=True, image_size=image_size) as env:
         record = run_chain(env, agent, chain, args.budget, chain_instructions(chain, args.instructions), steps)
-    return record_rrd(steps, record, args.record_rrd)
+        steps.finish(env)  # the scene after the last action: how the chain ended
+    out = []
+    if args.record_rrd:
+        out.append(record_rrd(steps, record, args.record_rrd))
+    if args.record_html:
+        out.append(export_html(chain_episode_log(steps, record), args.record_html))
+    return out
 
 
 def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1000, starts: int | None = None,
         seed: int = 0, budget: int = DEFAULT_BUDGET, instructions: str = "canonical", action_noise: float = 0.0,
-        record_rrd: Path | None = None) -> dict:  # fmt: skip
+        record_rrd: Path | None = None, record_html: Path | None = None) -> dict:  # fmt: skip
     """Evaluate ``agent`` on the first ``chains`` evaluation chains (or ``starts`` random starts per
     subtask), write OUT/results.{json,md} and chains.jsonl, optionally record the first chain."""
 
@@ -230,9 +239,11 @@ def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1
             "action_noise": action_noise, "wall_seconds": time.perf_counter() - t0}  # fmt: skip
     print(write_results(out, summary, records, meta))
     print(f"wrote {out}/results.json, results.md, chains.jsonl")
-    if record_rrd:
-        ns = argparse.Namespace(budget=budget, instructions=instructions, record_rrd=record_rrd)
-        print(f"recorded {record_first(agent, todo[0], ns, size)}")
+    if record_rrd or record_html:
+        ns = argparse.Namespace(budget=budget, instructions=instructions, record_rrd=record_rrd,
+                                record_html=record_html)  # fmt: skip
+        for path in record_first(agent, todo[0], ns, size):
+            print(f"recorded {path}")
     return summary
 
 
@@ -262,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--instructions", default="canonical", choices=["canonical", "heldout"])
     p.add_argument("--out", type=Path, help="results directory (default: runs/chains_<agent>_s<seed>)")
     p.add_argument("--record-rrd", type=Path, help="also record the first chain, rendered, as a rerun .rrd")
+    p.add_argument("--record-html", type=Path,
+                   help="also record the first chain as a self-contained viser page of the 3-D scene")  # fmt: skip
     args = p.parse_args(argv)
     if args.chains < 1 or args.budget < 1:
         print("error: --chains and --budget must be at least 1", file=sys.stderr)
@@ -280,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("runs") / f"chains_{tag}_n{args.action_noise}_s{args.seed}"
     run(agent, render, size, out, command, chains=args.chains, starts=args.starts, seed=args.seed,
         budget=args.budget, instructions=args.instructions, action_noise=args.action_noise,
-        record_rrd=args.record_rrd)  # fmt: skip
+        record_rrd=args.record_rrd, record_html=args.record_html)  # fmt: skip
     return 0
 
 

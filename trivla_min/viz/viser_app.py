@@ -11,7 +11,12 @@ What is drawn, at step t of an :class:`~trivla_min.data.episode_log.EpisodeLog`:
     /ee/predicted      the latest predicted chunk's path (chunk_to_ee_path, orange)
     /cameras/static    frustum of the static camera with its image s_t^static
     /cameras/wrist     frustum of the wrist camera (moves with the hand) with s_t^wrist
-    /label             task, instruction, step and success
+    /label             task, instruction, step and success (for a chain: the subtask in force,
+                       its instruction and how it ended)
+
+The composed chain scene (task "chains", trivla_min.sim.chain_scene) is rebuilt from the layout
+in ``log.meta["layout"]`` (viz.chain.chain_episode_log); geoms whose colour the simulator changes
+(its lamp, on / off) are recoloured at every step.
 
 MuJoCo cameras look along their -z axis with y up; viser frustums use OpenCV's (+z forward,
 y down): R_cv = R_mj diag(1, -1, -1). MetaWorld's corner cameras are turned 180 degrees to make
@@ -35,6 +40,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from trivla_min.sim.chain_scene import ChainEnv
 from trivla_min.sim.embodiment import ROTATED_CAMERAS
 from trivla_min.sim.env import MetaWorldEnv
 
@@ -163,9 +169,27 @@ def camera_pose_cv(model, data, camera: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(data.cam_xpos[cid], np.float64), r @ flip
 
 
+def _scene_env(log):
+    """The environment whose MuJoCo model the log's simulator states belong to, reset so that
+    ``set_sim_state`` reproduces the scene: a MetaWorld task at the log's variation, or the
+    composed chain scene (task "chains") with the layout recorded in ``log.meta["layout"]``."""
+    if log.task == "chains":
+        layout = log.meta.get("layout")
+        if not layout:
+            raise ValueError("a chain EpisodeLog needs meta['layout'] (ChainEnv.layout) to rebuild its scene")
+        env = ChainEnv(render=False)
+        env.set_layout(layout)  # fixture positions are model fields, not part of the simulator state
+        return env
+    if log.variation is None:
+        raise ValueError("EpisodeLog has sim_state but no variation: the scene cannot be rebuilt")
+    env = MetaWorldEnv(log.task, render=False)
+    env.reset(variation=int(log.variation))  # sets variation-specific model fields
+    return env
+
+
 class EpisodeScene:
     """An episode's 3-D scene, precomputed: geom meshes once, their poses and the camera poses at
-    every step (L mj_forward calls on the episode's task and variation)."""
+    every step (L mj_forward calls on the episode's task and variation, or on the chain scene)."""
 
     def __init__(self, log, static_camera: str | None = None, wrist_camera: str | None = None):
         log.check()
@@ -180,13 +204,11 @@ class EpisodeScene:
         self.cam_pose: dict[str, list] = {}  # view -> [(position (3,), wxyz (4,))] * L
         self.fovy: dict[str, float] = {}
         self.path = log.ee_path().astype(np.float32)  # (L, 3)
+        self.rgba = None  # (L, N, 4) colours, for geoms whose colour changes (the chain scene's lamp)
         if not log.sim_state:
             return  # no simulator state: only paths and images (no meshes, no frustum poses)
-        if log.variation is None:
-            raise ValueError("EpisodeLog has sim_state but no variation: the scene cannot be rebuilt")
-        env = MetaWorldEnv(log.task, render=False)
+        env = _scene_env(log)
         try:
-            env.reset(variation=int(log.variation))  # sets variation-specific model fields
             model, data = env.model, env.data
             want = mujoco.mj_stateSize(model, env.SIM_STATE_SPEC)
             if len(log.sim_state[0]) != want:
@@ -195,13 +217,15 @@ class EpisodeScene:
                     "the log does not come from this task's MuJoCo model"
                 )
             self.geoms = scene_geoms(model)
-            poses, rots = [], []
+            gi = np.array([g.index for g in self.geoms if g.kind == "geom"], int)
+            poses, rots, raw = [], [], []
             cams = {v: [] for v in self.cameras}
             for s in log.sim_state:
-                env.set_sim_state(s)  # mj_setState + mj_forward
+                env.set_sim_state(s)  # mj_setState + mj_forward (ChainEnv also recolours its lamp)
                 p, m = scene_poses(model, data, self.geoms)
                 poses.append(p)
                 rots.append(m)
+                raw.append(np.array(model.geom_rgba[gi], np.float32))
                 for view, cam in self.cameras.items():
                     cp, cr = camera_pose_cv(model, data, cam)
                     cams[view].append((cp, mat_to_wxyz(cr[None])[0]))
@@ -209,6 +233,11 @@ class EpisodeScene:
             self.wxyz = np.stack([mat_to_wxyz(m) for m in rots])
             self.cam_pose = cams
             self.fovy = {v: float(np.deg2rad(model.cam_fovy[model.camera(c).id])) for v, c in self.cameras.items()}
+            raw = np.stack(raw)  # (L, N_geoms, 4): model.geom_rgba as the simulator set it at each step
+            changing = np.flatnonzero(np.ptp(raw, axis=0).max(-1) > 1e-6)  # geoms come first in self.geoms
+            if len(changing):
+                self.rgba = np.repeat(np.stack([g.rgba for g in self.geoms])[None], len(raw), axis=0)
+                self.rgba[:, changing] = raw[:, changing]
         finally:
             env.close()
 
@@ -242,7 +271,7 @@ class SceneHandles:
         server.initial_camera.look_at = (0.0, 0.6, 0.1)  # MetaWorld's workspace centre
         self.meshes = []
         for i, g in enumerate(scene.geoms):
-            rgb = tuple(int(round(255 * c)) for c in np.clip(g.rgba[:3], 0, 1))
+            rgb = self._rgb(g.rgba if scene.rgba is None else scene.rgba[0, i])
             self.meshes.append(
                 sc.add_mesh_simple(
                     f"/scene/{g.name}",
@@ -258,6 +287,7 @@ class SceneHandles:
                 )
             )
         self._moving = np.flatnonzero(scene.moving())
+        self._recolour = [] if scene.rgba is None else np.flatnonzero(np.ptp(scene.rgba, axis=0).max(-1) > 1e-6)
         self.executed = sc.add_line_segments(
             "/ee/executed", _segments(scene.path[:1]), colors=EXECUTED_COLOR, thickness=0.008
         )
@@ -288,8 +318,20 @@ class SceneHandles:
 
     def _text(self, t: int) -> str:
         log = self.scene.log
+        segments = log.meta.get("segments")
+        if segments:  # a chain: the subtask in force at t and how it ended
+            k = max(i for i, seg in enumerate(segments) if seg["start"] <= t)
+            seg = segments[k]
+            ended = t >= seg["start"] + seg["steps"] - 1
+            status = seg["outcome"] if ended else "running"
+            return (f"chain {log.meta.get('chain', '?')}, subtask {k + 1}/{len(log.meta.get('subtasks', segments))} "
+                    f"{seg['subtask']}: '{seg['instruction']}' | step {t}/{len(log) - 1} | {status}")  # fmt: skip
         ok = "success" if log.success[t] else ("succeeded later" if log.succeeded else "no success")
         return f"{log.task}: '{log.instruction}' | step {t}/{len(log) - 1} | {ok}"
+
+    @staticmethod
+    def _rgb(rgba: np.ndarray) -> tuple:
+        return tuple(int(round(255 * c)) for c in np.clip(rgba[:3], 0, 1))
 
     def show(self, t: int) -> None:
         """Pose everything as at step t (0 <= t < L)."""
@@ -300,6 +342,8 @@ class SceneHandles:
             for i in self._moving:
                 self.meshes[i].position = scene.pos[t, i]
                 self.meshes[i].wxyz = scene.wxyz[t, i]
+            for i in self._recolour:  # a colour the simulator changes (the lamp going on / off)
+                self.meshes[i].color = self._rgb(scene.rgba[t, i])
             self.executed.points = _segments(scene.path[: t + 1])
             plan = log.latest(log.predicted_paths, t)
             if plan is not None:
@@ -328,7 +372,13 @@ class Viewer:
         self._stop = threading.Event()
         n = len(handles.scene)
         gui = server.gui
-        gui.add_markdown(f"**{handles.scene.log.task}**: {handles.scene.log.instruction}")
+        log = handles.scene.log
+        if log.meta.get("segments"):  # a chain: its subtasks, in order, with their outcomes
+            rows = [f"{k + 1}. {seg['subtask']}: {seg['instruction']} ({seg['outcome']}, from step {seg['start']})"
+                    for k, seg in enumerate(log.meta["segments"])]  # fmt: skip
+            gui.add_markdown(f"**chain {log.meta.get('chain', '?')}**\n\n" + "\n".join(rows))
+        else:
+            gui.add_markdown(f"**{log.task}**: {log.instruction}")
         self.slider = gui.add_slider("step", min=0, max=max(n - 1, 1), step=1, initial_value=0, disabled=n < 2)
         self.playing = gui.add_checkbox("play", initial_value=False)
 
