@@ -216,8 +216,21 @@ def data_efficiency(results: Path = RESULTS) -> str:
     return de.table(de.cells(results)[0])
 
 
+def table3(results: Path = RESULTS) -> str:
+    """The paper's Table 3 (MetaWorld, 50 tasks, by difficulty) beside every 50-task evaluation
+    record, with each record's command (figures/table3_metaworld.py)."""
+    from figures import table3_metaworld as t3
+
+    mine = t3.ours(results)
+    lines = [t3.table(mine)]
+    for n in mine:
+        rec = load(n, results, "eval")
+        lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}")
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
 GENERATORS = {"pretrain_table": pretrain_table, "data_efficiency": data_efficiency, "scenes_table": scenes_table,
-              "eval_table": eval_table,
+              "eval_table": eval_table, "table3": table3,
               "compare_table": compare_table,
               "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
 

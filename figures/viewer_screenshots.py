@@ -18,6 +18,8 @@ protocol (trivla_min.viz.screenshot.screenshot_url). Takes about 2 minutes.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -87,15 +89,21 @@ def shoot_rerun(rrd: Path, png: Path) -> Path:
     proc = subprocess.Popen(
         [str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc),
          "--hide-welcome-screen", str(rrd)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
     try:
         time.sleep(3)
         url = f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
         return screenshot_url(url, png, size=(1280, 720), wait_s=40, hide_notifications=False)
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        # The `rerun` script is a Python wrapper around the viewer binary, which it starts as a
+        # child: stopping the wrapper alone left the viewer running (and spinning a core).
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
 
 
 def chain_pictures(index: int, out: Path) -> int:
