@@ -14,6 +14,8 @@
 #    per-system latency.
 # 3. Record an episode for rerun (`.rrd`) and as a self-contained viser page (`.html`), and check
 #    both files.
+# 4. Run a long-horizon chain (five instructions in one scene, the paper's CALVIN-style metric)
+#    and see the instruction change in both viewers.
 #
 # **Prerequisites.** Chapters 00 and 03. By default the chapter runs the policy that ships with
 # the repository, `checkpoints/policy_only_mt10` (trained on MT10, 30 demonstrations per task;
@@ -27,7 +29,8 @@
 # small policy is trained on three tasks unless `TRIVLA_POLICY` is set).
 #
 # **What you should see.** A success table, a figure of executed and predicted hand paths, an
-# `.rrd` file that `rerun rrd verify` accepts and an HTML page you can open in any browser.
+# `.rrd` file that `rerun rrd verify` accepts and an HTML page you can open in any browser; then
+# a chain of subtasks in one scene, recorded the same two ways.
 
 # %%
 import os
@@ -166,6 +169,39 @@ else:
     print("screenshot skipped", "(quick mode)" if QUICK else "(no chromium found)")
 
 # %% [markdown]
+# ## 6. A chain of instructions in one scene (CALVIN's protocol)
+#
+# The paper's headline metric is CALVIN's: five instructions in a row in one scene, scored by how
+# many consecutive subtasks succeed (the "average length"). `trivla_min.sim.chain_scene` composes
+# MetaWorld's drawer, window, faucet, button-with-lamp and a puck into one scene
+# (docs/CHAINS.md); `run_chain` switches the instruction the step after a subtask succeeds and
+# stops at the first failure or side effect. Here the scripted expert runs evaluation chain 0
+# (quick mode: its first two subtasks), recorded step by step. A trained policy runs the same
+# loop: `trivla-min eval-chains --ckpt RUN --chains 100 --record-rrd F.rrd --record-html F.html`.
+
+# %%
+from trivla_min.experiments.chain_eval import ExpertAgent, chain_instructions, run_chain  # noqa: E402
+from trivla_min.sim.chain_scene import ChainEnv  # noqa: E402
+from trivla_min.sim.chain_tasks import sample_chains  # noqa: E402
+from trivla_min.viz.chain import ChainRecorder, chain_episode_log  # noqa: E402
+from trivla_min.viz.chain import record_rrd as record_chain_rrd  # noqa: E402
+
+chain = dict(sample_chains(1, seed=0, split="eval")[0])
+if QUICK:
+    chain["subtasks"] = chain["subtasks"][:2]
+steps = ChainRecorder()
+with ChainEnv(render=True, image_size=64) as chain_env:
+    chain_record = run_chain(chain_env, ExpertAgent(), chain, instructions=chain_instructions(chain), on_step=steps)
+    steps.finish(chain_env)  # the scene after the last action, so the last outcome shows
+print("initial state:", chain_record["initial"])
+for k, res in enumerate(chain_record["results"]):
+    print(f"  {k + 1}. {res['subtask']:18s} '{res['instruction']}': {res['reason']} after {res['steps']} steps")
+print(f"completed {chain_record['completed']} of {len(chain['subtasks'])} subtasks")
+chain_rrd = record_chain_rrd(steps, chain_record, OUT / "ch05_chain.rrd")
+chain_html = export_html(chain_episode_log(steps, chain_record), OUT / "ch05_chain.html", fps=20)
+print(chain_rrd, "and", chain_html, "(rerun: the instruction and the subtask index on the timeline)")
+
+# %% [markdown]
 # ## Summary
 #
 # - Evaluation is closed-loop on held-out variations, with seeded noise, intervals, lengths and
@@ -173,6 +209,7 @@ else:
 # - Every predicted chunk can be drawn as a hand path: where the prediction and the executed path
 #   part, the policy was surprised by the world (or the world by the policy).
 # - rerun recordings and viser pages are files: they travel with a bug report.
+# - A chain is one episode with several instructions: the viewers show which one is in force.
 #
 # ## Exercises
 #
