@@ -16,6 +16,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
+
 from trivla_min.core.record import current_command, read_record
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -216,6 +218,36 @@ def data_efficiency(results: Path = RESULTS) -> str:
     return de.table(de.cells(results)[0])
 
 
+def chains_table(*names: str, results: Path = RESULTS) -> str:
+    """Chain evaluations (``trivla-min eval-chains --record``): average length and success at
+    lengths 1-5 with intervals; every record after the first paired with the first on the chains
+    both ran (mean difference in subtasks completed, 95% bootstrap interval over chains)."""
+    from trivla_min.experiments.chain_eval import bootstrap_ci
+
+    recs = {n: load(n, results, "chains")["figures"] for n in names}
+    lines = ["| record | agent | chains | average length (95% CI) | 1 | 2 | 3 | 4 | 5 | paired with the first |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    first = recs[names[0]]
+    for n, f in recs.items():
+        lo, hi = f["avg_len_ci95"]
+        at = " | ".join(f"{f['success_at'][str(k)]['rate']:.2f}" for k in range(1, 6))
+        paired = "-"
+        if n != names[0]:
+            a = dict(zip(f["chain_index"], f["completed"]))
+            b = dict(zip(first["chain_index"], first["completed"]))
+            common = sorted(set(a) & set(b))
+            d = np.array([a[i] - b[i] for i in common], np.float64)
+            dlo, dhi = bootstrap_ci(d)
+            paired = f"{d.mean():+.2f} ({dlo:+.2f} to {dhi:+.2f}) on {len(common)} chains"
+        lines.append(f"| {n} | {f['meta']['agent']} | {f['chains']} | **{f['avg_len']:.2f}** ({lo:.2f}-{hi:.2f}) | "
+                     f"{at} | {paired} |")  # fmt: skip
+    lines.append("")
+    for n in names:
+        rec = load(n, results, "chains")
+        lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}")
+    return "\n".join(lines) + "\n"
+
+
 def table3(results: Path = RESULTS) -> str:
     """The paper's Table 3 (MetaWorld, 50 tasks, by difficulty) beside every 50-task evaluation
     record, with each record's command (figures/table3_metaworld.py)."""
@@ -230,7 +262,7 @@ def table3(results: Path = RESULTS) -> str:
 
 
 GENERATORS = {"pretrain_table": pretrain_table, "data_efficiency": data_efficiency, "scenes_table": scenes_table,
-              "eval_table": eval_table, "table3": table3,
+              "eval_table": eval_table, "table3": table3, "chains_table": chains_table,
               "compare_table": compare_table,
               "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
 

@@ -260,3 +260,24 @@ def test_the_evaluation_set_is_fixed():
     # here changes the benchmark: bump it only on purpose and say so in docs/CHAINS.md
     first = ct.sample_chains(100, seed=0, split="eval")
     assert hashlib.sha256(json.dumps(first, sort_keys=True).encode()).hexdigest()[:16] == "47c492cd5064a740"
+
+
+def test_chain_eval_record_pairs_two_agents(tmp_path):
+    """``eval-chains --record``: a "chains" record with each chain's count, paired in the docs' table."""
+    from figures.results_tables import chains_table
+    from trivla_min.core.record import read_record
+    from trivla_min.experiments import chain_eval
+
+    res = tmp_path / "results"
+    for name, noise in (("clean", "0.0"), ("noisy", "1.0")):
+        argv = ["--expert", "--chains", "3", "--action-noise", noise, "--out", str(tmp_path / name),
+                "--record", str(res / f"{name}.json")]  # fmt: skip
+        assert chain_eval.main(argv) == 0
+    rec = read_record(res / "clean.json", "chains")
+    assert rec["figures"]["completed"] == [5, 5, 5] and rec["figures"]["chain_index"] == [0, 1, 2]
+    noisy = read_record(res / "noisy.json", "chains")["figures"]
+    table = chains_table("clean", "noisy", results=res)
+    rows = [line for line in table.splitlines() if line.startswith("| clean") or line.startswith("| noisy")]
+    assert "**5.00**" in rows[0] and rows[0].endswith("| - |")
+    diff = sum(noisy["completed"]) / 3 - 5
+    assert f"{diff:+.2f} (" in rows[1] and "on 3 chains" in rows[1]

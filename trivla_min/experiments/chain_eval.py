@@ -19,7 +19,9 @@ Protocol (a pure function of the command line):
 Reported: the average length (mean number of consecutive subtasks completed, 0..5) and success
 at lengths 1..5 (fraction of chains completing at least k), each with a 95% bootstrap interval
 over chains (2000 resamples, seeded); per subtask: attempts, successes, side effects, steps.
-Written to OUT/results.json, OUT/results.md and OUT/chains.jsonl, each atomically.
+Written to OUT/results.json, OUT/results.md and OUT/chains.jsonl, each atomically; with
+``--record FILE.json`` also a result record (kind "chains": the summary and each chain's completed
+count, so two agents can be paired on the same chains; figures/results_tables.chains_table).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trivla_min.core.record import write_record
 from trivla_min.core.utils import derive_seed, write_results_dir
 from trivla_min.sim.chain_scene import ChainEnv
 from trivla_min.sim.chain_tasks import canonical_instruction, heldout_instructions, judge, sample_chains, subtask_starts
@@ -226,9 +229,11 @@ def record_first(agent, chain: dict, args: argparse.Namespace, image_size: int) 
 
 def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1000, starts: int | None = None,
         seed: int = 0, budget: int = DEFAULT_BUDGET, instructions: str = "canonical", action_noise: float = 0.0,
-        record_rrd: Path | None = None, record_html: Path | None = None) -> dict:  # fmt: skip
+        record_rrd: Path | None = None, record_html: Path | None = None,
+        record: Path | None = None) -> dict:  # fmt: skip
     """Evaluate ``agent`` on the first ``chains`` evaluation chains (or ``starts`` random starts per
-    subtask), write OUT/results.{json,md} and chains.jsonl, optionally record the first chain."""
+    subtask), write OUT/results.{json,md} and chains.jsonl (and the result record ``record``),
+    optionally record the first chain for the viewers."""
 
     todo = subtask_starts(starts, seed) if starts else sample_chains(chains, seed, "eval")
     t0 = time.perf_counter()
@@ -239,6 +244,10 @@ def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1
             "action_noise": action_noise, "wall_seconds": time.perf_counter() - t0}  # fmt: skip
     print(write_results(out, summary, records, meta))
     print(f"wrote {out}/results.json, results.md, chains.jsonl")
+    if record:
+        figures = {"meta": meta, **summary, "chain_index": [r["index"] for r in records],
+                   "completed": [r["completed"] for r in records]}  # fmt: skip
+        print(f"recorded {write_record(record, 'chains', figures, command=command, threads=1)}")
     if record_rrd or record_html:
         ns = argparse.Namespace(budget=budget, instructions=instructions, record_rrd=record_rrd,
                                 record_html=record_html)  # fmt: skip
@@ -273,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--instructions", default="canonical", choices=["canonical", "heldout"])
     p.add_argument("--out", type=Path, help="results directory (default: runs/chains_<agent>_s<seed>)")
     p.add_argument("--record-rrd", type=Path, help="also record the first chain, rendered, as a rerun .rrd")
+    p.add_argument("--record", type=Path, help="also write a result record (results/NAME.json)")
     p.add_argument("--record-html", type=Path,
                    help="also record the first chain as a self-contained viser page of the 3-D scene")  # fmt: skip
     args = p.parse_args(argv)
@@ -293,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("runs") / f"chains_{tag}_n{args.action_noise}_s{args.seed}"
     run(agent, render, size, out, command, chains=args.chains, starts=args.starts, seed=args.seed,
         budget=args.budget, instructions=args.instructions, action_noise=args.action_noise,
-        record_rrd=args.record_rrd, record_html=args.record_html)  # fmt: skip
+        record_rrd=args.record_rrd, record_html=args.record_html, record=args.record)  # fmt: skip
     return 0
 
 

@@ -432,7 +432,8 @@ def _eval_chains(args, argv) -> int:
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
     phrasing = "heldout" if args.instructions else "canonical"
     chain_eval.run(agent, render, size, out, command, chains=args.episodes_per_task, seed=args.seed,
-                   instructions=phrasing, record_rrd=args.record_rrd, record_html=args.record_html)  # fmt: skip
+                   instructions=phrasing, record_rrd=args.record_rrd, record_html=args.record_html,
+                   record=args.record)  # fmt: skip
     return 0
 
 
