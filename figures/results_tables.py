@@ -261,8 +261,97 @@ def table3(results: Path = RESULTS) -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
+def _ci(x: dict, value: str = "success") -> str:
+    return f"{x[value]:.3f} ({x['ci95'][0]:.2f}-{x['ci95'][1]:.2f})"
+
+
+def _cell_compare(name: str, results: Path) -> str:
+    f = load(name, results, "compare")["figures"]
+    d = f["paired"]
+    return (f"**{_ci(f['success_a'])}** vs {_ci(f['success_b'])}; difference **{d['difference']:+.3f}** "
+            f"({d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}), seeds {d['n_seeds'][0]} / {d['n_seeds'][1]}")  # fmt: skip
+
+
+def _cell_bench(name: str, results: Path) -> str:
+    rows = {r["variant"]: r for r in load(name, results, "bench_policy")["figures"]["results"] if r.get("available")}
+    full, base = rows["full"], rows.get("policy_only")
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(full["parts_p50_ms"].items(), key=lambda kv: -kv[1])[:3])
+    tail = f" vs policy only {base['chunk_p50_ms']:.1f}" if base else ""
+    return f"{full['chunk_p50_ms']:.1f} / {full['chunk_p90_ms']:.1f} ms p50 / p90 ({parts}){tail}"
+
+
+def _cell_mt50(name: str, results: Path) -> str:
+    f = load(name, results, "eval")["figures"]
+    groups = " / ".join(f"{f['per_difficulty'][g]['success_rate']:.3f}" for g in ("easy", "middle", "hard"))
+    lo, hi = f["overall"]["ci95"]
+    return (f"**{f['overall']['mean_over_tasks']:.3f}** ({lo:.2f}-{hi:.2f}) over 50 tasks; easy / middle / hard "
+            f"{groups}; {f['meta']['episodes_per_task']} scenes per task")  # fmt: skip
+
+
+def _cell_chains(*names: str, results: Path) -> str:
+    recs = [load(n, results, "chains")["figures"] for n in names]
+    cells = [f"{r['avg_len']:.2f} ({r['avg_len_ci95'][0]:.2f}-{r['avg_len_ci95'][1]:.2f})" for r in recs]
+    out = " vs ".join(cells) + f" of 5 on {recs[0]['chains']} evaluation chains"
+    if len(recs) == 2:
+        a, b = (dict(zip(r["chain_index"], r["completed"])) for r in recs)
+        common = sorted(set(a) & set(b))
+        from trivla_min.experiments.chain_eval import bootstrap_ci
+
+        d = np.array([b[i] - a[i] for i in common], np.float64)
+        lo, hi = bootstrap_ci(d)
+        out += f"; paired **{d.mean():+.2f}** ({lo:+.2f} to {hi:+.2f})"
+    return out
+
+
+# The README's headline rows: (what was measured, how the cell is drawn, its records, the paper's
+# number or our target and the verdict). The cell comes from the records; the verdict is a reading
+# of them, written beside the numbers it reads.
+HEADLINE = [
+    ("MT10, 25 held-out scenes per task, paired: the paper's full system (no CNN; corpus-pretrained "
+     "System 2/3) vs policy only, one seed each", "compare", ("compare25_full_vs_policy_only",),
+     "full system better (**not reproduced**); our goal >= 0.80 (**missed**)"),
+    ("MT10 at 10% of the demonstrations, 25 scenes per task, paired: + System 3 vs policy only, three "
+     "training seeds per row", "compare", ("compare25_f10_s3_vs_policy_only_3seeds",),
+     "each added system keeps or adds success (**not reproduced**: System 3 loses)"),
+    ("MT10 at 10%, paired, seed 0: + System 2 and 3 vs + System 3", "compare", ("compare25_f10_s2s3_vs_s3",),
+     "System 2 adds success (**not reproduced**)"),
+    ("MT10 at 10%, paired, seed 0: the paper's full system vs policy only", "compare",
+     ("compare25_f10_full_vs_policy_only",), "the full system keeps its success (**not reproduced**)"),
+    ("MT10, 25 scenes per task, paired: the full system with held-out phrasings vs the canonical ones",
+     "compare", ("compare25_full_heldout_vs_canonical",),
+     "unseen phrasings still work (**partly**: it loses, half as much as policy only)"),
+    ("the same for policy only", "compare", ("compare25_policy_only_heldout_vs_canonical",), ""),
+    ("MT10, 25 scenes per task, paired: LeRobot's ACT (`lerobot-train` on our export, a quarter of our "
+     "rows' samples, one seed) vs our policy only", "compare", ("compare25_lerobot_act_vs_policy_only",),
+     "none in the paper (a LeRobot user's baseline; undertrained, docs/LEROBOT.md)"),
+    ("MetaWorld's 50 tasks (Table 3), one multi-task policy of the paper's full system, 20 "
+     "demonstrations per task, one seed", "mt50", ("eval_policy_full_mt50_e10_s0",),
+     "TriVLA 0.714 (0.857 / 0.528 / 0.563); VPP multi-task 0.818 / 0.493 / 0.526"),
+    ("chains of five subtasks in one scene (CALVIN-style; docs/CHAINS.md): policy only without vs with "
+     "the last 8 executed actions as a token, paired", "chains", ("chains_policy_only_h0", "chains_policy_only_h8"),
+     "CALVIN policy only 3.68 (not the same benchmark); episodic context not in the paper's ablation"),
+    ("latency per chunk, one thread, the paper's full system (`bench policy`, AMD EPYC, quiet)", "bench",
+     ("bench_policy_amd",), "28 ms p50 (**missed**)"),
+]  # fmt: skip
+_CELLS = {"compare": _cell_compare, "bench": _cell_bench, "mt50": _cell_mt50}
+
+
+def headline(results: Path = RESULTS) -> str:
+    """The README's results table: HEADLINE's rows whose records exist, each cell from its records."""
+    lines = ["| what | ours | paper / target, verdict |", "|---|---|---|"]
+    for what, kind, names, paper in HEADLINE:
+        if not all((results / f"{n}.json").is_file() for n in names):
+            continue  # not run yet: the row appears once its records do
+        cell = _cell_chains(*names, results=results) if kind == "chains" else _CELLS[kind](names[0], results)
+        lines.append(f"| {what} | {cell} | {paper} |")
+    lines.append("")
+    lines.append("Records: " + ", ".join(f"`results/{n}.json`" for _, _, names, _ in HEADLINE for n in names
+                                         if (results / f"{n}.json").is_file()) + ".")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 GENERATORS = {"pretrain_table": pretrain_table, "data_efficiency": data_efficiency, "scenes_table": scenes_table,
-              "eval_table": eval_table, "table3": table3, "chains_table": chains_table,
+              "eval_table": eval_table, "table3": table3, "chains_table": chains_table, "headline": headline,
               "compare_table": compare_table,
               "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
 
