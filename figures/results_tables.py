@@ -326,7 +326,7 @@ HEADLINE = [
      "none in the paper (a LeRobot user's baseline; undertrained, docs/LEROBOT.md)"),
     ("MetaWorld's 50 tasks (Table 3), one multi-task policy of the paper's full system, 20 "
      "demonstrations per task, one seed", "mt50", ("eval_policy_full_mt50_e10_s0",),
-     "TriVLA 0.714 (0.857 / 0.528 / 0.563); VPP multi-task 0.818 / 0.493 / 0.526"),
+     "TriVLA 0.714 (0.857 / 0.528 / 0.563), VPP multi-task 0.818 / 0.493 / 0.526 (**not reproduced**)"),
     ("chains of five subtasks in one scene (CALVIN-style; docs/CHAINS.md): policy only without vs with "
      "the last 8 executed actions as a token, paired", "chains", ("chains_policy_only_h0", "chains_policy_only_h8"),
      "CALVIN policy only 3.68 (not the same benchmark); episodic context not in the paper's ablation"),
