@@ -188,11 +188,14 @@ def markdown(summary: dict, meta: dict) -> str:
 
 def evaluate_chains(agent, chains: list[dict], budget: int = DEFAULT_BUDGET, instructions: str = "canonical",
                     render: bool = True, image_size: int = 64,
-                    progress_every: int = 100) -> tuple[dict, list[dict]]:  # fmt: skip
-    """Run ``agent`` on ``chains`` in one env (one process); returns (summary, records)."""
+                    progress_every: int | None = None) -> tuple[dict, list[dict]]:  # fmt: skip
+    """Run ``agent`` on ``chains`` in one env (one process); returns (summary, records). A progress
+    line every ``progress_every`` chains (default: a tenth of them, at most every 100; 0: none)."""
 
     if budget < 1:
         raise ValueError(f"budget must be at least 1 step, got {budget}")
+    if progress_every is None:
+        progress_every = min(100, max(1, len(chains) // 10))
     records = []
     t0 = time.perf_counter()
     with ChainEnv(render=render, image_size=image_size) as env:
