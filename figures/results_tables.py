@@ -218,34 +218,41 @@ def data_efficiency(results: Path = RESULTS) -> str:
     return de.table(de.cells(results)[0])
 
 
+def _paired_chains(a: dict, b: dict) -> tuple[float, float, float, int]:
+    """Mean of a - b in subtasks completed over the chains both chain records ran, its 95%
+    bootstrap interval over those chains, and their number."""
+    from trivla_min.experiments.chain_eval import bootstrap_ci
+
+    ca, cb = (dict(zip(f["chain_index"], f["completed"])) for f in (a, b))
+    common = sorted(set(ca) & set(cb))
+    d = np.array([ca[i] - cb[i] for i in common], np.float64)
+    lo, hi = bootstrap_ci(d)
+    return float(d.mean()), lo, hi, len(common)
+
+
+def _commands(names, kind: str, results: Path) -> list[str]:
+    """One line per record: its command (as spelt today) and where and when it ran."""
+    return [f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}"
+            for n in names for rec in [load(n, results, kind)]]  # fmt: skip
+
+
 def chains_table(*names: str, results: Path = RESULTS) -> str:
     """Chain evaluations (``trivla-min eval-chains --record``): average length and success at
     lengths 1-5 with intervals; every record after the first paired with the first on the chains
     both ran (mean difference in subtasks completed, 95% bootstrap interval over chains)."""
-    from trivla_min.experiments.chain_eval import bootstrap_ci
-
     recs = {n: load(n, results, "chains")["figures"] for n in names}
     lines = ["| record | agent | chains | average length (95% CI) | 1 | 2 | 3 | 4 | 5 | paired with the first |",
              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    first = recs[names[0]]
     for n, f in recs.items():
         lo, hi = f["avg_len_ci95"]
         at = " | ".join(f"{f['success_at'][str(k)]['rate']:.2f}" for k in range(1, 6))
         paired = "-"
         if n != names[0]:
-            a = dict(zip(f["chain_index"], f["completed"]))
-            b = dict(zip(first["chain_index"], first["completed"]))
-            common = sorted(set(a) & set(b))
-            d = np.array([a[i] - b[i] for i in common], np.float64)
-            dlo, dhi = bootstrap_ci(d)
-            paired = f"{d.mean():+.2f} ({dlo:+.2f} to {dhi:+.2f}) on {len(common)} chains"
+            d, dlo, dhi, common = _paired_chains(f, recs[names[0]])
+            paired = f"{d:+.2f} ({dlo:+.2f} to {dhi:+.2f}) on {common} chains"
         lines.append(f"| {n} | {f['meta']['agent']} | {f['chains']} | **{f['avg_len']:.2f}** ({lo:.2f}-{hi:.2f}) | "
                      f"{at} | {paired} |")  # fmt: skip
-    lines.append("")
-    for n in names:
-        rec = load(n, results, "chains")
-        lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}")
-    return "\n".join(lines) + "\n"
+    return "\n".join([*lines, "", *_commands(names, "chains", results)]) + "\n"
 
 
 def table3(results: Path = RESULTS) -> str:
@@ -254,11 +261,7 @@ def table3(results: Path = RESULTS) -> str:
     from figures import table3_metaworld as t3
 
     mine = t3.ours(results)
-    lines = [t3.table(mine)]
-    for n in mine:
-        rec = load(n, results, "eval")
-        lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}")
-    return "\n".join(lines).rstrip("\n") + "\n"
+    return "\n".join([t3.table(mine).rstrip("\n"), *([""] if mine else []), *_commands(mine, "eval", results)]) + "\n"
 
 
 def _ci(x: dict, value: str = "success") -> str:
@@ -293,13 +296,8 @@ def _cell_chains(*names: str, results: Path) -> str:
     cells = [f"{r['avg_len']:.2f} ({r['avg_len_ci95'][0]:.2f}-{r['avg_len_ci95'][1]:.2f})" for r in recs]
     out = " vs ".join(cells) + f" of 5 on {recs[0]['chains']} evaluation chains"
     if len(recs) == 2:
-        a, b = (dict(zip(r["chain_index"], r["completed"])) for r in recs)
-        common = sorted(set(a) & set(b))
-        from trivla_min.experiments.chain_eval import bootstrap_ci
-
-        d = np.array([b[i] - a[i] for i in common], np.float64)
-        lo, hi = bootstrap_ci(d)
-        out += f"; paired **{d.mean():+.2f}** ({lo:+.2f} to {hi:+.2f})"
+        d, lo, hi, _ = _paired_chains(recs[1], recs[0])
+        out += f"; paired **{d:+.2f}** ({lo:+.2f} to {hi:+.2f})"
     return out
 
 
