@@ -205,6 +205,7 @@ class EpisodeScene:
         self.fovy: dict[str, float] = {}
         self.path = log.ee_path().astype(np.float32)  # (L, 3)
         self.rgba = None  # (L, N, 4) colours, for geoms whose colour changes (the chain scene's lamp)
+        self.recoloured = np.zeros(0, int)  # indices into geoms of those geoms
         if not log.sim_state:
             return  # no simulator state: only paths and images (no meshes, no frustum poses)
         env = _scene_env(log)
@@ -238,6 +239,7 @@ class EpisodeScene:
             if len(changing):
                 self.rgba = np.repeat(np.stack([g.rgba for g in self.geoms])[None], len(raw), axis=0)
                 self.rgba[:, changing] = raw[:, changing]
+                self.recoloured = changing
         finally:
             env.close()
 
@@ -287,7 +289,6 @@ class SceneHandles:
                 )
             )
         self._moving = np.flatnonzero(scene.moving())
-        self._recolour = [] if scene.rgba is None else np.flatnonzero(np.ptp(scene.rgba, axis=0).max(-1) > 1e-6)
         self.executed = sc.add_line_segments(
             "/ee/executed", _segments(scene.path[:1]), colors=EXECUTED_COLOR, thickness=0.008
         )
@@ -342,7 +343,7 @@ class SceneHandles:
             for i in self._moving:
                 self.meshes[i].position = scene.pos[t, i]
                 self.meshes[i].wxyz = scene.wxyz[t, i]
-            for i in self._recolour:  # a colour the simulator changes (the lamp going on / off)
+            for i in scene.recoloured:  # a colour the simulator changes (the lamp going on / off)
                 self.meshes[i].color = self._rgb(scene.rgba[t, i])
             self.executed.points = _segments(scene.path[: t + 1])
             plan = log.latest(log.predicted_paths, t)
