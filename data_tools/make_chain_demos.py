@@ -37,7 +37,7 @@ from trivla_min.core.utils import atomic_write_json, derive_seed, read_json
 from trivla_min.data import dataset as ds
 
 TASK = "chains"
-_RESUME_NEUTRAL: set[str] = set()
+_RESUME_NEUTRAL: set[str] = set()  # the spec holds no worker count: any may resume
 
 
 def make_spec(args: argparse.Namespace) -> dict:
@@ -107,58 +107,109 @@ def record_chain(env, spec: dict, chain: dict) -> tuple[dict, list[dict]]:
     return record, segs
 
 
-def generate(root: Path, spec: dict, log=print) -> dict:
-    """Complete the dataset at ``root`` (resuming), then write chains.json and index.json."""
+_ENV: list = []  # one ChainEnv per process (a worker keeps its own)
+
+
+def _env(spec: dict):
     from trivla_min.sim.chain_scene import ChainEnv
 
+    if not _ENV:
+        _ENV.append(ChainEnv(image_size=spec["image_size"], static_camera=spec["static_camera"],
+                             wrist_camera=spec["wrist_camera"]))  # fmt: skip
+    return _ENV[0]
+
+
+def make_chain(job: tuple[str, dict, int]) -> dict:
+    """Demonstrate chain ``i`` and commit its segments (those not already on disk). A function of
+    (spec, i) alone, so chains can be made in any order, by any worker, and resumed."""
+    root, spec, i = Path(job[0]), job[1], job[2]
+    env, length, failed = _env(spec), spec["chain_length"], []
+    for attempt in range(spec["max_attempts"]):
+        chain = plan_chain(spec, i, attempt)
+        try:
+            record, segs = record_chain(env, spec, chain)
+        except RuntimeError as e:  # a reset that did not reach its state (never seen so far)
+            failed.append({"attempt": attempt, "scene_seed": chain["scene_seed"], "reason": f"reset: {e}"})
+            continue
+        if record["completed"] == length:
+            break
+        bad = record["results"][-1]
+        failed.append({"attempt": attempt, "scene_seed": chain["scene_seed"], "subtask": bad["subtask"],
+                       "reason": bad["reason"], "side_effects": bad["side_effects"]})  # fmt: skip
+    else:
+        raise RuntimeError(f"the expert failed {spec['max_attempts']} attempts of chain {i} in a row "
+                           f"({failed}); raise --max-attempts or --budget")  # fmt: skip
+    steps = 0
+    for k, seg in enumerate(segs):
+        slot = length * i + k
+        if (root / ds.episode_dirname(TASK, slot) / "episode.json").exists():
+            continue  # committed before an interruption: the same data
+        meta = {"instruction": seg["instruction"], "subtask": seg["subtask"], "chain": i, "position": k,
+                "chain_subtasks": chain["subtasks"], "chain_slots": [length * i + q for q in range(length)],
+                "start_symbolic": seg["start_symbolic"], "initial": chain["initial"],
+                "scene_seed": chain["scene_seed"], "seed": chain["scene_seed"], "variation": i,
+                "layout": env.layout, "attempt": attempt, "failed_attempts": failed if k == 0 else [],
+                "expert_success": True, "embodiment": "sawyer", "family": "chains"}  # fmt: skip
+        ds.write_episode(root, TASK, slot, seg["arrays"], meta)
+        steps += seg["steps"]
+    return {"chain": i, "steps": steps}
+
+
+def _worker_init(parent_pid: int) -> None:
+    from data_tools import make_demos
+
+    make_demos._worker_init(parent_pid)  # MUJOCO_GL, one thread, stop when the parent is gone
+
+
+def _checked(job):
+    from data_tools import make_demos
+
+    make_demos._check_parent()
+    return make_chain(job)
+
+
+def generate(root: Path, spec: dict, log=print, workers: int = 1) -> dict:
+    """Complete the dataset at ``root`` (resuming), then write chains.json and index.json.
+
+    ``workers`` > 1 makes chains in that many processes (each chain is a function of the spec and
+    its index, so the dataset is the same whatever the number of workers)."""
+    import os
+
+    from trivla_min.core.utils import DirLock, spawn_pool
+
     _prepare_root(root, spec)
-    removed = ds.clean_staging(root)
-    if removed:
-        log(f"discarded {removed} half-written episode(s) from an interrupted run")
-    n, length = spec["chains"], spec["chain_length"]
-    done = lambda i: all((root / ds.episode_dirname(TASK, length * i + k) / "episode.json").exists()  # noqa: E731
-                         for k in range(length))  # fmt: skip
-    todo = [i for i in range(n) if not done(i)]
-    log(f"{n - len(todo)}/{n} chains already complete; generating {len(todo)}")
-    t0, steps = time.perf_counter(), 0
-    with ChainEnv(image_size=spec["image_size"], static_camera=spec["static_camera"],
-                  wrist_camera=spec["wrist_camera"]) as env:  # fmt: skip
-        for j, i in enumerate(todo):
-            failed = []
-            for attempt in range(spec["max_attempts"]):
-                chain = plan_chain(spec, i, attempt)
-                try:
-                    record, segs = record_chain(env, spec, chain)
-                except RuntimeError as e:  # a reset that did not reach its state (never seen so far)
-                    failed.append({"attempt": attempt, "scene_seed": chain["scene_seed"], "reason": f"reset: {e}"})
-                    continue
-                if record["completed"] == length:
-                    break
-                bad = record["results"][-1]
-                failed.append({"attempt": attempt, "scene_seed": chain["scene_seed"], "subtask": bad["subtask"],
-                               "reason": bad["reason"], "side_effects": bad["side_effects"]})  # fmt: skip
-            else:
-                raise RuntimeError(f"the expert failed {spec['max_attempts']} attempts of chain {i} in a row "
-                                   f"({failed}); raise --max-attempts or --budget")  # fmt: skip
-            for k, seg in enumerate(segs):
-                slot = length * i + k
-                if (root / ds.episode_dirname(TASK, slot) / "episode.json").exists():
-                    continue  # committed before an interruption: the same data
-                meta = {"instruction": seg["instruction"], "subtask": seg["subtask"], "chain": i, "position": k,
-                        "chain_subtasks": chain["subtasks"], "chain_slots": [length * i + q for q in range(length)],
-                        "start_symbolic": seg["start_symbolic"], "initial": chain["initial"],
-                        "scene_seed": chain["scene_seed"], "seed": chain["scene_seed"], "variation": i,
-                        "layout": env.layout, "attempt": attempt, "failed_attempts": failed if k == 0 else [],
-                        "expert_success": True, "embodiment": "sawyer", "family": "chains"}  # fmt: skip
-                ds.write_episode(root, TASK, slot, seg["arrays"], meta)
-                steps += seg["steps"]
-            if (j + 1) % max(1, len(todo) // 10) == 0 or j + 1 == len(todo):
-                el = time.perf_counter() - t0
-                log(f"  {j + 1}/{len(todo)} chains, {steps} steps, {el:.0f} s ({steps / max(el, 1e-9):.0f} frames/s)")
-    _write_chain_table(root, spec)
-    index = ds.build_index(root)
-    index["generation"] = {"new_steps": steps, "seconds": time.perf_counter() - t0}
-    return index
+    lock = DirLock(root, "make_chain_demos")  # one writer per dataset
+    try:
+        removed = ds.clean_staging(root)
+        if removed:
+            log(f"discarded {removed} half-written episode(s) from an interrupted run")
+        n, length = spec["chains"], spec["chain_length"]
+        done = lambda i: all((root / ds.episode_dirname(TASK, length * i + k) / "episode.json").exists()  # noqa: E731
+                             for k in range(length))  # fmt: skip
+        todo = [(str(root), spec, i) for i in range(n) if not done(i)]
+        log(f"{n - len(todo)}/{n} chains already complete; generating {len(todo)} with {workers} worker(s)")
+        t0, steps = time.perf_counter(), 0
+        pool = spawn_pool(workers, initializer=_worker_init, initargs=(os.getpid(),)) if workers > 1 and todo else None
+        results = pool.imap_unordered(_checked, todo, chunksize=1) if pool else map(make_chain, todo)
+        try:
+            for j, row in enumerate(results):
+                steps += row["steps"]
+                if (j + 1) % max(1, len(todo) // 10) == 0 or j + 1 == len(todo):
+                    el = time.perf_counter() - t0
+                    fps = steps / max(el, 1e-9)
+                    log(f"  {j + 1}/{len(todo)} chains, {steps} steps, {el:.0f} s ({fps:.0f} frames/s)")
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+            while _ENV:
+                _ENV.pop().close()
+        _write_chain_table(root, spec)
+        index = ds.build_index(root)
+        index["generation"] = {"new_steps": steps, "seconds": time.perf_counter() - t0, "workers": workers}
+        return index
+    finally:
+        lock.release()
 
 
 def _write_chain_table(root: Path, spec: dict) -> None:
@@ -204,6 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-noise", type=float, default=0.0, help="std of noise on executed actions")
     p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help="expert steps allowed per subtask")
     p.add_argument("--max-attempts", type=int, default=8, help="chain attempts before giving up")
+    p.add_argument("--workers", type=int, default=1, help="processes making chains (the data do not depend on it)")
     return p
 
 
@@ -216,8 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         problems.append("--length must be in 1..5")
     if not 0 <= args.action_noise <= 1:
         problems.append("--action-noise must be in [0, 1]")
-    if args.budget < 1 or args.max_attempts < 1:
-        problems.append("--budget and --max-attempts must be at least 1")
+    if args.budget < 1 or args.max_attempts < 1 or args.workers < 1:
+        problems.append("--budget, --max-attempts and --workers must be at least 1")
     if problems:
         print("error: " + "; ".join(problems), file=sys.stderr)
         return 2
@@ -226,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    index = generate(args.out, spec)
+    index = generate(args.out, spec, workers=args.workers)
     g = index["generation"]
     print(f"dataset {args.out}: {spec['chains']} chains, {index['num_episodes']} segments, {index['num_steps']} steps; "
           f"{g['new_steps']} new steps in {g['seconds']:.0f} s; expert success {index['expert_success']:.1%} "

@@ -171,7 +171,7 @@ def test_chain_demos_are_a_dataset_and_resume(tmp_path):
 
     shutil.rmtree(out / ds.episode_dirname("chains", 1))  # as if killed between segments
     (out / "index.json").unlink()
-    assert mcd.main(argv) == 0
+    assert mcd.main([*argv, "--workers", "2"]) == 0  # resumed by a worker process: any count may resume
     again = json.loads((out / ds.episode_dirname("chains", 1) / "episode.json").read_text())
     assert again["sha256"] == metas[1]["sha256"]  # the same segment, bit for bit
 
@@ -281,3 +281,39 @@ def test_chain_eval_record_pairs_two_agents(tmp_path):
     assert "**5.00**" in rows[0] and rows[0].endswith("| - |")
     diff = sum(noisy["completed"]) / 3 - 5
     assert f"{diff:+.2f} (" in rows[1] and "on 3 chains" in rows[1]
+
+
+def test_chain_eval_resumes_after_a_kill(tmp_path, monkeypatch):
+    """A chain evaluation killed part way keeps its finished chains (OUT/chains.partial.jsonl) and,
+    rerun with the same command, gives the result of an uninterrupted run; other settings refuse."""
+    from trivla_min.experiments import chain_eval
+
+    argv = ["--expert", "--chains", "3", "--action-noise", "0.5"]
+    assert chain_eval.main([*argv, "--out", str(tmp_path / "clean")]) == 0
+    clean = json.loads((tmp_path / "clean" / "results.json").read_text())
+
+    real, calls = chain_eval.run_chain, []
+
+    def dies_on_the_third(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # as if killed during chain 2
+        return real(*a, **k)
+
+    out = tmp_path / "killed"
+    monkeypatch.setattr(chain_eval, "run_chain", dies_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        chain_eval.main([*argv, "--out", str(out)])
+    partial = out / chain_eval.PARTIAL
+    assert len(partial.read_text().splitlines()) == 3 and not (out / "results.json").exists()  # settings + 2
+    with open(partial, "a") as f:
+        f.write('{"index": 2, "cut')  # a line cut by the kill
+    other = ["--expert", "--chains", "3", "--action-noise", "0.4", "--out", str(out)]
+    assert chain_eval.main(other) == 2  # other settings: refused, the partial file untouched
+    monkeypatch.setattr(chain_eval, "run_chain", lambda *a, **k: calls.append(1) or real(*a, **k))
+    calls.clear()
+    assert chain_eval.main([*argv, "--out", str(out)]) == 0
+    assert len(calls) == 1 and not partial.exists()  # only the missing chain was run
+    again = json.loads((out / "results.json").read_text())
+    for key in ("avg_len", "avg_len_ci95", "success_at", "per_subtask"):
+        assert again[key] == clean[key]

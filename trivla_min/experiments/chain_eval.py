@@ -27,6 +27,8 @@ count, so two agents can be paired on the same chains; figures/results_tables.ch
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -42,6 +44,11 @@ from trivla_min.viz.chain import ChainRecorder, chain_episode_log, record_rrd
 from trivla_min.viz.viser_app import export_html
 
 DEFAULT_BUDGET = 360  # steps per subtask, CALVIN's EP_LEN
+PARTIAL = "chains.partial.jsonl"  # OUT/ file of an evaluation in progress (resumed by rerunning it)
+
+
+class ResumeError(ValueError):
+    """OUT holds an unfinished chain evaluation that this command cannot continue."""
 
 
 class ExpertAgent:
@@ -187,25 +194,89 @@ def markdown(summary: dict, meta: dict) -> str:
 
 
 def evaluate_chains(agent, chains: list[dict], budget: int = DEFAULT_BUDGET, instructions: str = "canonical",
-                    render: bool = True, image_size: int = 64,
-                    progress_every: int | None = None) -> tuple[dict, list[dict]]:  # fmt: skip
+                    render: bool = True, image_size: int = 64, progress_every: int | None = None,
+                    partial: Path | None = None, settings: dict | None = None) -> tuple[dict, list[dict]]:  # fmt: skip
     """Run ``agent`` on ``chains`` in one env (one process); returns (summary, records). A progress
-    line every ``progress_every`` chains (default: a tenth of them, at most every 100; 0: none)."""
+    line every ``progress_every`` chains (default: a tenth of them, at most every 100; 0: none).
+
+    ``partial``: a JSON-lines file that gets each chain's record as soon as it is done (its first
+    line holds ``settings``). A run killed part way and started again with the same settings
+    keeps the chains already there and runs the rest: every chain is a function of the agent and
+    its scene seed alone (the agent is reseeded from the scene seed at every subtask), so the
+    result is the one an uninterrupted run gives. Other settings refuse with an error."""
 
     if budget < 1:
         raise ValueError(f"budget must be at least 1 step, got {budget}")
     if progress_every is None:
         progress_every = min(100, max(1, len(chains) // 10))
-    records = []
+    done = _read_partial(partial, settings) if partial is not None else {}
+    records = [done[c["index"]] for c in chains if done.get(c["index"], {}).get("scene_seed") == c["scene_seed"]]
+    kept = {r["index"] for r in records}
+    if records:
+        print(f"  resuming: {len(records)}/{len(chains)} chains already evaluated in {partial}", flush=True)
+    sink = _open_partial(partial, settings) if partial is not None else None
     t0 = time.perf_counter()
-    with ChainEnv(render=render, image_size=image_size) as env:
-        for i, chain in enumerate(chains):
-            records.append(run_chain(env, agent, chain, budget, chain_instructions(chain, instructions)))
-            if progress_every and (i + 1) % progress_every == 0:
-                avg = np.mean([r["completed"] for r in records])
-                print(f"  {i + 1}/{len(chains)} chains, average length {avg:.3f} ({time.perf_counter() - t0:.0f} s)",
-                      flush=True)  # fmt: skip
+    try:
+        with ChainEnv(render=render, image_size=image_size) as env:
+            for chain in chains:
+                if chain["index"] in kept:
+                    continue
+                records.append(run_chain(env, agent, chain, budget, chain_instructions(chain, instructions)))
+                if sink is not None:
+                    sink.write(json.dumps(records[-1], sort_keys=True) + "\n")
+                    sink.flush()
+                    os.fsync(sink.fileno())
+                if progress_every and len(records) % progress_every == 0:
+                    avg = np.mean([r["completed"] for r in records])
+                    print(f"  {len(records)}/{len(chains)} chains, average length {avg:.3f} "
+                          f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
+    finally:
+        if sink is not None:
+            sink.close()
+    order = {c["index"]: i for i, c in enumerate(chains)}
+    records.sort(key=lambda r: order[r["index"]])
     return summarize(records), records
+
+
+def _read_partial(path: Path, settings: dict | None) -> dict[int, dict]:
+    """The chain records of an interrupted run at ``path`` ({index: record}); {} if there is none.
+    A last line cut by a crash is dropped; a file made with other settings is an error."""
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    lines = path.read_text().splitlines()
+    try:
+        head = json.loads(lines[0]) if lines else None
+    except json.JSONDecodeError:
+        head = None
+    if not isinstance(head, dict) or "settings" not in head:
+        raise ResumeError(f"{path} is not a chain evaluation in progress; remove it or choose another --out")
+    if head["settings"] != settings:
+        diff = sorted(k for k in set(head["settings"]) | set(settings or {})
+                      if head["settings"].get(k) != (settings or {}).get(k))  # fmt: skip
+        raise ResumeError(f"{path} holds an evaluation with other settings ({', '.join(diff)} differ); "
+                         f"use another --out, or remove the file to start again")  # fmt: skip
+    out = {}
+    for line in lines[1:]:
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the line being written when the run was killed
+        out[r["index"]] = r
+    return out
+
+
+def _open_partial(path: Path, settings: dict | None):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.is_file():
+        with open(path, "w") as f:
+            f.write(json.dumps({"settings": settings}, sort_keys=True) + "\n")
+    else:  # drop a cut last line so the next record starts on its own line
+        text = path.read_text()
+        if not text.endswith("\n"):
+            path.write_text(text[: text.rfind("\n") + 1])
+    return open(path, "a")
 
 
 def write_results(out: str | Path, summary: dict, records: list[dict], meta: dict) -> str:
@@ -240,12 +311,20 @@ def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1
 
     todo = subtask_starts(starts, seed) if starts else sample_chains(chains, seed, "eval")
     t0 = time.perf_counter()
-    summary, records = evaluate_chains(agent, todo, budget, instructions, render=render, image_size=size)
+    settings = {"agent": agent.name, "fingerprint": getattr(agent, "fingerprint", None), "seed": seed,
+                "budget": budget, "instructions": instructions, "action_noise": action_noise, "render": render,
+                "image_size": size, "mode": f"starts {starts}" if starts else "chains"}  # fmt: skip
+    partial = Path(out) / PARTIAL
+    summary, records = evaluate_chains(agent, todo, budget, instructions, render=render, image_size=size,
+                                       partial=partial, settings=settings)  # fmt: skip
     if starts:  # one subtask per "chain": only the per-subtask table means anything
         summary["mode"] = f"{starts} random starts per subtask"
+    # chain_seconds: the chains' own time, summed over every run of a resumed evaluation
     meta = {"agent": agent.name, "command": command, "seed": seed, "budget": budget, "instructions": instructions,
-            "action_noise": action_noise, "wall_seconds": time.perf_counter() - t0}  # fmt: skip
+            "action_noise": action_noise, "wall_seconds": time.perf_counter() - t0,
+            "chain_seconds": sum(r["seconds"] for r in records)}  # fmt: skip
     print(write_results(out, summary, records, meta))
+    partial.unlink(missing_ok=True)  # complete: results.json and chains.jsonl hold it now
     print(f"wrote {out}/results.json, results.md, chains.jsonl")
     if record:
         figures = {"meta": meta, **summary, "chain_index": [r["index"] for r in records],
@@ -268,7 +347,22 @@ def policy_agent(ckpt: Path):
     torch.set_num_threads(1)
     policy = load_policy_with_sources(str(Path(ckpt).resolve()))
     policy.eval()
-    return PolicyAgent(policy, name=str(ckpt)), True, policy.config.image_size
+    agent = PolicyAgent(policy, name=str(ckpt))
+    agent.fingerprint = checkpoint_fingerprint(ckpt)  # a retrained run in the same directory does not resume
+    return agent, True, policy.config.image_size
+
+
+def checkpoint_fingerprint(ckpt: Path) -> str:
+    """sha256 over the run's model files (model.json and its weights)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(Path(ckpt).glob("model.*")):
+        h.update(f.name.encode())
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -304,9 +398,13 @@ def main(argv: list[str] | None = None) -> int:
     command = "trivla-min eval-chains " + " ".join(argv if argv is not None else sys.argv[1:])
     tag = ("expert" if args.expert else args.ckpt.name) + ("_starts" if args.starts else "")
     out = args.out or Path("runs") / f"chains_{tag}_n{args.action_noise}_s{args.seed}"
-    run(agent, render, size, out, command, chains=args.chains, starts=args.starts, seed=args.seed,
-        budget=args.budget, instructions=args.instructions, action_noise=args.action_noise,
-        record_rrd=args.record_rrd, record_html=args.record_html, record=args.record)  # fmt: skip
+    try:
+        run(agent, render, size, out, command, chains=args.chains, starts=args.starts, seed=args.seed,
+            budget=args.budget, instructions=args.instructions, action_noise=args.action_noise,
+            record_rrd=args.record_rrd, record_html=args.record_html, record=args.record)  # fmt: skip
+    except ResumeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
