@@ -171,6 +171,96 @@ def bench_policy(*names: str, results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
+def bench_render(*names: str, results: Path = RESULTS) -> str:
+    """Two-view rendering, this layer vs MetaWorld's default path, and demo generation frames/s
+    (``python -m trivla_min.bench render --record``)."""
+    lines = ["| record | two views, this layer p50 / p90 ms | MetaWorld default p50 / p90 ms | speed-up (p50) "
+             "| demo generation frames/s, 1 / 2 workers |", "|---|---|---|---|---|"]  # fmt: skip
+    for n in names:
+        f = load(n, results, "bench_render")["figures"]
+        gen = {g["workers"]: g["fps"] for g in f.get("generation", [])}
+        fps = " / ".join(f"{gen[w]:.1f}" for w in (1, 2) if w in gen) or "not measured"
+        lines.append(f"| {n} | {f['layer_ms']['p50_ms']:.2f} / {f['layer_ms']['p90_ms']:.2f} | "
+                     f"{f['default_ms']['p50_ms']:.1f} / {f['default_ms']['p90_ms']:.1f} | "
+                     f"**{f['speedup_p50']:.1f}x** | {fps} |")  # fmt: skip
+    return "\n".join([*lines, "", *_commands(names, "bench_render", results)]) + "\n"
+
+
+def bench_system3(*names: str, results: Path = RESULTS) -> str:
+    """System 3's one-step features against full N-step sampling (``bench system3 --record``)."""
+    lines = ["| record | weights | features, 2 views p50 / p90 ms | full sampling, 2 views p50 / p90 ms | N "
+             "| full / one step (2 views) | target >= 0.8 N |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for n in names:
+        f = load(n, results, "bench_system3")["figures"]
+        lines.append(f"| {n} | {f['preset']} ({f['weights']}) | {f['features_2views_p50_ms']:.1f} / "
+                     f"{f['features_2views_p90_ms']:.1f} | {f['full_2views_p50_ms']:.1f} / "
+                     f"{f['full_2views_p90_ms']:.1f} "
+                     f"| {f['sample_steps']} | **{f['ratio_2views']:.1f}x** | "
+                     f"{'met' if f['ratio_met'] else 'missed'} ({f['ratio_target']:.0f}x) |")  # fmt: skip
+    return "\n".join([*lines, "", *_commands(names, "bench_system3", results)]) + "\n"
+
+
+def bench_system2(*names: str, results: Path = RESULTS) -> str:
+    """System 2's Q_vl latency by select_layer k, wall p50 / p90 and the calling thread's CPU time
+    (``bench system2 --record``); one row per preset and number format."""
+    lines = []
+    for n in names:
+        rows = load(n, results, "bench_system2")["figures"]["rows"]
+        layers = sorted({r["select_layer"] for r in rows if r["select_layer"] is not None})
+        head = "| preset (sequence N) | format | time | vision + connector | " + " | ".join(f"k = {k}" for k in layers)
+        lines += [head + " |", "|---|---|---|---|" + "---|" * len(layers)]
+        for preset, dtype in dict.fromkeys((r["preset"], r["dtype"]) for r in rows):
+            mine = {r["select_layer"]: r for r in rows if (r["preset"], r["dtype"]) == (preset, dtype)}
+            keys = [None, *layers]
+            wall = " | ".join(f"{mine[k]['p50_ms']:.1f} / {mine[k]['p90_ms']:.1f}" for k in keys)
+            cpu = " | ".join(f"{mine[k]['cpu_p50_ms']:.1f}" for k in keys)
+            lines.append(f"| {preset} ({mine[None]['tokens']}) | {dtype} | wall p50 / p90 ms | {wall} |")
+            lines.append(f"| {preset} | {dtype} | CPU p50 ms | {cpu} |")
+        lines.append("")
+    return "\n".join([*lines, *_commands(names, "bench_system2", results)]) + "\n"
+
+
+def bench_presets(*names: str, results: Path = RESULTS) -> str:
+    """The System 2/3 sizes considered for the 28 ms budget: CPU time of one thread per candidate,
+    fp32 and bf16 autocast (``python -m trivla_min.bench presets --record``)."""
+    out = []
+    for n in names:
+        f = load(n, results, "bench_presets")["figures"]
+        out += ["| System 3 candidate (both views, one pass) | fp32 p50 / p90 ms | bf16 p50 ms | F_p per view | "
+                "parameters |", "|---|---|---|---|---|"]  # fmt: skip
+        for name, r in f["system3"].items():
+            out.append(f"| {name} | {r['fp32']['p50_ms']:.1f} / {r['fp32']['p90_ms']:.1f} | {r['bf16']['p50_ms']:.1f} "
+                       f"| {tuple(r['F_p'])} | {r['params'] / 1e6:.2f}M |")  # fmt: skip
+        out += ["", "| System 2 candidate (two views + instruction) | fp32 p50 / p90 ms | bf16 p50 ms | Q_vl |",
+                "|---|---|---|---|"]  # fmt: skip
+        for name, r in f["system2"].items():
+            out.append(f"| {name} | {r['fp32']['p50_ms']:.1f} / {r['fp32']['p90_ms']:.1f} | {r['bf16']['p50_ms']:.1f} "
+                       f"| {tuple(r['Q_vl'])} |")  # fmt: skip
+        out.append("")
+    return "\n".join([*out, *_commands(names, "bench_presets", results)]) + "\n"
+
+
+def checkpoints_table(results: Path = RESULTS) -> str:
+    """What ships in checkpoints/, from its MANIFEST.json (sizes, commands, data fingerprints)."""
+    from trivla_min.core.utils import read_json
+
+    manifest = read_json(ROOT / "checkpoints" / "MANIFEST.json", what="checkpoints manifest")["checkpoints"]
+    lines = [
+        "| checkpoint | kind | MiB | trained on (fingerprint) | machine, date | what |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, c in sorted(manifest.items()):
+        data = c.get("data") or {}
+        on = f"`{data.get('path', '?')}` ({str(data.get('fingerprint', '?'))[:12]})" if data else "-"
+        lines.append(f"| `checkpoints/{name}` | {c['kind']} | {c['bytes'] / 2**20:.1f} | {on} | "
+                     f"{c.get('machine', '?')}, {c.get('created', '?')[:10]} | {c.get('notes', '')} |")  # fmt: skip
+    total = sum(c["bytes"] for c in manifest.values()) / 2**20
+    lines += ["", f"{total:.1f} MiB in {len(manifest)} checkpoints (limit 40 MB); every file's sha256 is in "
+              "`checkpoints/MANIFEST.json`, checked on load. Commands:", ""]  # fmt: skip
+    lines += [f"- `{name}`: `{c['command']}`" for name, c in sorted(manifest.items())]
+    return "\n".join(lines) + "\n"
+
+
 def scenes_table(name: str, results: Path = RESULTS) -> str:
     """The evaluation scenes per task (``trivla-min scenes --record``)."""
     rec = load(name, results, "scenes")
@@ -255,6 +345,28 @@ def chains_table(*names: str, results: Path = RESULTS) -> str:
     return "\n".join([*lines, "", *_commands(names, "chains", results)]) + "\n"
 
 
+def chains_subtasks(*names: str, results: Path = RESULTS) -> str:
+    """Per subtask of chain records: attempts, success, side effects, out of budget, steps; one
+    column group per record (``eval-chains --record``; with ``--starts`` each subtask alone)."""
+    recs = {n: load(n, results, "chains")["figures"] for n in names}
+    head = " | ".join(f"{n}: attempts, success, side effects, out of budget, mean / max steps" for n in names)
+    lines = [f"| subtask | {head} |", "|---|" + "---|" * len(names)]
+    subtasks = sorted({s for f in recs.values() for s in f["per_subtask"]})
+    for sub in subtasks:
+        cells = []
+        for f in recs.values():
+            p = f["per_subtask"].get(sub)
+            if p is None:
+                cells.append("-")
+                continue
+            steps = (
+                "-" if p["mean_steps_success"] is None else f"{p['mean_steps_success']:.0f} / {p['max_steps_success']}"
+            )
+            cells.append(f"{p['attempts']}, **{p['success_rate']:.3f}**, {p['side_effects']}, {p['budget']}, {steps}")
+        lines.append(f"| {sub} | " + " | ".join(cells) + " |")
+    return "\n".join([*lines, "", *_commands(names, "chains", results)]) + "\n"
+
+
 def table3(results: Path = RESULTS) -> str:
     """The paper's Table 3 (MetaWorld, 50 tasks, by difficulty) beside every 50-task evaluation
     record, with each record's command (figures/table3_metaworld.py)."""
@@ -301,6 +413,29 @@ def _cell_chains(*names: str, results: Path) -> str:
     return out
 
 
+def _cell_prior_video(name: str, control: str, results: Path) -> str:
+    """System 3's prior on unseen MT10 scenes: hand R^2 at k = 8 of its one-step F_p against its
+    clean latent, random weights and a System 3 trained on MT10 alone (``trivla-min probes``)."""
+    mine = load(name, results, "prior_probes")["figures"]["video"]["probe_mt10"]
+    other = load(control, results, "prior_probes")["figures"]["video"]["probe_mt10"]["pretrained"]
+    r2 = lambda rows, f: _video_r2(rows, f, "hand", 8)  # noqa: E731
+    return (f"hand R^2 at k = 8: **{r2(mine['pretrained'], 'one_step'):.2f}** (F_p) vs "
+            f"{r2(mine['pretrained'], 'clean_latent'):.2f} (its clean latent) vs "
+            f"{r2(mine['random_init'], 'one_step'):.2f} (random weights) vs {r2(other, 'one_step'):.2f} "
+            f"(F_p of the MT10-only control)")  # fmt: skip
+
+
+def _cell_prior_vlm(name: str, control: str, results: Path) -> str:
+    """System 2's prior on unseen MT10 scenes: caption retrieval top-1 and the task fact, against
+    random weights and a System 2 trained on MT10 alone."""
+    mine = load(name, results, "prior_probes")["figures"]["vlm"]["probe_mt10"]
+    other = load(control, results, "prior_probes")["figures"]["vlm"]["probe_mt10"]["pretrained"]
+    p, r = mine["pretrained"], mine["random_init"]
+    return (f"caption top-1 **{p['top1']:.3f}** (task {p['fact_task']:.2f}) vs {r['top1']:.3f} (task "
+            f"{r['fact_task']:.2f}) with random weights vs {other['top1']:.3f} (task {other['fact_task']:.2f}) "
+            f"for the MT10-only control; {p['candidates']} candidates")  # fmt: skip
+
+
 # The README's headline rows: (what was measured, how the cell is drawn, its records, the paper's
 # number or our target and the verdict). The cell comes from the records; the verdict is a reading
 # of them, written beside the numbers it reads.
@@ -328,8 +463,20 @@ HEADLINE = [
     ("chains of five subtasks in one scene (CALVIN-style; docs/CHAINS.md): policy only without vs with "
      "the last 8 executed actions as a token, paired", "chains", ("chains_policy_only_h0", "chains_policy_only_h8"),
      "CALVIN policy only 3.68 (not the same benchmark); episodic context not in the paper's ablation"),
+    ("chains: policy only vs + System 3 (corpus-pretrained), paired, one seed each", "chains",
+     ("chains_policy_only_h0", "chains_s3"),
+     "CALVIN Table 4: 3.68 -> 4.06, not the same benchmark (**not reproduced**: System 3 loses)"),
+    ("chains: policy only vs the paper's full system (System 2 + 3 + state, no CNN), paired, one seed each",
+     "chains", ("chains_policy_only_h0", "chains_full"),
+     "CALVIN Table 4: 3.68 -> 4.37, not the same benchmark (**not reproduced**: the full system loses)"),
+    ("System 3's prior (pretrained on 47 corpus tasks) probed on unseen MT10 scenes", "prior_video",
+     ("prior_probes_full", "prior_probes_mt10only_control_full"),
+     "F_p clearly better than the clean frame and than a System 3 trained on MT10 alone (**not shown**)"),
+    ("System 2's prior probed on unseen MT10 scenes", "prior_vlm",
+     ("prior_probes_full", "prior_probes_s2_mt10only_control_full"),
+     "better than untrained (**shown**) and than a System 2 trained on MT10 alone (**not shown**)"),
     ("latency per chunk, one thread, the paper's full system (`bench policy`, AMD EPYC, quiet)", "bench",
-     ("bench_policy_amd",), "28 ms p50 (**missed**)"),
+     ("bench_policy_amd_quiet",), "28 ms p50 (**missed**)"),
 ]  # fmt: skip
 _CELLS = {"compare": _cell_compare, "bench": _cell_bench, "mt50": _cell_mt50}
 
@@ -340,18 +487,32 @@ def headline(results: Path = RESULTS) -> str:
     for what, kind, names, paper in HEADLINE:
         if not all((results / f"{n}.json").is_file() for n in names):
             continue  # not run yet: the row appears once its records do
-        cell = _cell_chains(*names, results=results) if kind == "chains" else _CELLS[kind](names[0], results)
+        if kind == "chains":
+            cell = _cell_chains(*names, results=results)
+        elif kind in ("prior_video", "prior_vlm"):
+            cell = (_cell_prior_video if kind == "prior_video" else _cell_prior_vlm)(*names, results=results)
+        else:
+            cell = _CELLS[kind](names[0], results)
         lines.append(f"| {what} | {cell} | {paper} |")
     lines.append("")
-    lines.append("Records: " + ", ".join(f"`results/{n}.json`" for _, _, names, _ in HEADLINE for n in names
-                                         if (results / f"{n}.json").is_file()) + ".")  # fmt: skip
+    names = dict.fromkeys(n for _, _, ns, _ in HEADLINE for n in ns if (results / f"{n}.json").is_file())
+    lines.append("Records: " + ", ".join(f"`results/{n}.json`" for n in names) + ".")
     return "\n".join(lines) + "\n"
 
 
-GENERATORS = {"pretrain_table": pretrain_table, "data_efficiency": data_efficiency, "scenes_table": scenes_table,
-              "eval_table": eval_table, "table3": table3, "chains_table": chains_table, "headline": headline,
-              "compare_table": compare_table,
-              "probes_video": probes_video, "probes_vlm": probes_vlm, "bench_policy": bench_policy}  # fmt: skip
+GENERATORS = {
+    # closed loop
+    "eval_table": eval_table, "compare_table": compare_table, "data_efficiency": data_efficiency,
+    "scenes_table": scenes_table, "table3": table3, "headline": headline,
+    # chains
+    "chains_table": chains_table, "chains_subtasks": chains_subtasks,
+    # priors
+    "pretrain_table": pretrain_table, "probes_video": probes_video, "probes_vlm": probes_vlm,
+    "checkpoints_table": checkpoints_table,
+    # benchmarks
+    "bench_policy": bench_policy, "bench_presets": bench_presets, "bench_render": bench_render,
+    "bench_system2": bench_system2, "bench_system3": bench_system3,
+}  # fmt: skip
 
 
 def render(args: str, results: Path = RESULTS) -> str:

@@ -60,3 +60,51 @@ def test_figures_command_draws_from_records_alone(tmp_path):
     assert main(["--out", str(tmp_path)]) == 0
     assert any(tmp_path.glob("*.png"))
     assert main(["--check"]) == 0
+
+
+@pytest.mark.slow
+def test_benchmarks_write_records_the_doc_tables_read(tmp_path, capsys):
+    """``bench render / system2 / system3 --record``: records of their own kind, with the command,
+    that the docs' generators turn into tables (the numbers the runs printed)."""
+    import subprocess
+    import sys
+
+    from trivla_min.bench import system2 as bench_system2
+    from trivla_min.bench import system3 as bench_system3
+
+    rec = tmp_path / "bench_render_t.json"
+    r = subprocess.run([sys.executable, "-m", "trivla_min.bench", "render", "--steps", "8", "--skip-generation",
+                        "--record", str(rec)], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    printed = json.loads(r.stdout.strip().splitlines()[-2])  # the JSON line, then "recorded ..."
+    figures = read_record(rec, "bench_render")["figures"]
+    assert figures["speedup_p50"] == printed["speedup_p50"]
+    table = rt.render("bench_render bench_render_t", tmp_path)
+    assert f"**{figures['speedup_p50']:.1f}x**" in table and "| not measured |" in table
+    assert "python -m trivla_min.bench render --steps 8 --skip-generation --record" in table
+
+    assert bench_system3.main(["--preset", "tiny", "--n", "2", "--run", "/nonexistent",
+                               "--record", str(tmp_path / "s3.json")]) == 0  # fmt: skip
+    f3 = read_record(tmp_path / "s3.json", "bench_system3")["figures"]
+    assert f"**{f3['ratio_2views']:.1f}x**" in rt.render("bench_system3 s3", tmp_path)
+    assert bench_system2.main(["--presets", "tiny", "--layers", "1", "--n", "2", "--no-bf16",
+                               "--record", str(tmp_path / "s2.json")]) == 0  # fmt: skip
+    rows = read_record(tmp_path / "s2.json", "bench_system2")["figures"]["rows"]
+    table = rt.render("bench_system2 s2", tmp_path)
+    assert (
+        len(rows) == 2 and f"| {rows[0]['p50_ms']:.1f} / {rows[0]['p90_ms']:.1f} | {rows[1]['p50_ms']:.1f} /" in table
+    )
+    assert "| k = 1 |" in table and read_record(tmp_path / "s2.json")["provenance"]["threads"] == 1
+    capsys.readouterr()
+
+
+@pytest.mark.slow
+def test_presets_benchmark_record_gives_the_presets_table(tmp_path, capsys):
+    from trivla_min.bench import presets as bench_presets
+
+    assert bench_presets.main(["--n", "2", "--record", str(tmp_path / "pr.json")]) == 0
+    fp = read_record(tmp_path / "pr.json", "bench_presets")["figures"]
+    table = rt.render("bench_presets pr", tmp_path)
+    fast = fp["system2"]["fast (ViT 96 x 2, layer 2)"]["fp32"]
+    assert f"| fast (ViT 96 x 2, layer 2) | {fast['p50_ms']:.1f} / {fast['p90_ms']:.1f} |" in table
+    capsys.readouterr()

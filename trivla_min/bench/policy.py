@@ -134,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     print_json_line(figures)
     if args.record:
         command = "python -m trivla_min.bench policy " + " ".join(argv if argv is not None else sys.argv[2:])
-        print(f"recorded {write_record(args.record, 'bench_policy', figures, command)}")
+        threads = args.threads[0] if len(args.threads) == 1 else None  # the timed calls' threads, not this process'
+        print(f"recorded {write_record(args.record, 'bench_policy', figures, command, threads=threads)}")
     return 0
 
 

@@ -20,6 +20,7 @@ import time
 
 import torch
 
+from trivla_min.bench import add_record_arg, record
 from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import print_json_line, time_fn, torch_threads
 from trivla_min.system2.vlm import VLM, VLMConfig
@@ -63,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m trivla_min.bench presets", description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=25, help="timed calls per candidate")
     p.add_argument("--threads", type=int, default=1)
+    add_record_arg(p)
     a = p.parse_args(argv)
 
     img = torch.randint(0, 256, (1, 3, 64, 64), dtype=torch.uint8)
@@ -88,8 +90,10 @@ def main(argv: list[str] | None = None) -> int:
             out["system2"][name] = r
             print(f"System 2 {name:<42} fp32 {r['fp32']['p50_ms']:6.1f} / {r['fp32']['p90_ms']:6.1f} ms  "
                   f"bf16 {r['bf16']['p50_ms']:6.1f} ms  Q_vl {tuple(q.shape[1:])}", flush=True)  # fmt: skip
-    print_json_line({"bench": "presets", "threads": a.threads, "n": a.n, "clock": "thread_time",
-                     "machine": machine_info(), **out})  # fmt: skip
+    figures = {"bench": "presets", "threads": a.threads, "n": a.n, "clock": "thread_time",
+               "machine": machine_info(), **out}  # fmt: skip
+    print_json_line(figures)
+    record(a.record, "presets", figures, argv, threads=a.threads)
     return 0
 
 

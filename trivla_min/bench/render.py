@@ -19,6 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from trivla_min.bench import add_record_arg, record
 from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import percentiles_ms, print_json_line
 from trivla_min.sim.env import MetaWorldEnv
@@ -87,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gen-tasks", default="reach,drawer-open")
     p.add_argument("--gen-episodes", type=int, default=6, help="episodes per task for the fps measurement")
     p.add_argument("--skip-generation", action="store_true")
+    add_record_arg(p)
     args = p.parse_args(argv)
 
     ours = time_layer(args.task, args.size, args.steps)
@@ -111,7 +113,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  demo generation, {g['workers']} worker(s): {g['fps']:6.1f} frames/s "
                   f"({g['frames']} frames in {g['seconds']:.1f} s)")  # fmt: skip
         result["generation"] = gen
+    result["load_average"] = os.getloadavg()[0]
     print_json_line(result)
+    record(args.record, "render", result, argv, threads=1)
     return 0
 
 

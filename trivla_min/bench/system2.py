@@ -22,6 +22,7 @@ import time
 
 import torch
 
+from trivla_min.bench import add_record_arg, record
 from trivla_min.core.distributed import DTYPES, module_device, resolve_device
 from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import percentiles_ms, print_json_line, torch_threads
@@ -97,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto", help="auto (cuda, else mps, else cpu), cpu, cuda, cuda:N, mps")
     ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                     help="time only this format (weights cast to it); default: float32 and bfloat16")  # fmt: skip
+    add_record_arg(ap)
     a = ap.parse_args(argv)
 
     try:
@@ -122,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
                           f"p90 {row['cpu_p90_ms']:6.1f} ms")  # fmt: skip
     load = os.getloadavg()[0]  # the machine is shared: a high load inflates every number above
     print(f"\n1-minute load average during the run: {load:.1f} on {os.cpu_count()} cores")
-    print_json_line({"bench": "system2", "threads": threads, "machine": machine_info(), "load_average": load,
-                     "device": str(device), "rows": results})  # fmt: skip
+    figures = {"bench": "system2", "threads": threads, "machine": machine_info(), "load_average": load,
+               "device": str(device), "presets": a.presets.split(","), "rows": results}  # fmt: skip
+    print_json_line(figures)
+    record(a.record, "system2", figures, argv, threads=threads)
     return 0

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from trivla_min.bench import add_record_arg, record
 from trivla_min.core.distributed import add_runtime_args, resolve_device
 from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import print_json_line
@@ -43,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="N for full sampling (default: the preset's)")
 
     add_runtime_args(p)
+    add_record_arg(p)
     a = p.parse_args(argv)
     try:
         device = resolve_device(a.device)
@@ -77,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  language: first MiniLM call {first_text_ms:.0f} ms, cached {cached_text['p50_ms']:.3f} ms")
     load = os.getloadavg()
     print(f"  machine load average (1 min) {load[0]:.1f} on {os.cpu_count()} cores: shared machines inflate p90")
-    print_json_line({
+    figures = {
         "bench": "system3", "preset": a.preset, "weights": source, "threads": torch.get_num_threads(),
         "device": str(device), "dtype": a.dtype,
         "sample_steps": steps, "feature_shape": list(f.shape), "unet_params": count_parameters(model.unet),
@@ -85,5 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         "ratio_1view": r1, "ratio_2views": r2, "ratio_target": target, "ratio_met": min(r1, r2) >= target,
         "text_first_ms": first_text_ms, "text_cached_p50_ms": cached_text["p50_ms"], "loadavg_1min": load[0],
         "machine": machine_info(),
-    })  # fmt: skip
+    }  # fmt: skip
+    print_json_line(figures)
+    record(a.record, "system3", figures, argv, threads=torch.get_num_threads())
     return 0
