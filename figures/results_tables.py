@@ -308,14 +308,26 @@ def data_efficiency(results: Path = RESULTS) -> str:
     return de.table(de.cells(results)[0])
 
 
+def _chain_group(spec: str, results: Path) -> dict:
+    """One row of a chain table: a record, or several training seeds of one variant joined with
+    ``+`` (``chains_s3+chains_s3_s1``). Per chain, the subtasks completed averaged over the seeds
+    (only chains every seed ran); the interval is then a bootstrap over chains."""
+    names = spec.split("+")
+    recs = [load(n, results, "chains")["figures"] for n in names]
+    per = [dict(zip(f["chain_index"], f["completed"])) for f in recs]
+    common = sorted(set.intersection(*(set(c) for c in per)))
+    done = np.array([[c[i] for c in per] for i in common], np.float64)  # (chains, seeds)
+    return {"spec": spec, "names": names, "recs": recs, "chain_index": common, "done": done,
+            "per_chain": dict(zip(common, done.mean(axis=1)))}  # fmt: skip
+
+
 def _paired_chains(a: dict, b: dict) -> tuple[float, float, float, int]:
-    """Mean of a - b in subtasks completed over the chains both chain records ran, its 95%
-    bootstrap interval over those chains, and their number."""
+    """Mean of a - b in subtasks completed over the chains both rows ran (each row's seeds averaged
+    per chain), its 95% bootstrap interval over those chains, and their number."""
     from trivla_min.experiments.chain_eval import bootstrap_ci
 
-    ca, cb = (dict(zip(f["chain_index"], f["completed"])) for f in (a, b))
-    common = sorted(set(ca) & set(cb))
-    d = np.array([ca[i] - cb[i] for i in common], np.float64)
+    common = sorted(set(a["per_chain"]) & set(b["per_chain"]))
+    d = np.array([a["per_chain"][i] - b["per_chain"][i] for i in common], np.float64)
     lo, hi = bootstrap_ci(d)
     return float(d.mean()), lo, hi, len(common)
 
@@ -326,22 +338,29 @@ def _commands(names, kind: str, results: Path) -> list[str]:
             for n in names for rec in [load(n, results, kind)]]  # fmt: skip
 
 
-def chains_table(*names: str, results: Path = RESULTS) -> str:
+def chains_table(*specs: str, results: Path = RESULTS) -> str:
     """Chain evaluations (``trivla-min eval-chains --record``): average length and success at
-    lengths 1-5 with intervals; every record after the first paired with the first on the chains
-    both ran (mean difference in subtasks completed, 95% bootstrap interval over chains)."""
-    recs = {n: load(n, results, "chains")["figures"] for n in names}
-    lines = ["| record | agent | chains | average length (95% CI) | 1 | 2 | 3 | 4 | 5 | paired with the first |",
-             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for n, f in recs.items():
-        lo, hi = f["avg_len_ci95"]
-        at = " | ".join(f"{f['success_at'][str(k)]['rate']:.2f}" for k in range(1, 6))
+    lengths 1-5 with intervals; every row after the first paired with the first on the chains
+    both ran (mean difference in subtasks completed, 95% bootstrap interval over chains). A row
+    may join training seeds with ``+``: their mean per chain (never the best seed)."""
+    from trivla_min.experiments.chain_eval import bootstrap_ci
+
+    rows = [_chain_group(s, results) for s in specs]
+    lines = ["| record | agent | seeds | chains | average length (95% CI) | 1 | 2 | 3 | 4 | 5 "
+             "| paired with the first |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for g in rows:
+        per = np.array([g["per_chain"][i] for i in g["chain_index"]])
+        lo, hi = bootstrap_ci(per)
+        at = " | ".join(f"{(g['done'] >= k).mean():.2f}" for k in range(1, 6))
         paired = "-"
-        if n != names[0]:
-            d, dlo, dhi, common = _paired_chains(f, recs[names[0]])
+        if g is not rows[0]:
+            d, dlo, dhi, common = _paired_chains(g, rows[0])
             paired = f"{d:+.2f} ({dlo:+.2f} to {dhi:+.2f}) on {common} chains"
-        lines.append(f"| {n} | {f['meta']['agent']} | {f['chains']} | **{f['avg_len']:.2f}** ({lo:.2f}-{hi:.2f}) | "
-                     f"{at} | {paired} |")  # fmt: skip
+        agent = g["recs"][0]["meta"]["agent"] + (f" (+ {len(g['names']) - 1} more)" if len(g["names"]) > 1 else "")
+        lines.append(f"| {g['spec'].replace('+', ' + ')} | {agent} | {len(g['names'])} | {len(per)} | "
+                     f"**{per.mean():.2f}** ({lo:.2f}-{hi:.2f}) | {at} | {paired} |")  # fmt: skip
+    names = list(dict.fromkeys(n for g in rows for n in g["names"]))
     return "\n".join([*lines, "", *_commands(names, "chains", results)]) + "\n"
 
 
@@ -403,12 +422,19 @@ def _cell_mt50(name: str, results: Path) -> str:
             f"{groups}; {f['meta']['episodes_per_task']} scenes per task")  # fmt: skip
 
 
-def _cell_chains(*names: str, results: Path) -> str:
-    recs = [load(n, results, "chains")["figures"] for n in names]
-    cells = [f"{r['avg_len']:.2f} ({r['avg_len_ci95'][0]:.2f}-{r['avg_len_ci95'][1]:.2f})" for r in recs]
-    out = " vs ".join(cells) + f" of 5 on {recs[0]['chains']} evaluation chains"
-    if len(recs) == 2:
-        d, lo, hi, _ = _paired_chains(recs[1], recs[0])
+def _cell_chains(*specs: str, results: Path) -> str:
+    from trivla_min.experiments.chain_eval import bootstrap_ci
+
+    rows = [_chain_group(s, results) for s in specs]
+    cells = []
+    for g in rows:
+        per = np.array([g["per_chain"][i] for i in g["chain_index"]])
+        lo, hi = bootstrap_ci(per)
+        seeds = f", {len(g['names'])} seeds" if len(g["names"]) > 1 else ""
+        cells.append(f"{per.mean():.2f} ({lo:.2f}-{hi:.2f}{seeds})")
+    out = " vs ".join(cells) + f" of 5 on {len(rows[0]['chain_index'])} evaluation chains"
+    if len(rows) == 2:
+        d, lo, hi, _ = _paired_chains(rows[1], rows[0])
         out += f"; paired **{d:+.2f}** ({lo:+.2f} to {hi:+.2f})"
     return out
 
@@ -434,6 +460,29 @@ def _cell_prior_vlm(name: str, control: str, results: Path) -> str:
     return (f"caption top-1 **{p['top1']:.3f}** (task {p['fact_task']:.2f}) vs {r['top1']:.3f} (task "
             f"{r['fact_task']:.2f}) with random weights vs {other['top1']:.3f} (task {other['fact_task']:.2f}) "
             f"for the MT10-only control; {p['candidates']} candidates")  # fmt: skip
+
+
+def _cell_render(name: str, results: Path) -> str:
+    f = load(name, results, "bench_render")["figures"]
+    return (f"{f['layer_ms']['p50_ms']:.1f} ms vs {f['default_ms']['p50_ms']:.1f} ms p50: "
+            f"**{f['speedup_p50']:.1f}x** faster")  # fmt: skip
+
+
+def _cell_system3(name: str, results: Path) -> str:
+    f = load(name, results, "bench_system3")["figures"]
+    return (f"{f['features_2views_p50_ms']:.1f} ms vs {f['full_2views_p50_ms']:.1f} ms p50 "
+            f"({f['sample_steps']} steps): **{f['ratio_2views']:.1f}x**")  # fmt: skip
+
+
+def _cell_system2(name: str, results: Path) -> str:
+    rows = [r for r in load(name, results, "bench_system2")["figures"]["rows"]
+            if r["preset"] == "fast" and r["dtype"] == "float32" and r["select_layer"] is not None]  # fmt: skip
+    cpu = {r["select_layer"]: r["cpu_p50_ms"] for r in rows}
+    from trivla_min.system2.vlm import VLMConfig
+
+    k, last = VLMConfig.preset("fast").select_layer, max(cpu)
+    return (f"layer {k} of {last}: {cpu[k]:.1f} ms vs layer {last}: {cpu[last]:.1f} ms CPU p50: "
+            f"**{cpu[last] / cpu[k]:.1f}x** less")  # fmt: skip
 
 
 # The README's headline rows: (what was measured, how the cell is drawn, its records, the paper's
@@ -475,17 +524,33 @@ HEADLINE = [
     ("System 2's prior probed on unseen MT10 scenes", "prior_vlm",
      ("prior_probes_full", "prior_probes_s2_mt10only_control_full"),
      "better than untrained (**shown**) and than a System 2 trained on MT10 alone (**not shown**)"),
+    ("rendering two 64x64 views, this layer vs MetaWorld's default path (`bench render`)", "render",
+     ("bench_render_amd",), ">= 5x (**met**)"),
+    ("System 3 (shipped `fast` preset): one-step features vs full sampling, 2 views (`bench system3`)", "system3",
+     ("bench_system3_fast_amd",), "one step >= 0.8 N times faster (**met**)"),
+    ("System 2 (shipped `fast` preset): tokens from its middle layer vs the last (`bench system2`)", "system2",
+     ("bench_system2_amd",),
+     "middle layer faster (**reproduced**) and better (per-layer probes of the `cpu` tower within noise: "
+     "**not reproduced**, docs/SYSTEM2.md)"),
     ("latency per chunk, one thread, the paper's full system (`bench policy`, AMD EPYC, quiet)", "bench",
      ("bench_policy_amd_quiet",), "28 ms p50 (**missed**)"),
 ]  # fmt: skip
-_CELLS = {"compare": _cell_compare, "bench": _cell_bench, "mt50": _cell_mt50}
+_CELLS = {
+    "compare": _cell_compare,
+    "bench": _cell_bench,
+    "mt50": _cell_mt50,
+    "render": _cell_render,
+    "system3": _cell_system3,
+    "system2": _cell_system2,
+}
 
 
 def headline(results: Path = RESULTS) -> str:
     """The README's results table: HEADLINE's rows whose records exist, each cell from its records."""
     lines = ["| what | ours | paper / target, verdict |", "|---|---|---|"]
+    have = lambda spec: all((results / f"{n}.json").is_file() for n in spec.split("+"))  # noqa: E731
     for what, kind, names, paper in HEADLINE:
-        if not all((results / f"{n}.json").is_file() for n in names):
+        if not all(have(n) for n in names):
             continue  # not run yet: the row appears once its records do
         if kind == "chains":
             cell = _cell_chains(*names, results=results)
@@ -495,7 +560,7 @@ def headline(results: Path = RESULTS) -> str:
             cell = _CELLS[kind](names[0], results)
         lines.append(f"| {what} | {cell} | {paper} |")
     lines.append("")
-    names = dict.fromkeys(n for _, _, ns, _ in HEADLINE for n in ns if (results / f"{n}.json").is_file())
+    names = dict.fromkeys(n for _, _, ns, _ in HEADLINE if all(have(x) for x in ns) for x in ns for n in x.split("+"))
     lines.append("Records: " + ", ".join(f"`results/{n}.json`" for n in names) + ".")
     return "\n".join(lines) + "\n"
 

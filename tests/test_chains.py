@@ -281,6 +281,12 @@ def test_chain_eval_record_pairs_two_agents(tmp_path):
     assert "**5.00**" in rows[0] and rows[0].endswith("| - |")
     diff = sum(noisy["completed"]) / 3 - 5
     assert f"{diff:+.2f} (" in rows[1] and "on 3 chains" in rows[1]
+    # two "seeds" of a row joined with +: their mean per chain, paired per chain
+    joined = [
+        r for r in chains_table("clean", "clean+noisy", results=res).splitlines() if r.startswith("| clean + noisy")
+    ]
+    assert len(joined) == 1 and "| 2 | 3 |" in joined[0]
+    assert f"**{(5 + sum(noisy['completed']) / 3) / 2:.2f}**" in joined[0] and f"{diff / 2:+.2f} (" in joined[0]
 
 
 def test_chain_eval_resumes_after_a_kill(tmp_path, monkeypatch):

@@ -15,7 +15,11 @@ scripts. Latencies are p50/p90 over repeated calls after warm-up, never a single
 from __future__ import annotations
 
 import importlib
+import shlex
 import sys
+from pathlib import Path
+
+from trivla_min.core.record import write_record
 
 BENCHES = {
     "render": "trivla_min.bench.render",
@@ -28,8 +32,6 @@ BENCHES = {
 
 def add_record_arg(p) -> None:
     """``--record FILE``: also write the benchmark's figures as a result record (results/)."""
-    from pathlib import Path
-
     p.add_argument("--record", type=Path, help="write a result record (trivla_min.core.record), e.g. results/X.json")
 
 
@@ -37,10 +39,6 @@ def record(path, name: str, figures: dict, argv: list[str] | None, threads: int 
     """Write ``figures`` as a ``bench_NAME`` record when ``--record`` was given, naming the command."""
     if path is None:
         return
-    import shlex
-
-    from trivla_min.core.record import write_record
-
     args = sys.argv[2:] if argv is None else argv
     command = f"python -m trivla_min.bench {name} " + " ".join(shlex.quote(a) for a in args)
     print(f"recorded {write_record(path, f'bench_{name}', figures, command.rstrip(), threads=threads)}")
