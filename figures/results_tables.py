@@ -312,13 +312,17 @@ def _chain_group(spec: str, results: Path) -> dict:
     """One row of a chain table: a record, or several training seeds of one variant joined with
     ``+`` (``chains_s3+chains_s3_s1``). Per chain, the subtasks completed averaged over the seeds
     (only chains every seed ran); the interval is then a bootstrap over chains."""
+    from trivla_min.experiments.chain_eval import bootstrap_ci
+
     names = spec.split("+")
     recs = [load(n, results, "chains")["figures"] for n in names]
     per = [dict(zip(f["chain_index"], f["completed"])) for f in recs]
     common = sorted(set.intersection(*(set(c) for c in per)))
     done = np.array([[c[i] for c in per] for i in common], np.float64)  # (chains, seeds)
+    mean = done.mean(axis=1)
     return {"spec": spec, "names": names, "recs": recs, "chain_index": common, "done": done,
-            "per_chain": dict(zip(common, done.mean(axis=1)))}  # fmt: skip
+            "per_chain": dict(zip(common, mean)), "avg_len": float(mean.mean()),
+            "ci95": bootstrap_ci(mean)}  # fmt: skip
 
 
 def _paired_chains(a: dict, b: dict) -> tuple[float, float, float, int]:
@@ -343,23 +347,20 @@ def chains_table(*specs: str, results: Path = RESULTS) -> str:
     lengths 1-5 with intervals; every row after the first paired with the first on the chains
     both ran (mean difference in subtasks completed, 95% bootstrap interval over chains). A row
     may join training seeds with ``+``: their mean per chain (never the best seed)."""
-    from trivla_min.experiments.chain_eval import bootstrap_ci
-
     rows = [_chain_group(s, results) for s in specs]
     lines = ["| record | agent | seeds | chains | average length (95% CI) | 1 | 2 | 3 | 4 | 5 "
              "| paired with the first |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for g in rows:
-        per = np.array([g["per_chain"][i] for i in g["chain_index"]])
-        lo, hi = bootstrap_ci(per)
+        lo, hi = g["ci95"]
         at = " | ".join(f"{(g['done'] >= k).mean():.2f}" for k in range(1, 6))
         paired = "-"
         if g is not rows[0]:
             d, dlo, dhi, common = _paired_chains(g, rows[0])
             paired = f"{d:+.2f} ({dlo:+.2f} to {dhi:+.2f}) on {common} chains"
         agent = g["recs"][0]["meta"]["agent"] + (f" (+ {len(g['names']) - 1} more)" if len(g["names"]) > 1 else "")
-        lines.append(f"| {g['spec'].replace('+', ' + ')} | {agent} | {len(g['names'])} | {len(per)} | "
-                     f"**{per.mean():.2f}** ({lo:.2f}-{hi:.2f}) | {at} | {paired} |")  # fmt: skip
+        lines.append(f"| {g['spec'].replace('+', ' + ')} | {agent} | {len(g['names'])} | {len(g['chain_index'])} | "
+                     f"**{g['avg_len']:.2f}** ({lo:.2f}-{hi:.2f}) | {at} | {paired} |")  # fmt: skip
     names = list(dict.fromkeys(n for g in rows for n in g["names"]))
     return "\n".join([*lines, "", *_commands(names, "chains", results)]) + "\n"
 
@@ -423,15 +424,11 @@ def _cell_mt50(name: str, results: Path) -> str:
 
 
 def _cell_chains(*specs: str, results: Path) -> str:
-    from trivla_min.experiments.chain_eval import bootstrap_ci
-
     rows = [_chain_group(s, results) for s in specs]
     cells = []
     for g in rows:
-        per = np.array([g["per_chain"][i] for i in g["chain_index"]])
-        lo, hi = bootstrap_ci(per)
         seeds = f", {len(g['names'])} seeds" if len(g["names"]) > 1 else ""
-        cells.append(f"{per.mean():.2f} ({lo:.2f}-{hi:.2f}{seeds})")
+        cells.append(f"{g['avg_len']:.2f} ({g['ci95'][0]:.2f}-{g['ci95'][1]:.2f}{seeds})")
     out = " vs ".join(cells) + f" of 5 on {len(rows[0]['chain_index'])} evaluation chains"
     if len(rows) == 2:
         d, lo, hi, _ = _paired_chains(rows[1], rows[0])
@@ -542,7 +539,10 @@ _CELLS = {
     "render": _cell_render,
     "system3": _cell_system3,
     "system2": _cell_system2,
-}
+    "chains": _cell_chains,
+    "prior_video": _cell_prior_video,
+    "prior_vlm": _cell_prior_vlm,
+}  # each called with the row's record names and results=
 
 
 def headline(results: Path = RESULTS) -> str:
@@ -552,12 +552,7 @@ def headline(results: Path = RESULTS) -> str:
     for what, kind, names, paper in HEADLINE:
         if not all(have(n) for n in names):
             continue  # not run yet: the row appears once its records do
-        if kind == "chains":
-            cell = _cell_chains(*names, results=results)
-        elif kind in ("prior_video", "prior_vlm"):
-            cell = (_cell_prior_video if kind == "prior_video" else _cell_prior_vlm)(*names, results=results)
-        else:
-            cell = _CELLS[kind](names[0], results)
+        cell = _CELLS[kind](*names, results=results)
         lines.append(f"| {what} | {cell} | {paper} |")
     lines.append("")
     names = dict.fromkeys(n for _, _, ns, _ in HEADLINE if all(have(x) for x in ns) for x in ns for n in x.split("+"))

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from trivla_min.bench import add_record_arg, record
 from trivla_min.core.distributed import add_runtime_args, resolve_device
 from trivla_min.core.machine import machine_info
-from trivla_min.core.record import write_record
 from trivla_min.core.utils import print_json_line
 from trivla_min.data.dataset import Normalizer
 from trivla_min.experiments.paper import CHUNK_TARGET_MS as TARGET_MS
@@ -93,8 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="cpu", choices=["tiny", "cpu"])
     p.add_argument("--systems", default="fast", choices=["fast", "cpu"],
                    help="System 2/3 presets: fast (the shipped checkpoints) or cpu (the earlier ones)")  # fmt: skip
-    p.add_argument("--record", type=Path, help="write a result record (trivla_min.core.record), e.g. results/X.json")
-
+    add_record_arg(p)
     add_runtime_args(p)
     args = p.parse_args(argv)
     try:
@@ -132,10 +130,8 @@ def main(argv: list[str] | None = None) -> int:
                "device": str(device), "dtype": args.dtype, "machine": machine_info(), "target_ms": TARGET_MS,
                "results": results}  # fmt: skip
     print_json_line(figures)
-    if args.record:
-        command = "python -m trivla_min.bench policy " + " ".join(argv if argv is not None else sys.argv[2:])
-        threads = args.threads[0] if len(args.threads) == 1 else None  # the timed calls' threads, not this process'
-        print(f"recorded {write_record(args.record, 'bench_policy', figures, command, threads=threads)}")
+    threads = args.threads[0] if len(args.threads) == 1 else None  # the timed calls' threads, not this process'
+    record(args.record, "policy", figures, argv, threads=threads)
     return 0
 
 

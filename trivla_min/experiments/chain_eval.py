@@ -27,6 +27,7 @@ count, so two agents can be paired on the same chains; figures/results_tables.ch
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from trivla_min.core.record import write_record
-from trivla_min.core.utils import derive_seed, write_results_dir
+from trivla_min.core.utils import derive_seed, sha256_file, write_results_dir
 from trivla_min.sim.chain_scene import ChainEnv
 from trivla_min.sim.chain_tasks import canonical_instruction, heldout_instructions, judge, sample_chains, subtask_starts
 from trivla_min.system1.policy import load_policy_with_sources
@@ -209,12 +210,11 @@ def evaluate_chains(agent, chains: list[dict], budget: int = DEFAULT_BUDGET, ins
         raise ValueError(f"budget must be at least 1 step, got {budget}")
     if progress_every is None:
         progress_every = min(100, max(1, len(chains) // 10))
-    done = _read_partial(partial, settings) if partial is not None else {}
+    done, sink = _resume_partial(partial, settings) if partial is not None else ({}, None)
     records = [done[c["index"]] for c in chains if done.get(c["index"], {}).get("scene_seed") == c["scene_seed"]]
     kept = {r["index"] for r in records}
     if records:
         print(f"  resuming: {len(records)}/{len(chains)} chains already evaluated in {partial}", flush=True)
-    sink = _open_partial(partial, settings) if partial is not None else None
     t0 = time.perf_counter()
     try:
         with ChainEnv(render=render, image_size=image_size) as env:
@@ -238,13 +238,18 @@ def evaluate_chains(agent, chains: list[dict], budget: int = DEFAULT_BUDGET, ins
     return summarize(records), records
 
 
-def _read_partial(path: Path, settings: dict | None) -> dict[int, dict]:
-    """The chain records of an interrupted run at ``path`` ({index: record}); {} if there is none.
-    A last line cut by a crash is dropped; a file made with other settings is an error."""
+def _resume_partial(path: Path, settings: dict | None) -> tuple[dict[int, dict], object]:
+    """The chain records of an interrupted run at ``path`` ({index: record}; {} if there is none)
+    and the file opened for appending the next ones. A last line cut by a crash is dropped (and cut
+    from the file); a file made with other settings is an error."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     if not path.is_file():
-        return {}
-    lines = path.read_text().splitlines()
+        with open(path, "w") as f:
+            f.write(json.dumps({"settings": settings}, sort_keys=True) + "\n")
+        return {}, open(path, "a")
+    text = path.read_text()
+    lines = text.splitlines()
     try:
         head = json.loads(lines[0]) if lines else None
     except json.JSONDecodeError:
@@ -255,7 +260,7 @@ def _read_partial(path: Path, settings: dict | None) -> dict[int, dict]:
         diff = sorted(k for k in set(head["settings"]) | set(settings or {})
                       if head["settings"].get(k) != (settings or {}).get(k))  # fmt: skip
         raise ResumeError(f"{path} holds an evaluation with other settings ({', '.join(diff)} differ); "
-                         f"use another --out, or remove the file to start again")  # fmt: skip
+                          f"use another --out, or remove the file to start again")  # fmt: skip
     out = {}
     for line in lines[1:]:
         try:
@@ -263,20 +268,9 @@ def _read_partial(path: Path, settings: dict | None) -> dict[int, dict]:
         except json.JSONDecodeError:
             continue  # the line being written when the run was killed
         out[r["index"]] = r
-    return out
-
-
-def _open_partial(path: Path, settings: dict | None):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not path.is_file():
-        with open(path, "w") as f:
-            f.write(json.dumps({"settings": settings}, sort_keys=True) + "\n")
-    else:  # drop a cut last line so the next record starts on its own line
-        text = path.read_text()
-        if not text.endswith("\n"):
-            path.write_text(text[: text.rfind("\n") + 1])
-    return open(path, "a")
+    if not text.endswith("\n"):  # drop the cut last line so the next record starts on its own line
+        path.write_text(text[: text.rfind("\n") + 1])
+    return out, open(path, "a")
 
 
 def write_results(out: str | Path, summary: dict, records: list[dict], meta: dict) -> str:
@@ -353,16 +347,9 @@ def policy_agent(ckpt: Path):
 
 
 def checkpoint_fingerprint(ckpt: Path) -> str:
-    """sha256 over the run's model files (model.json and its weights)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for f in sorted(Path(ckpt).glob("model.*")):
-        h.update(f.name.encode())
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
+    """sha256 over the run's model files (model.json and its weights): their names and hashes."""
+    listing = "".join(f"{f.name} {sha256_file(f)}\n" for f in sorted(Path(ckpt).glob("model.*")))
+    return hashlib.sha256(listing.encode()).hexdigest()
 
 
 def main(argv: list[str] | None = None) -> int:
