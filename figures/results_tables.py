@@ -163,7 +163,8 @@ def bench_policy(*names: str, results: Path = RESULTS) -> str:
             if not r.get("available"):
                 continue
             parts = ", ".join(f"{k} {v:.1f}" for k, v in r["parts_p50_ms"].items())
-            lines.append(f"| {n} | {r['variant']} | {r['threads']} | {r['chunk_p50_ms']:.1f} / "
+            variant = f"{r['variant']}, traced" if r.get("traced") else r["variant"]  # older records: eager
+            lines.append(f"| {n} | {variant} | {r['threads']} | {r['chunk_p50_ms']:.1f} / "
                          f"{r['chunk_p90_ms']:.1f} | {r['chunk_min_ms']:.1f} | {parts} |")  # fmt: skip
         lines.append("")
         lines.append(f"- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}; target "
@@ -408,11 +409,19 @@ def _cell_compare(name: str, results: Path) -> str:
 
 
 def _cell_bench(name: str, results: Path) -> str:
-    rows = {r["variant"]: r for r in load(name, results, "bench_policy")["figures"]["results"] if r.get("available")}
-    full, base = rows["full"], rows.get("policy_only")
-    parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(full["parts_p50_ms"].items(), key=lambda kv: -kv[1])[:3])
-    tail = f" vs policy only {base['chunk_p50_ms']:.1f}" if base else ""
-    return f"{full['chunk_p50_ms']:.1f} / {full['chunk_p90_ms']:.1f} ms p50 / p90 ({parts}){tail}"
+    rows = {(r["variant"], bool(r.get("traced"))): r
+            for r in load(name, results, "bench_policy")["figures"]["results"] if r.get("available")}  # fmt: skip
+    cells = []
+    for traced in (False, True):
+        full, base = rows.get(("full", traced)), rows.get(("policy_only", traced))
+        if full is None:
+            continue
+        top = sorted(full["parts_p50_ms"].items(), key=lambda kv: -kv[1])[:3]
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in top)
+        tail = f" vs policy only {base['chunk_p50_ms']:.1f}" if base else ""
+        mode = "traced" if traced else "eager"
+        cells.append(f"{mode} **{full['chunk_p50_ms']:.1f}** / {full['chunk_p90_ms']:.1f} ms p50 / p90 ({parts}){tail}")
+    return "; ".join(cells)
 
 
 def _cell_mt50(name: str, results: Path) -> str:

@@ -3,6 +3,7 @@
     python -m trivla_min.bench policy                  # cpu preset, 1 and 2 threads
     python -m trivla_min.bench policy --threads 1 --n 50
     python -m trivla_min.bench policy --device cuda --dtype bfloat16 --threads 1
+    python -m trivla_min.bench policy --threads 1 --trace on  # traced inference only (default: both)
 
 For each variant of the paper's Table 4 (policy_only, s3 = + System 3, s2s3 = + System 2 too;
 full = the paper's own System 1 on Q_vl, Q_p and Q_s, no image CNN) one ``predict_action_chunk``
@@ -12,7 +13,9 @@ video_former, system2, state_encoder, head). System 2/3 are the real modules (tr
 trivla_min.system3.video.VideoModel) of the ``--systems`` presets (default ``fast``, the shipped
 checkpoints' sizes; random weights: the cost does not depend on the weights). Chunk rate = 1000 /
 p50 chunk ms; action rate = chunk rate x n_action_steps (actions executed per chunk), the figure
-the paper's "Hz" mixes up with it. Weights are untrained.
+the paper's "Hz" mixes up with it. Weights are untrained. ``--trace``: eager modules (off), traced
+inference (on: TriVLAPolicy.set_tracing, frozen TorchScript graphs giving the same actions), or
+both, each variant timed both ways in the same process.
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ def bench_variant(
     device: str = "cpu",
     dtype: str = "float32",
     systems: str = "fast",
+    trace: bool = False,
 ) -> dict:
     """``device`` / ``dtype``: where the policy and its System 2/3 run, and the compute precision
     (bfloat16 = autocast; trivla_min.core.distributed). Part timings synchronise CUDA."""
@@ -78,10 +82,36 @@ def bench_variant(
     policy = TriVLAPolicy(PolicyConfig.preset(preset, variant=variant, video_former=vf, **vl_dim)).to(device)
     policy.attach_sources(**{k: v.to(device) for k, v in sources.items()}).eval()
     policy.compute_dtype = dtype
+    policy.set_tracing(trace)
     ident = Normalizer(np.full(4, -1, np.float32), np.ones(4, np.float32))
     policy.set_normalizers(ident, ident)
     return {"variant": variant, "available": True, "device": str(device), "dtype": dtype,
             **time_policy(policy, threads, n)}  # fmt: skip
+
+
+def _print_row(r: dict, device, dtype: str) -> None:
+    parts = "  ".join(f"{k} {v:.2f}" for k, v in r["parts_p50_ms"].items())
+    mode = "traced" if r["traced"] else "eager"
+    print(f"{r['variant']:<12} {device} {dtype} {mode} threads {r['threads']}: chunk p50 {r['chunk_p50_ms']:.2f} ms  "
+          f"p90 {r['chunk_p90_ms']:.2f} ms  -> {r['chunk_rate_hz']:.1f} chunks/s, "
+          f"{r['action_rate_hz']:.0f} actions/s (n_action_steps {r['n_action_steps']})")  # fmt: skip
+    first = f"first call {r['first_call_ms']:.0f} ms"
+    print(f"{'':<12} parts p50 ms: {parts}  (chunk min {r['chunk_min_ms']:.2f} ms, {first})")
+
+
+def _verdict(ones: list[dict]) -> None:
+    """The full system against the 28 ms target, and its overhead over the policy alone (one thread)."""
+    by = {r["variant"]: r for r in ones}
+    full = [by[v] for v in ("full", "s2s3") if v in by][:1]  # the paper's full system, else the additive one
+    if not full:
+        return
+    f, mode = full[0], "traced" if full[0]["traced"] else "eager"
+    print(f"full system ({f['variant']}, {mode}), one thread: {f['chunk_p50_ms']:.1f} ms p50 vs target "
+          f"{TARGET_MS:.0f} ms: {'met' if f['chunk_p50_ms'] <= TARGET_MS else 'MISSED'}")  # fmt: skip
+    if "policy_only" in by:
+        print(f"overhead of System 2 + 3 over the policy alone ({mode}, one thread, p50): "
+              f"{f['chunk_p50_ms'] / by['policy_only']['chunk_p50_ms']:.1f}x "
+              f"(paper: 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x on an H100)")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,6 +120,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=30, help="timed calls per variant")
     p.add_argument("--variants", default="policy_only,s3,s2s3,full")
     p.add_argument("--preset", default="cpu", choices=["tiny", "cpu"])
+    p.add_argument(
+        "--trace",
+        default="both",
+        choices=["off", "on", "both"],
+        help="time the eager modules, traced inference, or both (docs/POLICY.md)",
+    )
     p.add_argument("--systems", default="fast", choices=["fast", "cpu"],
                    help="System 2/3 presets: fast (the shipped checkpoints) or cpu (the earlier ones)")  # fmt: skip
     add_record_arg(p)
@@ -101,32 +137,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.trace]
     results = []
     for variant in args.variants.split(","):
         for threads in args.threads:
-            r = bench_variant(variant, threads, args.n, args.preset, device, args.dtype, args.systems)
-            results.append(r)
+            for trace in modes:
+                r = bench_variant(variant, threads, args.n, args.preset, device, args.dtype, args.systems, trace)
+                results.append(r)
+                if not r["available"]:
+                    break
+                _print_row(r, device, args.dtype)
             if not r["available"]:
                 print(f"{variant:<12} {r['reason']}")
                 break
-            parts = "  ".join(f"{k} {v:.2f}" for k, v in r["parts_p50_ms"].items())
-            print(f"{variant:<12} {device} {args.dtype} threads {threads}: chunk p50 {r['chunk_p50_ms']:.2f} ms  "
-                  f"p90 {r['chunk_p90_ms']:.2f} ms  -> {r['chunk_rate_hz']:.1f} chunks/s, "
-                  f"{r['action_rate_hz']:.0f} actions/s (n_action_steps {r['n_action_steps']})")  # fmt: skip
-            print(f"{'':<12} parts p50 ms: {parts}  (chunk min {r['chunk_min_ms']:.2f} ms)")
-    ones = {r["variant"]: r for r in results if r.get("available") and r.get("threads") == 1}
-    full = [ones[v] for v in ("full", "s2s3") if v in ones][:1]  # the paper's full system, else the additive one
-    if full:
-        ok = full[0]["chunk_p50_ms"] <= TARGET_MS
-        print(f"full system ({full[0]['variant']}), one thread: {full[0]['chunk_p50_ms']:.1f} ms p50 vs target "
-              f"{TARGET_MS:.0f} ms: "
-              f"{'met' if ok else 'MISSED'}")  # fmt: skip
-    base = [r for r in results if r.get("variant") == "policy_only" and r.get("available") and r["threads"] == 1]
-    if full and base:
-        ratio = full[0]["chunk_p50_ms"] / base[0]["chunk_p50_ms"]
-        print(f"overhead of System 2 + 3 over the policy alone (one thread, p50): {ratio:.1f}x "
-              f"(paper: 142.69 / 29.29 = {PAPER_OVERHEAD:.1f}x on an H100)")  # fmt: skip
-    figures = {"bench": "policy", "preset": args.preset, "systems": args.systems, "n": args.n,
+    for trace in modes:
+        _verdict([r for r in results if r.get("available") and r["threads"] == 1 and r["traced"] == trace])
+    figures = {"bench": "policy", "preset": args.preset, "systems": args.systems, "n": args.n, "trace": args.trace,
                "device": str(device), "dtype": args.dtype, "machine": machine_info(), "target_ms": TARGET_MS,
                "results": results}  # fmt: skip
     print_json_line(figures)

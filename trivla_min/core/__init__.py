@@ -8,6 +8,7 @@ training     the one training loop of the three trainers: schedule, resume, EMA,
 utils        atomic files, validated reads, seeds, locks, metrics logs, worker pools
 checkpoints  the shipped checkpoints/ and their manifest (trivla-min checkpoints)
 distributed  devices, number formats, data-parallel training
+tracing      traced inference: fixed-shape work as frozen TorchScript graphs, checked on first use
 record       result records under results/ (the docs' numbers)
 machine      what a measurement ran on (CPU, threads, torch)
 percent      percent-format (# %%) scripts read without a notebook package

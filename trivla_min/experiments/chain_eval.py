@@ -332,15 +332,16 @@ def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1
     return summary
 
 
-def policy_agent(ckpt: Path):
-    """(agent, render, image size) of a trained policy with its System 2/3 re-attached."""
+def policy_agent(ckpt: Path, trace: bool = False):
+    """(agent, render, image size) of a trained policy with its System 2/3 re-attached;
+    ``trace``: traced inference (TriVLAPolicy.set_tracing: the same actions, lower latency)."""
     if not (Path(ckpt) / "model.json").is_file():
         raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing)")
     import torch
 
     torch.set_num_threads(1)
     policy = load_policy_with_sources(str(Path(ckpt).resolve()))
-    policy.eval()
+    policy.eval().set_tracing(trace)
     agent = PolicyAgent(policy, name=str(ckpt))
     agent.fingerprint = checkpoint_fingerprint(ckpt)  # a retrained run in the same directory does not resume
     return agent, True, policy.config.image_size
@@ -369,6 +370,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record", type=Path, help="also write a result record (results/NAME.json)")
     p.add_argument("--record-html", type=Path,
                    help="also record the first chain as a self-contained viser page of the 3-D scene")  # fmt: skip
+    p.add_argument(
+        "--trace",
+        action="store_true",
+        help="traced inference of the policy (the same actions, lower latency; docs/POLICY.md)",
+    )
     args = p.parse_args(argv)
     if args.chains < 1 or args.budget < 1:
         print("error: --chains and --budget must be at least 1", file=sys.stderr)
@@ -378,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
             agent, render, size = ExpertAgent(args.action_noise), False, 64
             agent.name = f"expert (action noise {args.action_noise})"
         else:
-            agent, render, size = policy_agent(args.ckpt)
+            agent, render, size = policy_agent(args.ckpt, args.trace)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

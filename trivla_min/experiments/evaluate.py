@@ -100,15 +100,16 @@ _POLICY = {}
 
 def _load_policy(
     ckpt: str, n_action_steps: int | None, video: str | None = None, vlm: str | None = None, device: str = "cpu",
-    dtype: str = "float32",
+    dtype: str = "float32", trace: bool = False,
 ):  # fmt: skip
     """The checkpoint's policy with its frozen System 2/3 re-attached (recorded runs, or overrides),
-    on ``device``, computing in ``dtype`` (bfloat16 = autocast; trivla_min.core.distributed)."""
+    on ``device``, computing in ``dtype`` (bfloat16 = autocast; trivla_min.core.distributed);
+    ``trace``: traced inference (TriVLAPolicy.set_tracing: the same actions, less overhead)."""
 
-    key = (ckpt, n_action_steps, video, vlm, device, dtype)
+    key = (ckpt, n_action_steps, video, vlm, device, dtype, trace)
     if key not in _POLICY and is_lerobot_policy(ckpt):  # LeRobot's policy, in LeRobot's Python
-        if video is not None or vlm is not None or device != "cpu" or dtype != "float32":
-            raise ValueError("a LeRobot policy takes no --video/--vlm and runs on the CPU in float32")
+        if video is not None or vlm is not None or device != "cpu" or dtype != "float32" or trace:
+            raise ValueError("a LeRobot policy takes no --video/--vlm/--trace and runs on the CPU in float32")
         _POLICY.clear()
         _POLICY[key] = LeRobotPolicy(ckpt, n_action_steps)
     if key not in _POLICY:
@@ -120,6 +121,7 @@ def _load_policy(
                 raise ValueError(f"--n-action-steps must be in 1..{policy.config.head['chunk']}, got {n_action_steps}")
             policy.config.n_action_steps = n_action_steps
         policy.eval()  # inference paths are under torch.no_grad(); no global grad switch
+        policy.set_tracing(trace)
         _POLICY[key] = policy
     return _POLICY[key]
 
@@ -156,7 +158,7 @@ def _worker(job: dict) -> dict:
     torch.set_num_threads(1)
 
     policy = _load_policy(job["ckpt"], job["n_action_steps"], job.get("video"), job.get("vlm"),
-                          job.get("device", "cpu"), job.get("dtype", "float32"))  # fmt: skip
+                          job.get("device", "cpu"), job.get("dtype", "float32"), job.get("trace", False))  # fmt: skip
     if "instruction" in policy.config.encoders:  # load MiniLM and embed before timing
         policy.instructions(sorted({p["instruction"] for p in job["plans"]}))
     policy.timer.clear()
@@ -303,6 +305,7 @@ def evaluate(
     device: str = "cpu",
     dtype: str = "float32",
     resume: str | Path | None = None,
+    trace: bool = False,
 ) -> tuple[dict, list[dict], object]:
     """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None).
 
@@ -310,7 +313,8 @@ def evaluate(
     checkpoint (by default the recorded ones are re-attached). ``resume``: a directory where each
     finished task is written (``<task>.json``, atomically) and from which a rerun takes the tasks
     already done with the same weights, scenes and settings (``task_key``); the summary then
-    mixes latencies measured in both runs."""
+    mixes latencies measured in both runs. ``trace``: traced inference (the same actions, so not
+    part of ``task_key``; the latencies are lower)."""
     if episodes_per_task < 1:
         raise ValueError(f"episodes per task must be >= 1, got {episodes_per_task}")
     if not 1 <= max_steps <= 500:
@@ -321,14 +325,14 @@ def evaluate(
                                 "(or give a LeRobot pretrained_model directory)")  # fmt: skip
     video, vlm = (str(Path(v).resolve()) if v is not None else None for v in (video, vlm))
     _POLICY.clear()  # load afresh: fail here, clearly, if a recorded System 2/3 run is missing now
-    _load_policy(ckpt, n_action_steps, video, vlm, device, dtype)
+    _load_policy(ckpt, n_action_steps, video, vlm, device, dtype, trace)
     jobs = []
     for j, task in enumerate(tasks):
         phr = (instructions or {}).get(task)
         plans = plan_episodes(task, episodes_per_task, seed, phr)
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
                      "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm,
-                     "device": device, "dtype": dtype})  # fmt: skip
+                     "device": device, "dtype": dtype, "trace": trace})  # fmt: skip
     finished = _run_jobs(jobs, workers, None if resume is None else Path(resume))
     results = [finished[j["task"]] for j in jobs]
     episodes = [e for r in results for e in r["episodes"]]
@@ -427,7 +431,7 @@ def _eval_chains(args, argv) -> int:
 
     if args.instructions is not None and str(args.instructions) not in ("heldout",):
         raise ValueError("--suite chains takes --instructions heldout or none (its phrasings are templated)")
-    agent, render, size = chain_eval.policy_agent(args.ckpt)
+    agent, render, size = chain_eval.policy_agent(args.ckpt, args.trace)
     out = args.out or default_out_dir() / f"chains_{args.ckpt.name}_s{args.seed}"
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
     phrasing = "heldout" if args.instructions else "canonical"
@@ -482,6 +486,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="System 3 (run or diffusers SVD dir) overriding the checkpoint's own")  # fmt: skip
     p.add_argument("--vlm", type=Path,
                    help="System 2 (run or SmolVLM/Idefics3 dir) overriding the checkpoint's own")  # fmt: skip
+    p.add_argument("--trace", action="store_true",
+                   help="traced inference: head, Video Former and System 2/3 as frozen TorchScript graphs "
+                        "(the same actions, lower latency; docs/POLICY.md)")  # fmt: skip
     add_runtime_args(p)
     return p
 
@@ -511,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
         summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
                                           args.max_steps, args.workers, args.n_action_steps, recorders is not None,
                                           video=args.video, vlm=args.vlm, device=device, dtype=args.dtype,
-                                          resume=out / "tasks")  # fmt: skip
+                                          resume=out / "tasks", trace=args.trace)  # fmt: skip
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -539,7 +546,7 @@ def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: lis
             "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
             "episode_seconds": sum(e["seconds"] for e in episodes),
             "instructions": str(args.instructions) if args.instructions else "canonical",
-            "train_seed": _train_seed(args.ckpt), "scene_protocol": SCENE_PROTOCOL,
+            "train_seed": _train_seed(args.ckpt), "scene_protocol": SCENE_PROTOCOL, "trace": args.trace,
             "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip
     md = write_results(out, summary, episodes, meta)
     print(md)

@@ -225,6 +225,11 @@ class DiTActionHead(nn.Module):
         v = self.velocity(x, tau, q_s, self.condition(cond, cond_mask), embodiment)
         return flow.flow_matching_loss(v, actions, eps, action_mask, denominator)
 
+    def initial_noise(self, batch: int, embodiment: str, generator: torch.Generator | None, device) -> torch.Tensor:
+        """x at tau = 0: N(0, I) of shape (batch, H, D_a), drawn from ``generator`` (what
+        :meth:`sample` draws when no noise is given)."""
+        return _randn((batch, self.cfg.chunk, self._io(embodiment).action_dim), generator, device)
+
     @torch.no_grad()
     def sample(
         self,
@@ -237,10 +242,9 @@ class DiTActionHead(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """K Euler steps from eps (B, H, D_a) at tau = 0 to a chunk at tau = 1 (normalised)."""
-        io = self._io(embodiment)
         b = cond.shape[0]
         if noise is None:
-            noise = _randn((b, self.cfg.chunk, io.action_dim), generator, cond.device)
+            noise = self.initial_noise(b, embodiment, generator, cond.device)
         noise = noise.to(cond.device)
         k = steps or self.cfg.euler_steps
         cache = self.condition(cond, cond_mask)  # keys/values computed once for all K steps

@@ -7,6 +7,8 @@ the instruction, the head), and counts the parameters (policy, frozen System 2/3
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
@@ -16,7 +18,8 @@ from trivla_min.system1.policy import TriVLAPolicy
 
 def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "open the drawer") -> dict:
     """Latency of ``predict_action_chunk`` on a fixed random observation: p50/p90/min of the
-    chunk and p50/p90 of each part, rates, and parameter counts (policy, frozen System 2/3)."""
+    chunk and p50/p90 of each part, rates, and parameter counts (policy, frozen System 2/3).
+    Five untimed calls first (the first one's time is reported: it includes any tracing)."""
     s = policy.config.image_size
     rng = np.random.default_rng(0)
     obs = {
@@ -27,7 +30,10 @@ def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "
     params = sum(p.numel() for p in policy.parameters())
     params_src = sum(p.numel() for src in policy.sources.values() for p in src.parameters())
     with torch_threads(threads), torch.no_grad():
-        for _ in range(5):
+        t0 = time.perf_counter()
+        policy.predict_action_chunk(obs, instruction)  # with traced inference (set_tracing): the tracing
+        first = time.perf_counter() - t0
+        for _ in range(4):
             policy.predict_action_chunk(obs, instruction)
         policy.timer.clear()
         policy.timer.enabled = True
@@ -43,6 +49,8 @@ def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "
         "chunk_p50_ms": chunk["p50_ms"],
         "chunk_p90_ms": chunk["p90_ms"],
         "chunk_min_ms": float(min(policy.timer.samples["chunk"]) * 1e3),  # least disturbed by other load
+        "first_call_ms": first * 1e3,  # warm-up's first call: lazy setup, and the tracing when traced
+        "traced": policy.graphs is not None,
         "chunk_rate_hz": rate,
         "action_rate_hz": rate * steps,
         "n_action_steps": steps,

@@ -30,6 +30,7 @@ SmolLM2, which is causal (docs/SYSTEM2.md).
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -39,6 +40,7 @@ from torch import nn
 from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.images import to_unit_range
 from trivla_min.core.text import load_minilm, load_tokenizer
+from trivla_min.core.tracing import TracedCall
 
 LM_KINDS = ("minilm", "tiny", "scratch")
 
@@ -138,7 +140,7 @@ def pixel_shuffle(x: torch.Tensor, r: int) -> torch.Tensor:
     row-major order inside the block: token (i, j) = [P(ri, rj), P(ri, rj+1), ..., P(ri+r-1, rj+r-1)].
     """
     b, n, c = x.shape
-    h = int(round(n**0.5))
+    h = math.isqrt(int(n))  # int(): under torch.jit.trace the sizes are tensors
     if h * h != n or h % r:
         raise ValueError(f"pixel_shuffle needs a square grid divisible by {r}, got {n} tokens")
     x = x.reshape(b, h // r, r, h // r, r, c)  # (B, h/r, r, w/r, r, C)
@@ -149,7 +151,7 @@ def pixel_shuffle(x: torch.Tensor, r: int) -> torch.Tensor:
 def pixel_unshuffle(x: torch.Tensor, r: int) -> torch.Tensor:
     """Inverse of :func:`pixel_shuffle`: (B, n, r^2 C) -> (B, n r^2, C)."""
     b, n, rrc = x.shape
-    g = int(round(n**0.5))
+    g = math.isqrt(int(n))
     if g * g != n or rrc % (r * r):
         raise ValueError(f"pixel_unshuffle needs a square grid and channels divisible by {r * r}, got {tuple(x.shape)}")
     c = rrc // (r * r)
@@ -348,6 +350,21 @@ class VLM(nn.Module):
     # -- the LM ------------------------------------------------------------------------------------
     def run_lm(self, e: torch.Tensor, mask: torch.Tensor, select_layer: int | None = None, all_layers: bool = False):
         """h_0 = embeddings(e); h_j = layer_j(h_{j-1}); returns h_k (B, N, D), or [h_0, ..., h_k]."""
+        return self.lm_layers(e, self.additive_mask(mask, e.dtype), select_layer, all_layers)
+
+    @staticmethod
+    def additive_mask(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
+        """(B, N) bool -> the LM's additive mask (B, 1, 1, N): 0 keep, -inf-ish drop; None when all
+        positions are kept (a batch of one instruction), so the attention runs unmasked."""
+        if bool(mask.all()):
+            return None
+        attn = torch.zeros(mask.shape, dtype=dtype, device=mask.device)
+        return attn.masked_fill(~mask, torch.finfo(dtype).min)[:, None, None, :]
+
+    def lm_layers(self, e: torch.Tensor, attn: torch.Tensor | None = None, select_layer: int | None = None,
+                  all_layers: bool = False):  # fmt: skip
+        """:meth:`run_lm` on the additive mask of :meth:`additive_mask` (no branch on tensor
+        values: the form trivla_min.core.tracing traces)."""
         k = self.cfg.select_layer if select_layer is None else select_layer
         if not 0 <= k <= len(self.lm.encoder.layer):
             raise ValueError(
@@ -355,16 +372,16 @@ class VLM(nn.Module):
                 f"(build it with a larger VLMConfig.select_layer to read deeper layers)"
             )
         h = self.lm.embeddings(inputs_embeds=e)
-        attn = None
-        if not bool(mask.all()):  # additive mask (B, 1, 1, N): 0 keep, -inf-ish drop (eager and sdpa)
-            attn = torch.zeros(mask.shape, dtype=h.dtype, device=h.device)
-            attn = attn.masked_fill(~mask, torch.finfo(h.dtype).min)[:, None, None, :]
         hs = [h]
         for layer in self.lm.encoder.layer[:k]:
             out = layer(h, attention_mask=attn)
             h = out[0] if isinstance(out, tuple) else out
             hs.append(h)
         return hs if all_layers else h
+
+    def traced(self) -> TracedVLM:
+        """This VLM for inference with its vision tower and LM layers as frozen traces (same outputs)."""
+        return TracedVLM(self)
 
     def forward(
         self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str], select_layer: int | None = None
@@ -404,6 +421,21 @@ class VLM(nn.Module):
         missing = [k for k in missing if not (self._lm_from_package() and k.startswith("lm."))]
         if missing or unexpected:
             raise ValueError(f"VLM checkpoint does not match the model: missing {missing}, unexpected {unexpected}")
+
+
+class TracedVLM:
+    """``VLM.__call__`` for inference with the vision tower (:meth:`VLM.encode_images`) and the LM
+    layers (:meth:`VLM.lm_layers`) run as frozen traces (trivla_min.core.tracing: one graph per
+    sequence length, each checked against the module once); the sequence is built eagerly."""
+
+    def __init__(self, vlm: VLM):
+        self.vlm, self.cfg = vlm, vlm.cfg
+        self.images = TracedCall(vlm, "system2 vision", method="encode_images")
+        self.layers = TracedCall(vlm, "system2 LM", method="lm_layers")
+
+    def __call__(self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str]):
+        e, mask = self.vlm.embed(self.images(static, wrist), instructions)
+        return self.layers(e, self.vlm.additive_mask(mask, e.dtype)).float(), mask
 
 
 def pool(q: torch.Tensor, mask: torch.Tensor, positions: slice | None = None) -> torch.Tensor:

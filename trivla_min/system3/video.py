@@ -45,6 +45,7 @@ from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.core.images import to_unit_range
 from trivla_min.core.text import TextEncoder
+from trivla_min.core.tracing import TracedCall
 
 # ---------------------------------------------------------------------------------------------
 # Configs and presets
@@ -618,18 +619,34 @@ class VideoModel(nn.Module):
         feats = self.unet(noise, torch.ones(images.shape[0], device=z0.device), z0, ctx, mask, feature_blocks=blocks)
         return interpolate_features(feats, blocks, self.cfg.unet.feature_size)
 
-    @torch.no_grad()
-    def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
-        """F_p^view for several views (e.g. static and wrist) in one batched pass: {view: F_p}."""
+    def views_inputs(self, views: dict[str, torch.Tensor], texts) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The batched pass's inputs for several views: images (V B, 3, H, W) stacked view by view,
+        l_emb tokens and mask (V B, L, D), (V B, L)."""
         names = list(views)
         b = views[names[0]].shape[0]
         ctx, mask = self.language(texts)
         if ctx.shape[0] == 1:
             ctx, mask = ctx.expand(b, -1, -1), mask.expand(b, -1)
         images = torch.cat([views[v] for v in names], 0)
-        ctx, mask = ctx.repeat(len(names), 1, 1), mask.repeat(len(names), 1)
+        return images, ctx.repeat(len(names), 1, 1), mask.repeat(len(names), 1)
+
+    @torch.no_grad()
+    def features_from(self, images: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """:meth:`features` with the frozen noise on l_emb tokens already built: tensors only, the
+        inference path that ``trivla_min.core.tracing`` traces (images uint8 (B, 3, H, W), ctx
+        (B, L, D), mask (B, L) -> F_p)."""
+        return self.features(images, (ctx, mask))
+
+    @torch.no_grad()
+    def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
+        """F_p^view for several views (e.g. static and wrist) in one batched pass: {view: F_p}."""
+        images, ctx, mask = self.views_inputs(views, texts)
         f = self.features(images, (ctx, mask), noise=noise)
-        return dict(zip(names, f.split(b, 0)))
+        return dict(zip(views, f.split(images.shape[0] // len(views), 0)))
+
+    def traced(self) -> TracedVideoModel:
+        """This model for inference with its one-step feature pass as a frozen trace (same F_p)."""
+        return TracedVideoModel(self)
 
     @torch.no_grad()
     def one_step_prediction(self, images: torch.Tensor, texts, noise=None) -> torch.Tensor:
@@ -644,6 +661,24 @@ class VideoModel(nn.Module):
         z0, ctx, mask, noise = self._prepare(images, texts, noise)
         x0 = ddim_sample(self.unet, z0, ctx, mask, steps or self.cfg.sample_steps, noise)
         return self.autoencoder.decode(x0)
+
+
+class TracedVideoModel:
+    """``VideoModel.features_views`` for inference with the one UNet pass (:meth:`VideoModel.features_from`:
+    autoencoder, UNet to the last feature block, interpolation) run as a frozen trace
+    (trivla_min.core.tracing: one graph per instruction length, each checked against the module
+    once); l_emb is looked up eagerly. Fresh noise draws (``noise`` given) run the module itself."""
+
+    def __init__(self, model: VideoModel):
+        self.model, self.cfg = model, model.cfg
+        self.graph = TracedCall(model, "system3", method="features_from")
+
+    def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
+        if noise is not None:
+            return self.model.features_views(views, texts, noise=noise)
+        images, ctx, mask = self.model.views_inputs(views, texts)
+        f = self.graph(images, ctx, mask)
+        return dict(zip(views, f.split(images.shape[0] // len(views), 0)))
 
 
 def count_parameters(module: nn.Module) -> int:
