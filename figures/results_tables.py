@@ -538,8 +538,9 @@ HEADLINE = [
      ("bench_system2_amd",),
      "middle layer faster (**reproduced**) and better (per-layer probes of the `cpu` tower within noise: "
      "**not reproduced**, docs/SYSTEM2.md)"),
-    ("latency per chunk, one thread, the paper's full system (`bench policy`, AMD EPYC, quiet)", "bench",
-     ("bench_policy_amd_quiet",), "28 ms p50 (**missed**)"),
+    ("latency per chunk, one thread, the paper's full system (`bench policy --trace both`, AMD EPYC, quiet)",
+     "bench", ("bench_policy_traced_amd",),
+     "28 ms p50: **met** with traced inference (the same actions; docs/POLICY.md), missed eagerly"),
 ]  # fmt: skip
 _CELLS = {
     "compare": _cell_compare,
