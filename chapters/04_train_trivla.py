@@ -211,16 +211,22 @@ print(f"train-or-load took {time.perf_counter() - t0:.1f} s")
 # ## 5. What each system costs per chunk
 #
 # The same timer as `python -m trivla_min.bench policy`: one torch thread, one
-# `predict_action_chunk` (every encoder, the Video Former, K = 4 Euler steps of the head).
+# `predict_action_chunk` (every encoder, the Video Former, K = 4 Euler steps of the head), with
+# the modules run eagerly and traced (`policy.set_tracing()`: the same actions from frozen
+# TorchScript graphs, without PyTorch's per-operator overhead; docs/POLICY.md, "Traced inference").
 
 # %%
 from trivla_min.system1.latency import time_policy  # noqa: E402
 from trivla_min.system1.policy import load_policy_with_sources  # noqa: E402
 
 for variant, run in runs.items():
-    r = time_policy(load_policy_with_sources(run), threads=1, n=10 if QUICK else 30)
-    parts = "  ".join(f"{k} {v:.1f}" for k, v in r["parts_p50_ms"].items())
-    print(f"{variant:<12} chunk p50 {r['chunk_p50_ms']:5.1f} ms  p90 {r['chunk_p90_ms']:5.1f} ms | {parts}")
+    policy = load_policy_with_sources(run)
+    for traced in (False, True):
+        r = time_policy(policy.set_tracing(traced), threads=1, n=10 if QUICK else 30)
+        parts = "  ".join(f"{k} {v:.1f}" for k, v in r["parts_p50_ms"].items())
+        mode = "traced" if traced else "eager"
+        chunk = f"chunk p50 {r['chunk_p50_ms']:5.1f} ms  p90 {r['chunk_p90_ms']:5.1f} ms"
+        print(f"{variant:<12} {mode:<6} {chunk} | {parts}")
 
 # %% [markdown]
 # The full MetaWorld ablation (MT10, 30 demonstrations per task, 2400 steps, 25 distinct held-out

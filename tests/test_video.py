@@ -115,6 +115,26 @@ def test_features_shapes_per_view():
         torch.testing.assert_close(views[v], m.features(images(2, s), (ctx, mask)))  # batching = per view
 
 
+def test_feature_noise_level_starts_from_the_current_frame():
+    m = tiny_model()
+    ctx = lang(2)
+    at1 = m.features(images(2), ctx)
+    m.cfg = dataclasses.replace(m.cfg, feature_t=0.4)
+    lower = m.features(images(2), ctx)
+    assert lower.shape == at1.shape and not torch.allclose(lower, at1)
+    assert torch.equal(lower, m.features(images(2), ctx))  # still deterministic (the frozen noise)
+    # at t' < 1 the input holds the frame's latent: another frame changes x_{t'} itself, not just z_0
+    unet_in = {}
+    hook = m.unet.conv_in.register_forward_hook(lambda mod, inp, out: unet_in.setdefault("x", inp[0]))
+    m.features(images(2), ctx)
+    hook.remove()
+    x_t = unet_in["x"][:, : m.cfg.unet.latent_channels]
+    assert not torch.allclose(x_t, m.feature_noise.expand(2, -1, -1, -1, -1).flatten(0, 1))
+    with pytest.raises(ValueError, match="feature_t"):
+        dataclasses.replace(m.cfg, feature_t=1.5)
+    assert VideoConfig(**{k: v for k, v in dataclasses.asdict(m.cfg).items() if k != "feature_t"}).feature_t == 1.0
+
+
 def test_features_bad_input():
     m = tiny_model()
     with pytest.raises(TypeError, match="uint8"):

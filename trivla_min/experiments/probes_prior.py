@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vlm", type=Path, help="System 2 run or shipped checkpoint (e.g. checkpoints/system2)")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="probe sets (make_demos --probe-set)")
     p.add_argument("--heldout-slots", type=int, default=1, help="last slots of each task scored (default 1)")
+    p.add_argument(
+        "--feature-t",
+        type=float,
+        default=None,
+        help="System 3's one-step noise level t' for F_p (default: the model's, 1 = pure noise)",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, help="write the results as JSON")
     p.add_argument("--record", type=Path, help="write a result record (trivla_min.core.record), e.g. results/X.json")
@@ -100,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"video": {}, "vlm": {}, "threads": a.threads}
     if a.video:
         trained = load_video_model(a.video)
+        if a.feature_t is not None:
+            trained.cfg = replace(trained.cfg, feature_t=a.feature_t)  # checked by VideoConfig
         seed_everything(0)
         models = {"pretrained": trained, "random_init": VideoModel(trained.cfg).eval()}
         for d in a.data:
@@ -125,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_json(a.out, result)
     if a.record:
         result["inputs"] = {"video": str(a.video) if a.video else None, "vlm": str(a.vlm) if a.vlm else None,
-                            "data": [str(d) for d in a.data], "heldout_slots": a.heldout_slots}  # fmt: skip
+                            "data": [str(d) for d in a.data], "heldout_slots": a.heldout_slots,
+                            "feature_t": trained.cfg.feature_t if a.video else None}  # fmt: skip
         command = "trivla-min probes " + " ".join(map(str, argv if argv is not None else sys.argv[1:]))
         print(f"recorded {write_record(a.record, 'prior_probes', result, command)}")
     return 0

@@ -138,6 +138,10 @@ class VideoConfig(Presets):
     language: str = "minilm"  # source of l_emb: MiniLM token states (trivla_min.core.text), see docs/SYSTEM3.md
     max_text_tokens: int = 24  # MiniLM tokens kept per instruction (MT10 instructions are <= 16)
     feature_noise_seed: int = 0  # seed of the frozen noise x_{t'} used by ``features`` (deterministic F_p)
+    # noise level t' of the one-step pass: 1 = x_{t'} is pure noise (the paper, VPP); below 1 the
+    # pass starts from the current frame's latent, repeated over the T frames and noised to t'
+    # (SDEdit-style: the model denoises "the future looks like now" instead of nothing)
+    feature_t: float = 1.0
 
     PRESETS: ClassVar[dict] = {
         # tests, seconds
@@ -167,6 +171,8 @@ class VideoConfig(Presets):
         if isinstance(self.unet, dict):
             self.unet = VideoUNetConfig(**_tuples(self.unet))
         check_positive(self, "video_stride", "sample_steps", "max_text_tokens")
+        if not 0 < self.feature_t <= 1:
+            raise ValueError(f"feature_t (the one-step pass's noise level t') must be in (0, 1], got {self.feature_t}")
         if self.language not in ("minilm",):
             raise ValueError(f"language must be 'minilm' (the only pretrained text model here), got {self.language!r}")
         if self.unet.latent_channels != self.autoencoder.latent_channels:
@@ -610,13 +616,16 @@ class VideoModel(nn.Module):
 
     @torch.no_grad()
     def features(self, images: torch.Tensor, texts, noise=None, blocks: tuple[int, ...] | None = None):
-        """F_p (B, T, sum C_m, H_p, W_p) of one view: ONE UNet pass at t' = 1 (x_{t'} = noise).
+        """F_p (B, T, sum C_m, H_p, W_p) of one view: ONE UNet pass at t' = cfg.feature_t (1: x_{t'} =
+        noise; below 1: the current frame's latent repeated over T, noised to t').
 
         ``noise``: None = the model's frozen noise (deterministic features), a torch.Generator, or
         a (B, T, 4, h, w) tensor. ``blocks`` overrides cfg.unet.feature_blocks."""
         blocks = tuple(blocks if blocks is not None else self.cfg.unet.feature_blocks)
         z0, ctx, mask, noise = self._prepare(images, texts, noise)
-        feats = self.unet(noise, torch.ones(images.shape[0], device=z0.device), z0, ctx, mask, feature_blocks=blocks)
+        t = torch.full((images.shape[0],), float(self.cfg.feature_t), device=z0.device)
+        x = noise if self.cfg.feature_t == 1 else add_noise(z0[:, None].expand_as(noise), t, noise)
+        feats = self.unet(x, t, z0, ctx, mask, feature_blocks=blocks)
         return interpolate_features(feats, blocks, self.cfg.unet.feature_size)
 
     def views_inputs(self, views: dict[str, torch.Tensor], texts) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
