@@ -83,6 +83,29 @@ def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
     assert "mean over tasks" in capsys.readouterr().out
 
 
+def test_validation_scenes_are_the_training_variations_no_demonstration_used(tiny_dataset, tiny_ckpt, tmp_path):
+    from trivla_min.data.dataset import demo_variations
+    from trivla_min.sim.scenes import eval_scenes
+    from trivla_min.sim.variations import TRAIN_VARIATIONS
+
+    used = demo_variations(tiny_dataset)
+    val = ev.validation_scenes(tiny_dataset, ["reach"])
+    assert used["reach"] and not set(val["reach"]) & set(used["reach"])
+    assert set(val["reach"]) | set(used["reach"]) == set(TRAIN_VARIATIONS)
+    assert not set(val["reach"]) & set(eval_scenes("reach"))  # never a held-out scene
+    with pytest.raises(ValueError, match="no demonstrations of"):
+        ev.validation_scenes(tiny_dataset, ["drawer-open"])
+    out = tmp_path / "val"
+    args = ["--ckpt", str(tiny_ckpt), "--tasks", "reach", "--episodes-per-task", "3", "--max-steps", "4"]
+    rc = ev.main([*args, "--workers", "1", "--scenes", "validation", "--data", str(tiny_dataset), "--out", str(out)])
+    assert rc == 0
+    eps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [e["variation"] for e in eps] == val["reach"][:3]
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert meta["scenes"].startswith("validation") and "validation scenes" in meta["note"]
+    assert ev.main(["--ckpt", str(tiny_ckpt), "--tasks", "reach", "--scenes", "validation"]) == 2  # no --data
+
+
 def test_eval_is_deterministic_in_process(tiny_ckpt):
     a, eps_a, _ = ev.evaluate(tiny_ckpt, ["reach"], 1, seed=4, max_steps=8, workers=1)
     b, eps_b, _ = ev.evaluate(tiny_ckpt, ["reach"], 1, seed=4, max_steps=8, workers=1)

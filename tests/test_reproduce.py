@@ -59,6 +59,25 @@ def test_ablation_rejects_other_settings_and_bad_variants(tiny_repro, capsys):
     assert "not a dataset" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_ablation_on_validation_scenes(tiny_repro, tmp_path):
+    """--scenes validation evaluates on training variations no demonstration used, in ``_val`` dirs."""
+    from trivla_min.experiments.ablation import main
+    from trivla_min.experiments.evaluate import validation_scenes
+
+    out = tmp_path / "sweep"
+    assert main(["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm",
+                 str(tiny_repro / "vlm"), "--out", str(out), "--preset", "tiny", "--tasks", "reach,drawer-close",
+                 "--episodes-per-task", "1", "--max-steps", "6", "--workers", "1", "--variants", "policy_only",
+                 "--scenes", "validation"]) == 0  # fmt: skip
+    ev = out / "policy_only" / "seed0" / "eval_reach-drawer-close_e1_s0_T5_val"
+    eps = [json.loads(line) for line in (ev / "episodes.jsonl").read_text().splitlines()]
+    val = validation_scenes(tiny_repro / "data", ["reach", "drawer-close"])
+    assert {e["task"]: e["variation"] for e in eps} == {t: v[0] for t, v in val.items()}
+    assert json.loads((out / "ablation.json").read_text())["scenes"] == "validation"
+    assert "| policy_only |" in (out / "table4.md").read_text()
+
+
 def test_table_lists_missing_rows(tmp_path):
     from trivla_min.experiments.ablation import table
 

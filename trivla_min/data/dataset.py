@@ -467,6 +467,15 @@ def verify(root: str | os.PathLike, checksums: bool = True) -> dict:
     return _verify(Path(root), "full" if checksums else "fast")[1]
 
 
+def demo_variations(root: str | os.PathLike) -> dict[str, list[int]]:
+    """{task: the MetaWorld variations its demonstrations were recorded in}, from the checked index
+    (what a validation set of unused training variations must avoid)."""
+    out: dict[str, set[int]] = {}
+    for ep in _verify(Path(root), "fast")[1]["episodes"]:
+        out.setdefault(ep["task"], set()).add(int(ep["variation"]))
+    return {t: sorted(v) for t, v in out.items()}
+
+
 def check_trainable(spec: dict, root) -> None:
     """Refuse to train on a probe set (``make_demos --probe-set``: the held-out variations 40-49),
     which would leak the scenes every evaluation and probe is scored on."""

@@ -48,7 +48,7 @@ import torch
 from trivla_min.core.record import write_record
 from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, load_checkpoint, read_json
 from trivla_min.experiments import stats
-from trivla_min.experiments.evaluate import evaluate, repeats_note, write_results
+from trivla_min.experiments.evaluate import evaluate, repeats_note, validation_scenes, write_results
 from trivla_min.experiments.paper import TABLE4, TABLE4_OVERHEAD
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, resolve_tasks
@@ -65,8 +65,10 @@ PAPER_OVERHEAD = TABLE4_OVERHEAD
 PROTOCOL_KEYS = ("tasks", "episodes_per_task", "seed", "max_steps", "n_action_steps", "instructions")
 
 
-def eval_dir(run: Path, suite: str, episodes: int, seed: int, n_action_steps: int) -> Path:
-    return run / f"eval_{suite}_e{episodes}_s{seed}_T{n_action_steps}"
+def eval_dir(run: Path, suite: str, episodes: int, seed: int, n_action_steps: int, scenes: str = "heldout") -> Path:
+    """``scenes``: heldout (the results) or validation (``_val``: training variations no
+    demonstration used, for choosing a setting such as the training budget)."""
+    return run / f"eval_{suite}_e{episodes}_s{seed}_T{n_action_steps}{'_val' if scenes == 'validation' else ''}"
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
@@ -80,23 +82,26 @@ def spec_seeds(spec: dict) -> list[int]:
 
 def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: int, n_action_steps: int,
                  max_steps: int = 500, workers: int = 2, command: str = "",
-                 train_seed: int | None = None) -> dict:  # fmt: skip
-    """results.json of ``out`` if it holds this protocol's evaluation of ``run``, else run it."""
+                 train_seed: int | None = None, scenes: dict | None = None) -> dict:  # fmt: skip
+    """results.json of ``out`` if it holds this protocol's evaluation of ``run``, else run it.
+    ``scenes``: validation scenes {task: variations} (evaluate.validation_scenes), None = held out."""
 
     want = {"tasks": tasks, "episodes_per_task": episodes, "seed": seed, "max_steps": max_steps,
             "n_action_steps": n_action_steps, "instructions": "canonical"}  # fmt: skip
+    scene_set = "heldout" if scenes is None else "validation"
     f = out / "results.json"
     if f.is_file():
         res = read_json(f, what="evaluation results")
-        if {k: res["meta"].get(k) for k in PROTOCOL_KEYS} == want:
+        same_scenes = str(res["meta"].get("scenes", "heldout")).startswith(scene_set)
+        if {k: res["meta"].get(k) for k in PROTOCOL_KEYS} == want and same_scenes:
             print(f"  {out} holds this evaluation: reusing it", flush=True)
             return res
         raise ValueError(f"{out} holds an evaluation with another protocol; move it away or choose a new --out")
     t0 = time.perf_counter()
     summary, episodes_, _ = evaluate(
-        run, tasks, episodes, seed, None, max_steps, workers, n_action_steps, resume=out / "tasks"
+        run, tasks, episodes, seed, None, max_steps, workers, n_action_steps, resume=out / "tasks", scenes=scenes
     )  # a killed evaluation continues where it stopped
-    meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes),
+    meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes, scenes), "scenes": scene_set,
             "wall_seconds": time.perf_counter() - t0, "workers": workers, "train_seed": train_seed,
             "episode_seconds": sum(e["seconds"] for e in episodes_),
             "scene_protocol": SCENE_PROTOCOL}  # fmt: skip
@@ -164,7 +169,8 @@ def _evaluated(d: Path, spec: dict, v: str, seeds: list[int], missing: list[str]
     have = []
     for k in seeds:
         run = run_dir(d, v, k)
-        f = eval_dir(run, spec["suite"], spec["episodes_per_task"], eval_seed, spec["n_action_steps"])
+        f = eval_dir(run, spec["suite"], spec["episodes_per_task"], eval_seed, spec["n_action_steps"],
+                     spec.get("scenes", "heldout"))  # fmt: skip
         if (f / "results.json").is_file() and (f / "episodes.jsonl").is_file():
             have.append((k, run, f))
         else:
@@ -254,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--label", help="name of the data in the table (default: the dataset directory's name)")
+    p.add_argument("--scenes", default="heldout", choices=["heldout", "validation"],
+                   help="evaluate on the held-out scenes (the results) or on validation scenes: training "
+                        "variations no demonstration of --data used (for choosing the budget)")  # fmt: skip
     p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
     p.add_argument("--record", type=Path, help="also write the table as a result record (trivla_min.core.record)")
     args = p.parse_args(argv)
@@ -270,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
                      eval_seed=args.eval_seed, suite=args.suite, tasks=args.tasks,
                      episodes_per_task=args.episodes_per_task, n_action_steps=args.n_action_steps,
                      max_steps=args.max_steps, workers=args.workers, label=args.label, retime=args.retime,
-                     command=command)  # fmt: skip
+                     command=command, scenes=args.scenes)  # fmt: skip
     except (KeyError, ValueError, FileNotFoundError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
         return 2
@@ -303,6 +312,7 @@ def run(
     label: str | None = None,
     retime: bool = False,
     command: str = "",
+    scenes: str = "heldout",
 ) -> tuple[str, dict]:
     """Train, evaluate and time every (variant, seed) of the ablation in ``out`` (what is already
     complete is reused), then write and return its table (Markdown, JSON). Bad input: ValueError."""
@@ -324,6 +334,11 @@ def run(
             "fraction": fraction, "train_overrides": overrides, "eval_seed": eval_seed, "suite": suite,
             "tasks": task_list, "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps,
             "max_steps": max_steps, "command": command}  # fmt: skip
+    if scenes not in ("heldout", "validation"):
+        raise ValueError(f"--scenes must be heldout or validation, got {scenes!r}")
+    if scenes == "validation":  # recorded only then, so the held-out ablations made before read the same
+        spec["scenes"] = "validation"
+        validation_scenes(data, task_list)  # refuse here, before training, if the data leave none
     spec, seeds = _merge_spec(out, spec, seeds)
     t_all = time.perf_counter()
     for v in variants:
@@ -368,11 +383,14 @@ def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_f
         )
     suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
     print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task", flush=True)
-    ev = eval_dir(run, suite, n, seed, t_a)
+    val = spec.get("scenes") == "validation"
+    ev = eval_dir(run, suite, n, seed, t_a, spec.get("scenes", "heldout"))
     command = (f"trivla-min eval --ckpt {run} --{'tasks' if tasks_flag else 'suite'} {tasks_flag or suite} "
                f"--episodes-per-task {n} --seed {seed} --n-action-steps {t_a} --max-steps {spec['max_steps']} "
-               f"--out {ev}")  # fmt: skip
-    res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers, command, train_seed=k)
+               f"--out {ev}" + (f" --scenes validation --data {spec['data']}" if val else ""))  # fmt: skip
+    scenes = validation_scenes(spec["data"], spec["tasks"]) if val else None
+    res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers, command, train_seed=k,
+                       scenes=scenes)  # fmt: skip
     print(f"   {v} seed {k}: success {res['overall']['mean_over_tasks']:.3f}", flush=True)
     if first:
         lat = latency_or_load(run, t_a, retime=retime)

@@ -14,6 +14,11 @@ Protocol (a pure function of the command line):
   since MetaWorld is deterministic given the scene, a repeat differs only through the policy's
   noise. ``trivla-min compare`` (trivla_min.experiments.stats) averages repeats per scene before its
   bootstrap over scenes and training seeds, and pairs two variants on the same scenes.
+- ``--scenes validation --data DIR``: the training variations (0-39) that none of DIR's
+  demonstrations used, instead of the held-out scenes, about 10 per task for a 30-per-task
+  dataset: scenes of the training distribution that the policies trained on DIR (or a fraction
+  of it) never saw, for choosing settings (the training budget) without looking at the
+  held-out scenes the results are reported on.
 - instruction: the canonical one, or with ``--instructions FILE.json`` ({task: [phrasing, ...]})
   the phrasings round-robin over episodes (phrasing ``i % len``); ``--instructions heldout``
   uses the two paraphrases per task that no demonstration was labelled with.
@@ -53,6 +58,7 @@ from trivla_min.core.utils import (
     spawn_pool,
     write_results_dir,
 )
+from trivla_min.data.dataset import demo_variations
 from trivla_min.experiments import chain_eval
 from trivla_min.experiments.lerobot_policy import LeRobotPolicy, is_lerobot_policy
 from trivla_min.sim.env import MetaWorldEnv
@@ -60,6 +66,7 @@ from trivla_min.sim.language import canonical_instruction, heldout_instructions
 from trivla_min.sim.scenes import N_EVAL_SCENES, eval_scenes
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, canonical_task_name, resolve_tasks
+from trivla_min.sim.variations import TRAIN_VARIATIONS
 from trivla_min.system1.policy import CHECKPOINT_KIND, load_policy_with_sources, policy_from_checkpoint
 
 
@@ -74,11 +81,13 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def plan_episodes(task: str, episodes: int, seed: int, phrasings: list[str] | None = None) -> list[dict]:
-    """(variation, seed, instruction) of each episode of a task; see the module docstring."""
+def plan_episodes(task: str, episodes: int, seed: int, phrasings: list[str] | None = None,
+                  scenes: list[int] | None = None) -> list[dict]:  # fmt: skip
+    """(variation, seed, instruction) of each episode of a task; see the module docstring.
+    ``scenes``: the variations to cycle through (default: the held-out ``eval_scenes``)."""
 
     phrasings = phrasings or [canonical_instruction(task)]
-    scenes = eval_scenes(task)
+    scenes = eval_scenes(task) if scenes is None else scenes
     return [
         {
             "task": task,
@@ -150,6 +159,20 @@ def run_episode(env, policy, plan: dict, max_steps: int, log=None) -> dict:
         if truncated:
             break
     return dict(plan, success=success, steps=steps, chunks=chunks, seconds=time.perf_counter() - t0)
+
+
+def validation_scenes(data: str | Path, tasks: list[str]) -> dict[str, list[int]]:
+    """{task: training variations (0-39) that no demonstration of ``data`` used} (module docstring)."""
+
+    used = demo_variations(data)
+    missing = [t for t in tasks if t not in used]
+    if missing:
+        raise ValueError(f"--scenes validation: {data} has no demonstrations of {missing}")
+    out = {t: [v for v in TRAIN_VARIATIONS if v not in set(used[t])] for t in tasks}
+    empty = [t for t, v in out.items() if not v]
+    if empty:
+        raise ValueError(f"--scenes validation: {data}'s demonstrations of {empty} used every training variation")
+    return out
 
 
 def _worker(job: dict) -> dict:
@@ -306,6 +329,7 @@ def evaluate(
     dtype: str = "float32",
     resume: str | Path | None = None,
     trace: bool = False,
+    scenes: dict[str, list[int]] | None = None,
 ) -> tuple[dict, list[dict], object]:
     """Run the protocol; returns (summary, episode records, EpisodeLog of the first episode or None).
 
@@ -314,7 +338,8 @@ def evaluate(
     finished task is written (``<task>.json``, atomically) and from which a rerun takes the tasks
     already done with the same weights, scenes and settings (``task_key``); the summary then
     mixes latencies measured in both runs. ``trace``: traced inference (the same actions, so not
-    part of ``task_key``; the latencies are lower)."""
+    part of ``task_key``; the latencies are lower). ``scenes``: {task: variations} instead of the
+    held-out scenes (:func:`validation_scenes`)."""
     if episodes_per_task < 1:
         raise ValueError(f"episodes per task must be >= 1, got {episodes_per_task}")
     if not 1 <= max_steps <= 500:
@@ -329,7 +354,7 @@ def evaluate(
     jobs = []
     for j, task in enumerate(tasks):
         phr = (instructions or {}).get(task)
-        plans = plan_episodes(task, episodes_per_task, seed, phr)
+        plans = plan_episodes(task, episodes_per_task, seed, phr, None if scenes is None else scenes[task])
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
                      "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm,
                      "device": device, "dtype": dtype, "trace": trace})  # fmt: skip
@@ -381,7 +406,11 @@ def write_results(out: str | Path, summary: dict, episodes: list[dict], meta: di
     return md
 
 
-def repeats_note(episodes_per_task: int) -> str:
+def repeats_note(episodes_per_task: int, scenes: dict[str, list[int]] | None = None) -> str:
+    if scenes is not None:
+        fewest = min(len(v) for v in scenes.values())
+        repeat = "" if episodes_per_task <= fewest else ", repeating with new seeds where a task has fewer"
+        return f"validation scenes: training variations no demonstration used ({fewest}+ per task{repeat})"
     if episodes_per_task > N_EVAL_SCENES:
         return (
             f"the {N_EVAL_SCENES} held-out scenes repeat with new seeds, so repeats differ only by the policy's "
@@ -486,6 +515,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="System 3 (run or diffusers SVD dir) overriding the checkpoint's own")  # fmt: skip
     p.add_argument("--vlm", type=Path,
                    help="System 2 (run or SmolVLM/Idefics3 dir) overriding the checkpoint's own")  # fmt: skip
+    p.add_argument(
+        "--scenes",
+        default="heldout",
+        choices=["heldout", "validation"],
+        help="held-out scenes (the results), or validation: training variations --data never used",
+    )
+    p.add_argument("--data", type=Path, help="with --scenes validation: the policy's dataset")
     p.add_argument("--trace", action="store_true",
                    help="traced inference: head, Video Former and System 2/3 as frozen TorchScript graphs "
                         "(the same actions, lower latency; docs/POLICY.md)")  # fmt: skip
@@ -505,6 +541,9 @@ def main(argv: list[str] | None = None) -> int:
         device = str(resolve_device(args.device))  # spawned workers get the resolved name
         tasks = resolve_tasks(args.suite, args.tasks)
         instructions = _load_instructions(args.instructions, tasks) if args.instructions else None
+        if (args.scenes == "validation") != (args.data is not None):
+            raise ValueError("--scenes validation needs --data (the dataset whose unused training variations to use)")
+        scenes = validation_scenes(args.data, tasks) if args.data is not None else None
         recorders = _viewers() if (args.record_rrd or args.record_html) else None
     except (KeyError, ValueError, RuntimeError, OSError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
@@ -518,13 +557,13 @@ def main(argv: list[str] | None = None) -> int:
         summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
                                           args.max_steps, args.workers, args.n_action_steps, recorders is not None,
                                           video=args.video, vlm=args.vlm, device=device, dtype=args.dtype,
-                                          resume=out / "tasks", trace=args.trace)  # fmt: skip
+                                          resume=out / "tasks", trace=args.trace, scenes=scenes)  # fmt: skip
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     wall = time.perf_counter() - t0
 
-    _write(args, argv, out, tasks, summary, episodes, wall)
+    _write(args, argv, out, tasks, summary, episodes, wall, scenes)
     if recorders is not None and log is not None:
         record_rrd, export_html = recorders
         if args.record_rrd:
@@ -535,11 +574,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: list[dict], wall: float) -> None:
+def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: list[dict], wall: float,
+           scenes: dict | None = None) -> None:  # fmt: skip
     """results.{json,md} and episodes.jsonl in ``out`` (and the ``--record`` file) with what made them."""
     n_steps = args.n_action_steps or (LeRobotPolicy(args.ckpt) if is_lerobot_policy(args.ckpt) else
                                       policy_from_checkpoint(args.ckpt)).config.n_action_steps  # fmt: skip
-    note = repeats_note(args.episodes_per_task)
+    note = repeats_note(args.episodes_per_task, scenes)
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = {"ckpt": str(args.ckpt), "command": command,
             "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
@@ -547,6 +587,7 @@ def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: lis
             "episode_seconds": sum(e["seconds"] for e in episodes),
             "instructions": str(args.instructions) if args.instructions else "canonical",
             "train_seed": _train_seed(args.ckpt), "scene_protocol": SCENE_PROTOCOL, "trace": args.trace,
+            "scenes": "heldout" if scenes is None else f"validation ({args.data})",
             "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip
     md = write_results(out, summary, episodes, meta)
     print(md)
