@@ -334,11 +334,7 @@ def run(
             "fraction": fraction, "train_overrides": overrides, "eval_seed": eval_seed, "suite": suite,
             "tasks": task_list, "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps,
             "max_steps": max_steps, "command": command}  # fmt: skip
-    if scenes not in ("heldout", "validation"):
-        raise ValueError(f"--scenes must be heldout or validation, got {scenes!r}")
-    if scenes == "validation":  # recorded only then, so the held-out ablations made before read the same
-        spec["scenes"] = "validation"
-        validation_scenes(data, task_list)  # refuse here, before training, if the data leave none
+    _add_scenes(spec, scenes, data, task_list)
     spec, seeds = _merge_spec(out, spec, seeds)
     t_all = time.perf_counter()
     for v in variants:
@@ -350,6 +346,16 @@ def run(
     atomic_write_json(out / "table4.json", js)
     print(f"wrote {out / 'table4.md'} and table4.json ({time.perf_counter() - t_all:.0f} s)")
     return md, js
+
+
+def _add_scenes(spec: dict, scenes: str, data: Path, tasks: list[str]) -> None:
+    """Record validation scenes in the spec (only then, so held-out ablations made before read the
+    same), refusing here, before training, data that leave no validation scene."""
+    if scenes not in ("heldout", "validation"):
+        raise ValueError(f"--scenes must be heldout or validation, got {scenes!r}")
+    if scenes == "validation":
+        spec["scenes"] = "validation"
+        validation_scenes(data, tasks)
 
 
 def _merge_spec(out: Path, spec: dict, seeds: list[int]) -> tuple[dict, list[int]]:
