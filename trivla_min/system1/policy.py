@@ -387,7 +387,7 @@ class TriVLAPolicy(nn.Module):
             if "F_p_static" in batch:
                 f_static, f_wrist = batch["F_p_static"], batch["F_p_wrist"]
             else:
-                src = graphs.get("video") or self._source("video")
+                src = graphs["video"] if "video" in graphs else self._source("video")
                 with tm.section("system3"), torch.no_grad():
                     f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
             with tm.section("video_former"):
@@ -397,7 +397,7 @@ class TriVLAPolicy(nn.Module):
             if "Q_vl" in batch:
                 q_vl, vl_mask = batch["Q_vl"], batch.get("Q_vl_mask")
             else:
-                src = graphs.get("vlm") or self._source("vlm")
+                src = graphs["vlm"] if "vlm" in graphs else self._source("vlm")
                 with tm.section("system2"), torch.no_grad():
                     q_vl = src(static, wrist, list(batch["instruction"]))
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
