@@ -36,7 +36,7 @@ ROWS = {
     ("policy_only", 0.1): [f"eval25_f10_policy_only_mt10_s{k}" for k in (0, 1, 2)],
     ("s3", 0.1): [f"eval25_f10_s3_mt10_s{k}" for k in (0, 1, 2)],
     ("s2s3", 0.1): [f"eval25_f10_s2s3_mt10_s{k}" for k in (0, 1)],
-    ("full", 0.1): [f"eval25_f10_full_mt10_s{k}" for k in (0, 1)],
+    ("full", 0.1): [f"eval25_f10_full_mt10_s{k}" for k in (0, 1, 2)],
 }
 
 
