@@ -334,13 +334,13 @@ def run(
             "fraction": fraction, "train_overrides": overrides, "eval_seed": eval_seed, "suite": suite,
             "tasks": task_list, "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps,
             "max_steps": max_steps, "command": command}  # fmt: skip
-    _add_scenes(spec, scenes, data, task_list)
+    scene_map = _add_scenes(spec, scenes, data, task_list)
     spec, seeds = _merge_spec(out, spec, seeds)
     t_all = time.perf_counter()
     for v in variants:
         for k in seeds:
             _train_eval_time(spec, out, v, k, first=k == seeds[0], tasks_flag=tasks, workers=workers,
-                             retime=retime, overrides=overrides)  # fmt: skip
+                             retime=retime, overrides=overrides, scenes=scene_map)  # fmt: skip
     md, js = table([out])
     atomic_write_bytes(out / "table4.md", md.encode())
     atomic_write_json(out / "table4.json", js)
@@ -348,14 +348,16 @@ def run(
     return md, js
 
 
-def _add_scenes(spec: dict, scenes: str, data: Path, tasks: list[str]) -> None:
-    """Record validation scenes in the spec (only then, so held-out ablations made before read the
-    same), refusing here, before training, data that leave no validation scene."""
+def _add_scenes(spec: dict, scenes: str, data: Path, tasks: list[str]) -> dict[str, list[int]] | None:
+    """The validation scenes {task: variations}, recorded in the spec (only then, so held-out
+    ablations made before read the same), or None for the held-out ones; data that leave no
+    validation scene are refused here, before training."""
     if scenes not in ("heldout", "validation"):
         raise ValueError(f"--scenes must be heldout or validation, got {scenes!r}")
-    if scenes == "validation":
-        spec["scenes"] = "validation"
-        validation_scenes(data, tasks)
+    if scenes == "heldout":
+        return None
+    spec["scenes"] = "validation"
+    return validation_scenes(data, tasks)
 
 
 def _merge_spec(out: Path, spec: dict, seeds: list[int]) -> tuple[dict, list[int]]:
@@ -376,8 +378,9 @@ def _merge_spec(out: Path, spec: dict, seeds: list[int]) -> tuple[dict, list[int
 
 
 def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_flag: str | None, workers: int,
-                     retime: bool, overrides: dict) -> None:  # fmt: skip
-    """One (variant, seed): train (or load), evaluate (or load), and on the first seed time it."""
+                     retime: bool, overrides: dict, scenes: dict | None = None) -> None:  # fmt: skip
+    """One (variant, seed): train (or load), evaluate (or load; on ``scenes``, the validation scenes,
+    when given), and on the first seed time it."""
     run = run_dir(out, v, k)
     cfg = TrainConfig.preset(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
     print(f"\n== {v} seed {k}: train (or load) {run}", flush=True)
@@ -389,12 +392,11 @@ def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_f
         )
     suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
     print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task", flush=True)
-    val = spec.get("scenes") == "validation"
+    val = scenes is not None
     ev = eval_dir(run, suite, n, seed, t_a, spec.get("scenes", "heldout"))
     command = (f"trivla-min eval --ckpt {run} --{'tasks' if tasks_flag else 'suite'} {tasks_flag or suite} "
                f"--episodes-per-task {n} --seed {seed} --n-action-steps {t_a} --max-steps {spec['max_steps']} "
                f"--out {ev}" + (f" --scenes validation --data {spec['data']}" if val else ""))  # fmt: skip
-    scenes = validation_scenes(spec["data"], spec["tasks"]) if val else None
     res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers, command, train_seed=k,
                        scenes=scenes)  # fmt: skip
     print(f"   {v} seed {k}: success {res['overall']['mean_over_tasks']:.3f}", flush=True)

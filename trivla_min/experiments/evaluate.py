@@ -168,7 +168,7 @@ def validation_scenes(data: str | Path, tasks: list[str]) -> dict[str, list[int]
     missing = [t for t in tasks if t not in used]
     if missing:
         raise ValueError(f"--scenes validation: {data} has no demonstrations of {missing}")
-    out = {t: [v for v in TRAIN_VARIATIONS if v not in set(used[t])] for t in tasks}
+    out = {t: sorted(set(TRAIN_VARIATIONS) - set(used[t])) for t in tasks}
     empty = [t for t, v in out.items() if not v]
     if empty:
         raise ValueError(f"--scenes validation: {data}'s demonstrations of {empty} used every training variation")

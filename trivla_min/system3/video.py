@@ -650,8 +650,7 @@ class VideoModel(nn.Module):
     def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
         """F_p^view for several views (e.g. static and wrist) in one batched pass: {view: F_p}."""
         images, ctx, mask = self.views_inputs(views, texts)
-        f = self.features(images, (ctx, mask), noise=noise)
-        return dict(zip(views, f.split(images.shape[0] // len(views), 0)))
+        return per_view(views, self.features(images, (ctx, mask), noise=noise))
 
     def traced(self) -> TracedVideoModel:
         """This model for inference with its one-step feature pass as a frozen trace (same F_p)."""
@@ -672,6 +671,12 @@ class VideoModel(nn.Module):
         return self.autoencoder.decode(x0)
 
 
+def per_view(views: dict, f: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Split a batched pass's output (V B, ...), stacked as :meth:`VideoModel.views_inputs` stacks
+    the views, back into {view: (B, ...)}."""
+    return dict(zip(views, f.split(f.shape[0] // len(views), 0)))
+
+
 class TracedVideoModel:
     """``VideoModel.features_views`` for inference with the one UNet pass (:meth:`VideoModel.features_from`:
     autoencoder, UNet to the last feature block, interpolation) run as a frozen trace
@@ -686,8 +691,7 @@ class TracedVideoModel:
         if noise is not None:
             return self.model.features_views(views, texts, noise=noise)
         images, ctx, mask = self.model.views_inputs(views, texts)
-        f = self.graph(images, ctx, mask)
-        return dict(zip(views, f.split(images.shape[0] // len(views), 0)))
+        return per_view(views, self.graph(images, ctx, mask))
 
 
 def count_parameters(module: nn.Module) -> int:
