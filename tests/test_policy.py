@@ -361,3 +361,47 @@ def test_action_history_trains_and_loads(tiny_dataset, tmp_path):
     loaded = policy_from_checkpoint(tmp_path / "h")
     assert loaded.config.action_history == 3
     torch.testing.assert_close(loaded.history_encoder[0].weight, p.history_encoder[0].weight)
+
+
+def test_condition_dropout_replaces_system_2_3_tokens_at_training_only():
+    """condition_dropout: the drawn samples' Q_p / Q_vl become the learned null token at training;
+    the others, and every sample at inference, keep their tokens; the draw does not change the
+    randomness a run without it draws."""
+    from trivla_min.system1.policy import DROPPABLE
+    from trivla_min.system1.train import step_draws
+
+    with pytest.raises(ValueError, match="condition_dropout must be in"):
+        PolicyConfig.preset("tiny", variant="s3", condition_dropout=1.0)
+    with pytest.raises(ValueError, match="needs a System 2/3 encoder"):
+        PolicyConfig.preset("tiny", variant="policy_only", condition_dropout=0.5)
+    p, ref = _policy("s2s3", condition_dropout=0.5), _policy("s2s3")
+    assert set(p.null_tokens) == {"video", "vlm"} and not hasattr(ref, "null_tokens")
+    ref.load_state_dict({k: v for k, v in p.state_dict().items() if not k.startswith("null_tokens")})
+    with torch.no_grad():
+        p.null_tokens["video"].fill_(7.0)
+        p.null_tokens["vlm"].fill_(-3.0)
+    b = _batch()
+    drop = torch.tensor([[True, False], [False, True], [True, True], [False, False]])
+    _, cond, _ = p.encode({**b, "cond_drop": drop}, train=True)
+    _, want, _ = ref.encode(b, train=False)  # shift augmentation off on both sides below
+    n_p = p.config.video_former["frames"] * p.config.video_former["queries"]  # Q_p: T x L tokens
+    n_img = cond.shape[1] - 1 - n_p - 5  # image tokens, then the sentence, Q_p and Q_vl (RandomVLM's 5)
+    q_p, q_vl = slice(n_img + 1, n_img + 1 + n_p), slice(n_img + 1 + n_p, None)
+    assert (cond[0, q_p] == 7.0).all() and torch.allclose(cond[0, q_vl], want[0, q_vl])
+    assert (cond[1, q_vl] == -3.0).all() and torch.allclose(cond[1, q_p], want[1, q_p])
+    assert (cond[2, q_p] == 7.0).all() and (cond[2, q_vl] == -3.0).all()
+    assert torch.allclose(cond[3, n_img:], want[3, n_img:])
+    _, infer, _ = p.encode({**b, "cond_drop": torch.ones(4, 2, dtype=torch.bool)}, train=False)
+    assert torch.allclose(infer, want)  # inference never drops
+    cd = PolicyConfig.preset("tiny", variant="s3", condition_dropout=0.3)
+    plain = PolicyConfig.preset("tiny", variant="s3")
+    d1, d0 = step_draws(cd, 512, 5), step_draws(plain, 512, 5)
+    assert d1["cond_drop"].shape == (512, len(DROPPABLE)) and 0.2 < d1["cond_drop"].float().mean() < 0.4
+    assert all(torch.equal(d1[k], d0[k]) for k in d0) and "cond_drop" not in d0
+    p.train()  # the null tokens learn (from the second step: the head's adaLN-zero gates start closed)
+    opt = torch.optim.SGD(p.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        p({**b, "cond_drop": drop}).backward()
+        opt.step()
+    assert p.null_tokens["video"].grad.abs().sum() > 0 and p.null_tokens["vlm"].grad.abs().sum() > 0

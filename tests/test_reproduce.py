@@ -178,3 +178,60 @@ def test_ablation_with_seeds_bootstraps_and_pairs_rows(tiny_repro, tmp_path):
     spec = read_json(out / "ablation.json")
     assert spec["seeds"] == [0, 1, 2] and spec["variants"] == ["policy_only", "s3"]
     assert main([*argv[:-1], "1,1"]) == 2  # repeated seed refused
+
+
+@pytest.mark.slow
+def test_sweep_chooses_a_budget_on_validation_scenes(tiny_repro, tmp_path, capsys):
+    """trivla-min sweep: one ablation per budget on validation scenes, a finished ablation's
+    policies linked (not retrained) for its own budget, the choice rule, resumable, bad input."""
+    import shutil
+
+    from trivla_min.experiments.sweep import choose, main
+
+    reused = tmp_path / "abl"
+    shutil.copytree(tiny_repro / "ablation", reused)
+    argv = ["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm", str(tiny_repro / "vlm"),
+            "--out", str(tmp_path / "sweep"), "--preset", "tiny", "--tasks", "reach,drawer-close",
+            "--episodes-per-task", "1", "--max-steps", "6", "--workers", "1", "--variants", "s3", "--seeds", "0",
+            "--lr", "5e-4", "--budgets", "2,4", "--reference", "4", "--reuse", str(reused)]  # fmt: skip
+    assert main(argv) == 0
+    linked = tmp_path / "sweep" / "steps4" / "s3" / "seed0"
+    assert linked.is_symlink() and linked.resolve() == (reused / "s3" / "seed0").resolve()
+    assert (reused / "s3" / "seed0" / "eval_reach-drawer-close_e1_s0_T5_val" / "results.json").is_file()
+    assert (tmp_path / "sweep" / "steps2" / "s3" / "seed0" / "model.json").is_file()  # trained at 2 steps
+    js = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    (row,) = js["rows"]
+    assert row["variant"] == "s3" and row["chosen"] in (2, 4) and "vs_reference" in row["budgets"]["2"]
+    out = capsys.readouterr().out
+    assert "reusing the trained policy" in out
+    assert main(argv) == 0  # rerun: everything loaded, nothing trained or evaluated again
+    again = capsys.readouterr().out
+    assert "training s3" not in again and again.count("holds this evaluation: reusing it") == 2
+    assert choose({1200: 0.4, 2400: 0.4, 4800: 0.3}, 2400) == 2400 and choose({1200: 0.5, 2400: 0.4}, 2400) == 1200
+    assert choose({1200: 0.4, 4800: 0.4, 2400: 0.3}, 2400) == 1200
+    assert main([*argv[:-4], "--budgets", "2,4", "--reference", "8"]) == 2  # reference not a budget
+    assert main([*argv[:-4], "--budgets", "2,2"]) == 2
+
+
+@pytest.mark.slow
+def test_ablation_with_condition_dropout(tiny_repro, tmp_path, capsys):
+    """--condition-dropout trains the System 2/3 rows with it (recorded in the ablation and the run's
+    config); a sweep with it never links an ablation's policies trained without it."""
+    from trivla_min.core.utils import read_json
+    from trivla_min.experiments import ablation, sweep
+
+    common = ["--data", str(tiny_repro / "data"), "--video", str(tiny_repro / "video"), "--vlm",
+              str(tiny_repro / "vlm"), "--preset", "tiny", "--tasks", "reach,drawer-close", "--episodes-per-task", "1",
+              "--max-steps", "6", "--workers", "1", "--variants", "s3", "--lr", "5e-4",
+              "--condition-dropout", "0.5"]  # fmt: skip
+    out = tmp_path / "abl_cd"
+    assert ablation.main([*common, "--out", str(out), "--steps", "2"]) == 0
+    assert read_json(out / "ablation.json")["policy_overrides"] == {"condition_dropout": 0.5}
+    assert read_json(out / "s3" / "seed0" / "config.json")["policy"]["condition_dropout"] == 0.5
+    assert "cd0.5 | s3 |" in (out / "table4.md").read_text()
+    capsys.readouterr()
+    sw = tmp_path / "sweep_cd"
+    assert sweep.main([*common, "--out", str(sw), "--budgets", "4", "--reference", "4",
+                       "--reuse", str(tiny_repro / "ablation")]) == 0  # fmt: skip
+    assert "reusing the trained policy" not in capsys.readouterr().out
+    assert not (sw / "steps4" / "s3" / "seed0").is_symlink()

@@ -3,6 +3,7 @@
 evaluate      trivla-min eval: the held-out scene protocol, resumable per task
 stats         trivla-min compare: bootstrap over scenes and seeds, paired differences
 ablation      trivla-min ablation: Table 4 with seeds and intervals
+sweep         trivla-min sweep: a second training budget per row, chosen on validation scenes
 chain_eval    trivla-min eval-chains: CALVIN's average length on the chain set
 pretrain      trivla-min pretrain: System 2 and 3 on the 47-task corpus
 probes_prior  trivla-min probes: is the corpus prior real?

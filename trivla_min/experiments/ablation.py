@@ -145,7 +145,7 @@ def table(dirs: list[Path], n_boot: int = 2000) -> tuple[str, dict]:
         seeds = spec_seeds(spec)
         rows, runs_of = [], {}
         for v in spec["variants"]:
-            have = _evaluated(d, spec, v, seeds, missing)
+            have = evaluated(d, spec, v, seeds, missing)
             first = run_dir(d, v, seeds[0])
             if not have or not (first / "latency.json").is_file():
                 if have:
@@ -162,7 +162,7 @@ def table(dirs: list[Path], n_boot: int = 2000) -> tuple[str, dict]:
     return "\n".join(lines + _paper_lines(blocks)) + "\n", {"blocks": blocks, "paper": PAPER}
 
 
-def _evaluated(d: Path, spec: dict, v: str, seeds: list[int], missing: list[str]) -> list[tuple]:
+def evaluated(d: Path, spec: dict, v: str, seeds: list[int], missing: list[str]) -> list[tuple]:
     """(seed, run, evaluation dir) of the seeds of ``v`` with a complete evaluation; the others
     are appended to ``missing``."""
     eval_seed = spec.get("eval_seed", spec.get("seed", 0))
@@ -239,54 +239,80 @@ def _paper_lines(blocks: list[dict]) -> list[str]:
     return lines
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="trivla-min ablation", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser, out_help: str, episodes: int, episodes_help: str) -> None:
+    """The arguments ``trivla-min ablation`` and ``trivla-min sweep`` share (the rows, their data,
+    training and evaluation), so the two commands read their settings the same way."""
     p.add_argument("--data", required=True, type=Path, help="dataset directory (make-demos)")
     p.add_argument("--video", required=True, type=Path, help="System 3 run (train-video)")
     p.add_argument("--vlm", required=True, type=Path, help="System 2 run (train-vlm)")
-    p.add_argument("--out", required=True, type=Path, help="ablation directory (created or completed)")
+    p.add_argument("--out", required=True, type=Path, help=out_help)
     p.add_argument("--variants", default=",".join(ROWS), help="comma-separated subset of " + ",".join(ROWS))
     p.add_argument("--preset", default="cpu", help="policy / training preset (tiny, cpu, paper)")
     p.add_argument("--fraction", type=float, help="fraction of each task's demonstrations to train on")
-    p.add_argument("--steps", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--seeds", default="0", help="comma-separated training seeds, one trained policy each (e.g. 0,1,2)")
     p.add_argument("--eval-seed", type=int, default=0, help="evaluation seed (the policy's flow noise), same for all")
     p.add_argument("--suite", default="mt10")
     p.add_argument("--tasks", help="comma-separated tasks instead of --suite")
-    p.add_argument("--episodes-per-task", type=int, default=25, help="one distinct held-out scene each (up to 50)")
+    p.add_argument("--episodes-per-task", type=int, default=episodes, help=episodes_help)
     p.add_argument("--n-action-steps", type=int, default=5, help="actions executed per chunk before re-planning")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--label", help="name of the data in the table (default: the dataset directory's name)")
-    p.add_argument("--scenes", default="heldout", choices=["heldout", "validation"],
-                   help="evaluate on the held-out scenes (the results) or on validation scenes: training "
-                        "variations no demonstration of --data used (for choosing the budget)")  # fmt: skip
-    p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
+    p.add_argument("--condition-dropout", type=float, default=0.0,
+                   help="train the System 2/3 rows with condition dropout P (PolicyConfig.condition_dropout; "
+                        "not the paper's; policy_only has nothing to drop)")  # fmt: skip
     p.add_argument("--record", type=Path, help="also write the table as a result record (trivla_min.core.record)")
-    args = p.parse_args(argv)
+
+
+def int_list(text: str, flag: str) -> list[int]:
+    """``--seeds 0,1,2`` -> [0, 1, 2]; anything else: ValueError naming the flag."""
     try:
-        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+        return [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        print(f"error: --seeds takes comma-separated integers, got {args.seeds!r}", file=sys.stderr)
-        return 2
-    command = "trivla-min ablation " + " ".join(argv if argv is not None else sys.argv[1:])
+        raise ValueError(f"{flag} takes comma-separated integers, got {text!r}") from None
+
+
+def common_settings(args: argparse.Namespace) -> dict:
+    """The keyword arguments of :func:`run` that :func:`add_arguments` defines."""
+    return dict(variants=[v.strip() for v in args.variants.split(",") if v.strip()], preset=args.preset,
+                fraction=args.fraction, lr=args.lr, batch_size=args.batch_size, seeds=int_list(args.seeds, "--seeds"),
+                eval_seed=args.eval_seed, suite=args.suite, tasks=args.tasks, episodes_per_task=args.episodes_per_task,
+                n_action_steps=args.n_action_steps, max_steps=args.max_steps, workers=args.workers, label=args.label,
+                condition_dropout=args.condition_dropout)  # fmt: skip
+
+
+def run_main(name: str, kind: str, work, args: argparse.Namespace, argv: list[str] | None) -> int:
+    """A command's body: ``work(command) -> (markdown, json)``; bad input is one line on stderr and
+    exit code 2; the table is printed, and written as a ``kind`` record with ``--record``."""
+    command = f"trivla-min {name} " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        md, js = run(args.data, args.video, args.vlm, args.out,
-                     variants=[v.strip() for v in args.variants.split(",") if v.strip()], preset=args.preset,
-                     fraction=args.fraction, steps=args.steps, lr=args.lr, batch_size=args.batch_size, seeds=seeds,
-                     eval_seed=args.eval_seed, suite=args.suite, tasks=args.tasks,
-                     episodes_per_task=args.episodes_per_task, n_action_steps=args.n_action_steps,
-                     max_steps=args.max_steps, workers=args.workers, label=args.label, retime=args.retime,
-                     command=command, scenes=args.scenes)  # fmt: skip
+        md, js = work(command)
     except (KeyError, ValueError, FileNotFoundError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
         return 2
     print("\n" + md)
     if args.record:
-        print(f"recorded {write_record(args.record, 'ablation', js, command)}")
+        print(f"recorded {write_record(args.record, kind, js, command)}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="trivla-min ablation", description=__doc__.split("\n\n")[0])
+    add_arguments(p, "ablation directory (created or completed)", 25, "one distinct held-out scene each (up to 50)")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--scenes", default="heldout", choices=["heldout", "validation"],
+                   help="evaluate on the held-out scenes (the results) or on validation scenes: training "
+                        "variations no demonstration of --data used (for choosing the budget)")  # fmt: skip
+    p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
+    args = p.parse_args(argv)
+
+    def work(command: str):
+        return run(args.data, args.video, args.vlm, args.out, steps=args.steps, retime=args.retime,
+                   command=command, scenes=args.scenes, **common_settings(args))  # fmt: skip
+
+    return run_main("ablation", "ablation", work, args, argv)
 
 
 def run(
@@ -313,6 +339,7 @@ def run(
     retime: bool = False,
     command: str = "",
     scenes: str = "heldout",
+    condition_dropout: float = 0.0,
 ) -> tuple[str, dict]:
     """Train, evaluate and time every (variant, seed) of the ablation in ``out`` (what is already
     complete is reused), then write and return its table (Markdown, JSON). Bad input: ValueError."""
@@ -334,7 +361,7 @@ def run(
             "fraction": fraction, "train_overrides": overrides, "eval_seed": eval_seed, "suite": suite,
             "tasks": task_list, "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps,
             "max_steps": max_steps, "command": command}  # fmt: skip
-    scene_map = _add_scenes(spec, scenes, data, task_list)
+    scene_map = _add_settings(spec, scenes, data, task_list, condition_dropout)
     spec, seeds = _merge_spec(out, spec, seeds)
     t_all = time.perf_counter()
     for v in variants:
@@ -348,10 +375,14 @@ def run(
     return md, js
 
 
-def _add_scenes(spec: dict, scenes: str, data: Path, tasks: list[str]) -> dict[str, list[int]] | None:
+def _add_settings(spec: dict, scenes: str, data: Path, tasks: list[str], condition_dropout: float = 0.0):
     """The validation scenes {task: variations}, recorded in the spec (only then, so held-out
     ablations made before read the same), or None for the held-out ones; data that leave no
-    validation scene are refused here, before training."""
+    validation scene are refused here, before training. Condition dropout, when set, is
+    recorded the same way (``policy_overrides``, and in the rows' data label)."""
+    if condition_dropout:
+        spec["policy_overrides"] = {"condition_dropout": condition_dropout}
+        spec["data_label"] += f" cd{condition_dropout:g}"
     if scenes not in ("heldout", "validation"):
         raise ValueError(f"--scenes must be heldout or validation, got {scenes!r}")
     if scenes == "heldout":
@@ -387,9 +418,9 @@ def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_f
     if v == "policy_only":
         train(spec["data"], run, cfg)
     else:
-        train_with_sources(
-            spec["data"], run, cfg, video=spec["video"], vlm=spec["vlm"] if v in ("s2s3", "full") else None
-        )
+        vlm = spec["vlm"] if v in ("s2s3", "full") else None
+        train_with_sources(spec["data"], run, cfg, video=spec["video"], vlm=vlm,
+                           policy_overrides=spec.get("policy_overrides"))  # fmt: skip
     suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
     print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task", flush=True)
     val = scenes is not None

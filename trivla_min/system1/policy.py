@@ -67,6 +67,7 @@ VARIANTS = {
     "full": ("video", "vlm"),
 }
 ENCODERS = ("images", "instruction", "video", "vlm")
+DROPPABLE = ("video", "vlm")  # the encoders condition dropout may replace by a null token (System 3, System 2)
 VIEWS = ("static", "wrist")
 
 
@@ -99,6 +100,11 @@ class PolicyConfig(Presets):
     # episodic context (an option, not the paper's code): the last k executed actions as one more
     # conditioning token, kept across the subtasks of a chain; 0 = none (docs/CHAINS.md)
     action_history: int = 0
+    # condition dropout (an option, not the paper's code): at training, each sample's System 3
+    # tokens (Q_p) and, independently, its System 2 tokens (Q_vl) are replaced by a learned null
+    # token with this probability, so the head also learns to act without them; inference never
+    # drops. 0 = none (the paper). docs/POLICY.md, "Condition dropout"
+    condition_dropout: float = 0.0
     head: dict = field(default_factory=dict)  # DiTConfig fields (defaults: the cpu sizes)
     video_former: dict = field(default_factory=dict)  # VideoFormerConfig fields (defaults: the cpu sizes)
 
@@ -126,6 +132,11 @@ class PolicyConfig(Presets):
         check_positive(self, "width", "instruction_dim", "vl_dim", "n_action_steps")
         if not isinstance(self.action_history, int) or self.action_history < 0:
             raise ValueError(f"PolicyConfig.action_history must be an int >= 0, got {self.action_history!r}")
+        if not (isinstance(self.condition_dropout, (int, float)) and 0 <= self.condition_dropout < 1):
+            raise ValueError(f"PolicyConfig.condition_dropout must be in [0, 1), got {self.condition_dropout!r}")
+        if self.condition_dropout and not set(DROPPABLE) & set(self.encoders):
+            raise ValueError(f"PolicyConfig.condition_dropout needs a System 2/3 encoder {DROPPABLE}; "
+                             f"{self.variant!r} has {self.encoders}")  # fmt: skip
         if not 0 <= self.shift_augment < self.image_size // 4:
             raise ValueError(
                 f"PolicyConfig.shift_augment must be in [0, {self.image_size // 4}), got {self.shift_augment}"
@@ -300,6 +311,9 @@ class TriVLAPolicy(nn.Module):
             a_dim = self.head.io[cfg.embodiment].action_dim
             self.history_encoder = nn.Sequential(nn.Linear(cfg.action_history * (a_dim + 1), d), nn.SiLU(),
                                                  nn.Linear(d, d), nn.LayerNorm(d))  # fmt: skip
+        if cfg.condition_dropout:  # one learned null token per droppable source, broadcast over its tokens
+            self.null_tokens = nn.ParameterDict({e: nn.Parameter(0.02 * torch.randn(1, 1, d))
+                                                 for e in DROPPABLE if e in cfg.encoders})  # fmt: skip
         self._history: deque = deque(maxlen=max(1, cfg.action_history))  # executed actions, normalised
         self.instructions = InstructionEmbeddings()
         self.sources: dict = {}  # frozen System 2 / 3, NOT registered (not in the state dict)
@@ -391,7 +405,8 @@ class TriVLAPolicy(nn.Module):
                 with tm.section("system3"), torch.no_grad():
                     f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
             with tm.section("video_former"):
-                tokens.append(graphs.get("video_former", self.video_former)(f_static, f_wrist))
+                q_p = graphs.get("video_former", self.video_former)(f_static, f_wrist)
+                tokens.append(self._dropped(q_p, "video", batch, train))
                 masks.append(None)
         if "vlm" in cfg.encoders:
             if "Q_vl" in batch:
@@ -401,7 +416,7 @@ class TriVLAPolicy(nn.Module):
                 with tm.section("system2"), torch.no_grad():
                     q_vl = src(static, wrist, list(batch["instruction"]))
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
-            tokens.append(self.vl_proj(q_vl.to(dev).float()))
+            tokens.append(self._dropped(self.vl_proj(q_vl.to(dev).float()), "vlm", batch, train))
             masks.append(None if vl_mask is None else vl_mask.to(dev))
         if cfg.action_history:
             tokens.append(self._history_token(batch, dev))
@@ -414,6 +429,18 @@ class TriVLAPolicy(nn.Module):
         full = [torch.ones(t.shape[:2], dtype=torch.bool, device=dev) if m is None else m.bool()
                 for t, m in zip(tokens, masks)]  # fmt: skip
         return q_s, cond, torch.cat(full, dim=1)
+
+    def _dropped(self, tok: torch.Tensor, name: str, batch: dict, train: bool) -> torch.Tensor:
+        """``tok`` (B, N, D) with the samples drawn for condition dropout replaced by the null
+        token of ``name``; unchanged unless training with ``condition_dropout`` > 0. The draw is
+        the batch's ``cond_drop`` (B, len(DROPPABLE)) bool (train.step_draws, for the global batch),
+        else the policy's generator."""
+        p = self.config.condition_dropout
+        if not (train and p):
+            return tok
+        drop = batch.get("cond_drop")
+        d = drop[:, DROPPABLE.index(name)] if drop is not None else torch.rand(len(tok), generator=self.generator) < p
+        return torch.where(d.to(tok.device)[:, None, None], self.null_tokens[name].to(tok.dtype).expand_as(tok), tok)
 
     def _history_token(self, batch: dict, dev) -> torch.Tensor:
         """(B, 1, D) from past_actions (B, k, D_a) normalised and past_mask (B, k) bool."""

@@ -66,6 +66,7 @@ from trivla_min.system1.action_head import EMBODIMENT_DIMS
 from trivla_min.system1.flow import sample_tau
 from trivla_min.system1.policy import (
     CHECKPOINT_KIND,
+    DROPPABLE,
     VARIANTS,
     PolicyConfig,
     TriVLAPolicy,
@@ -289,9 +290,10 @@ class CachedWindows:
 
 def step_draws(pcfg, n: int, seed: int) -> dict:
     """The randomness of one training step for a global batch of ``n``, from one CPU generator:
-    shift offsets (n, 2 views, 2) when the image encoder augments, flow noise eps (n, H, D_a)
-    and flow times tau (n,). Drawn for the whole batch so that each data-parallel rank takes its
-    rows and W processes see the noise one process sees."""
+    shift offsets (n, 2 views, 2) when the image encoder augments, flow noise eps (n, H, D_a),
+    flow times tau (n,) and, with condition dropout, which samples drop System 3 / 2 (n, 2).
+    Drawn for the whole batch so that each data-parallel rank takes its rows and W processes see
+    the noise one process sees."""
 
     g = torch.Generator().manual_seed(seed)
     out = {}
@@ -299,6 +301,8 @@ def step_draws(pcfg, n: int, seed: int) -> dict:
         out["shift"] = torch.randint(0, 2 * pcfg.shift_augment + 1, (n, 2, 2), generator=g)
     out["noise"] = torch.randn((n, pcfg.head["chunk"], EMBODIMENT_DIMS[pcfg.embodiment][1]), generator=g)
     out["tau"] = sample_tau(n, generator=g)
+    if pcfg.condition_dropout:  # drawn last, so a run without it draws what it always drew
+        out["cond_drop"] = torch.rand((n, len(DROPPABLE)), generator=g) < pcfg.condition_dropout
     return out
 
 
