@@ -103,6 +103,19 @@ def compare_table(*names: str, results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
+def sweep_table(*names: str, results: Path = RESULTS) -> str:
+    """Training-budget sweeps (``trivla-min sweep --record``), one table each, with its command."""
+    from trivla_min.experiments import sweep
+
+    blocks = []
+    for n in names:
+        rec = load(n, results, "sweep")
+        blocks.append(
+            sweep.markdown(rec["figures"]) + f"\n- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}\n"
+        )
+    return "\n".join(blocks)
+
+
 def _video_r2(rows: list[dict], features: str, target: str, k: int) -> float:
     return next(r["r2"] for r in rows if r["features"] == features and r["target"] == target and r["k"] == k)
 
@@ -574,7 +587,7 @@ def headline(results: Path = RESULTS) -> str:
 GENERATORS = {
     # closed loop
     "eval_table": eval_table, "compare_table": compare_table, "data_efficiency": data_efficiency,
-    "scenes_table": scenes_table, "table3": table3, "headline": headline,
+    "sweep_table": sweep_table, "scenes_table": scenes_table, "table3": table3, "headline": headline,
     # chains
     "chains_table": chains_table, "chains_subtasks": chains_subtasks,
     # priors

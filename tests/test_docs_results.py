@@ -108,3 +108,24 @@ def test_presets_benchmark_record_gives_the_presets_table(tmp_path, capsys):
     fast = fp["system2"]["fast (ViT 96 x 2, layer 2)"]["fp32"]
     assert f"| fast (ViT 96 x 2, layer 2) | {fast['p50_ms']:.1f} / {fast['p90_ms']:.1f} |" in table
     capsys.readouterr()
+
+
+def test_sweep_record_renders_its_choice(tmp_path):
+    """A sweep record (trivla-min sweep --record) renders as the command's own table: each
+    budget's validation success, the paired difference to the table's budget, the choice."""
+    cell = lambda s, d=None: {
+        "success": s,
+        "ci95": [s - 0.1, s + 0.1],
+        "seeds": [1],
+        # noqa: E731
+        **({"vs_reference": {"difference": d, "ci95": [d - 0.05, d + 0.05]}} if d is not None else {}),
+    }
+    figs = {"label": "mt10_30n x0.1", "reference": 2400, "budgets": [1200, 2400, 4800], "missing": ["s3 at 4800 steps"],
+            "rows": [{"variant": "full", "chosen": 4800, "budgets": {
+                "1200": cell(0.3, -0.05), "2400": cell(0.35), "4800": cell(0.41, 0.06)}}]}  # fmt: skip
+    write_record(tmp_path / "sw.json", "sweep", figs, command="trivla-min sweep --budgets 1200,2400,4800")
+    md = rt.render("sweep_table sw", tmp_path)
+    assert "| mt10_30n x0.1: row | 1200 steps | 2400 steps (table) | 4800 steps | chosen |" in md
+    assert "| full | 0.300 (0.20-0.40) [1]; -0.050 (-0.10 to +0.00) | 0.350 (0.25-0.45) [1] |" in md
+    assert "| **4800** |" in md and "--steps 4800" in md and "Not run yet: s3 at 4800 steps." in md
+    assert "`trivla-min sweep --budgets 1200,2400,4800`" in md

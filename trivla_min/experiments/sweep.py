@@ -126,8 +126,6 @@ def choose(means: dict[int, float], reference: int) -> int:
 def table(out: Path, budgets: list[int], reference: int, variants) -> tuple[str, dict]:
     """Markdown and JSON of the sweep in ``out``: per row, each budget's validation success, the
     paired difference to ``reference`` and the chosen budget (only rows with every budget run)."""
-    head = " | ".join(f"{b} steps" + (" (table)" if b == reference else "") for b in budgets)
-    lines = [f"| row | {head} | chosen |", "|---|" + "---|" * (len(budgets) + 1)]
     rows, missing = [], []
     for v in variants:
         runs = {b: _budget_runs(out, b, v) for b in budgets}
@@ -141,17 +139,31 @@ def table(out: Path, budgets: list[int], reference: int, variants) -> tuple[str,
                 cells[b]["vs_reference"] = stats.paired_difference(runs[b][0], runs[reference][0])
         pick = choose({b: c["success"] for b, c in cells.items()}, reference)
         rows.append({"variant": v, "budgets": {str(b): c for b, c in cells.items()}, "chosen": pick})
-        lines.append(f"| {v} | " + " | ".join(_cell(cells[b]) for b in budgets) + f" | **{pick}** |")
-    for r in rows:
+    spec = out / f"steps{reference}" / "ablation.json"
+    label = read_json(spec, what="ablation record")["data_label"] if spec.is_file() else out.name
+    js = {"label": label, "reference": reference, "budgets": budgets, "rows": rows, "missing": missing}
+    return markdown(js), js
+
+
+def markdown(js: dict) -> str:
+    """The sweep table of :func:`table`'s JSON (also what ``python -m figures --docs`` renders from
+    a sweep record)."""
+    budgets, reference = js["budgets"], js["reference"]
+    head = " | ".join(f"{b} steps" + (" (table)" if b == reference else "") for b in budgets)
+    lines = [f"| {js.get('label', 'data')}: row | {head} | chosen |", "|---|" + "---|" * (len(budgets) + 1)]
+    for r in js["rows"]:
+        cells = " | ".join(_cell(r["budgets"][str(b)]) for b in budgets)
+        lines.append(f"| {r['variant']} | {cells} | **{r['chosen']}** |")
+    for r in js["rows"]:
         if r["chosen"] != reference:
             lines.append(f"\n{r['variant']}: {r['chosen']} steps beat the table's {reference} on validation scenes; "
                          f"its held-out row: `trivla-min ablation` with the same settings and --steps {r['chosen']} "
                          "in a new --out.")  # fmt: skip
-    if missing:
-        lines.append(f"\nNot run yet: {'; '.join(missing)}.")
+    if js.get("missing"):
+        lines.append(f"\nNot run yet: {'; '.join(js['missing'])}.")
     lines.append(f"\nValidation scenes (training variations no demonstration used); success (95% CI over seeds "
                  f"and scenes) [seeds]; A - {reference} steps, paired on the same scenes.")  # fmt: skip
-    return "\n".join(lines) + "\n", {"reference": reference, "budgets": budgets, "rows": rows}
+    return "\n".join(lines) + "\n"
 
 
 def _cell(c: dict) -> str:
