@@ -16,10 +16,8 @@ import json
 import sys
 from pathlib import Path
 
-from trivla_min.core.record import write_record
 from trivla_min.core.utils import atomic_write_json, read_json
-
-KEEP = ("task", "episode", "variation", "seed", "instruction", "success", "steps")
+from trivla_min.experiments.evaluate import eval_record
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,9 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     res = read_json(a.eval_dir / "results.json", what="evaluation results")
     lines = (a.eval_dir / "episodes.jsonl").read_text().splitlines()
     episodes = [json.loads(line) for line in lines if line.strip()]
-    figures = {"meta": res["meta"], **{k: res[k] for k in ("latency_ms", "overall", "per_difficulty", "per_task")},
-               "episodes": [{k: e[k] for k in KEEP} for e in episodes]}  # fmt: skip
-    write_record(a.record, "eval", figures, a.command, threads=1)
+    summary = {k: res[k] for k in res if k != "meta"}
+    eval_record(a.record, res["meta"], summary, episodes, a.command, threads=1)
     rec = read_json(a.record, what="record")
     note = f"written from {a.eval_dir} by scripts/record_eval_dir.py. {a.note}".strip()
     rec["provenance"].update(commit=a.commit, dirty=False, load_average=[a.load] * 3, date=a.date, note=note)

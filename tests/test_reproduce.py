@@ -164,7 +164,17 @@ def test_ablation_with_seeds_bootstraps_and_pairs_rows(tiny_repro, tmp_path):
             "--out", str(out), "--preset", "tiny", "--tasks", "reach,drawer-close", "--episodes-per-task", "2",
             "--max-steps", "10", "--workers", "1", "--steps", "4", "--variants", "policy_only,s3",
             "--seeds", "0,1"]  # fmt: skip
-    assert main(argv) == 0
+    rec = str(tmp_path / "results" / "eval_{variant}_s{seed}.json")
+    assert main([*argv, "--record-evals", str(tmp_path / "one.json")]) == 2  # one path for four runs
+    assert main([*argv, "--record-evals", str(tmp_path / "x_{row}.json")]) == 2  # unknown name
+    assert main([*argv, "--record-evals", rec]) == 0
+    from trivla_min.core.record import read_record
+    from trivla_min.experiments import stats
+
+    r = read_record(tmp_path / "results" / "eval_s3_s1.json", "eval")
+    assert r["provenance"]["command"].startswith("trivla-min ablation") and r["figures"]["meta"]["train_seed"] == 1
+    assert stats.load_run(tmp_path / "results" / "eval_s3_s1.json")["scenes"] == stats.load_run(
+        run_dir(out, "s3", 1) / "eval_reach-drawer-close_e2_s0_T5")["scenes"]  # fmt: skip
     rows = {r["variant"]: r for r in json.loads((out / "table4.json").read_text())["blocks"][0]["rows"]}
     assert rows["policy_only"]["seeds"] == [0, 1] and len(rows["s3"]["per_seed"]) == 2
     assert rows["s3"]["scenes_per_task"] == {"drawer-close": 2, "reach": 2}

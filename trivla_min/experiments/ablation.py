@@ -46,9 +46,9 @@ from pathlib import Path
 import torch
 
 from trivla_min.core.record import write_record
-from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, load_checkpoint, read_json
+from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, load_checkpoint, read_json, read_jsonl
 from trivla_min.experiments import stats
-from trivla_min.experiments.evaluate import evaluate, repeats_note, validation_scenes, write_results
+from trivla_min.experiments.evaluate import eval_record, evaluate, repeats_note, validation_scenes, write_results
 from trivla_min.experiments.paper import TABLE4, TABLE4_OVERHEAD
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, resolve_tasks
@@ -306,11 +306,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="evaluate on the held-out scenes (the results) or on validation scenes: training "
                         "variations no demonstration of --data used (for choosing the budget)")  # fmt: skip
     p.add_argument("--retime", action="store_true", help="measure latency again even if recorded")
+    p.add_argument("--record-evals", metavar="PATTERN",
+                   help="write each evaluation this call runs as a result record, e.g. "
+                        "results/eval25_f10_{variant}_mt10_s{seed}.json")  # fmt: skip
     args = p.parse_args(argv)
 
     def work(command: str):
         return run(args.data, args.video, args.vlm, args.out, steps=args.steps, retime=args.retime,
-                   command=command, scenes=args.scenes, **common_settings(args))  # fmt: skip
+                   command=command, scenes=args.scenes, record_evals=args.record_evals,
+                   **common_settings(args))  # fmt: skip
 
     return run_main("ablation", "ablation", work, args, argv)
 
@@ -340,19 +344,16 @@ def run(
     command: str = "",
     scenes: str = "heldout",
     condition_dropout: float = 0.0,
+    record_evals: str | None = None,
 ) -> tuple[str, dict]:
     """Train, evaluate and time every (variant, seed) of the ablation in ``out`` (what is already
-    complete is reused), then write and return its table (Markdown, JSON). Bad input: ValueError."""
+    complete is reused), then write and return its table (Markdown, JSON). ``record_evals``: a
+    record path pattern naming {variant} and {seed}, for each evaluation this call runs. Bad
+    input: ValueError."""
     data, video, vlm, out = Path(data), Path(video), Path(vlm), Path(out)
     variants, seeds = list(variants), list(seeds)
-    bad = [v for v in variants if v not in ROWS]
-    if bad or not variants:
-        raise ValueError(f"--variants: unknown {bad}; choose from {list(ROWS)}")
+    _check_input(data, variants, seeds, record_evals)
     task_list = resolve_tasks(None if tasks else suite, tasks)
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ValueError(f"--seeds must list distinct non-negative integers, got {seeds}")
-    if not (data / "index.json").is_file():
-        raise FileNotFoundError(f"--data {data}: not a dataset (index.json missing); make it with make-demos")
     torch.set_num_threads(1)
     suite = suite if not tasks else ("-".join(task_list) if len(task_list) <= 3 else f"{len(task_list)}tasks")
     overrides = {k: v for k, v in dict(steps=steps, lr=lr, batch_size=batch_size).items() if v}
@@ -366,13 +367,41 @@ def run(
     t_all = time.perf_counter()
     for v in variants:
         for k in seeds:
+            record = record_path(record_evals, v, k) if record_evals else None
             _train_eval_time(spec, out, v, k, first=k == seeds[0], tasks_flag=tasks, workers=workers,
-                             retime=retime, overrides=overrides, scenes=scene_map)  # fmt: skip
+                             retime=retime, overrides=overrides, scenes=scene_map, record=record)  # fmt: skip
     md, js = table([out])
     atomic_write_bytes(out / "table4.md", md.encode())
     atomic_write_json(out / "table4.json", js)
     print(f"wrote {out / 'table4.md'} and table4.json ({time.perf_counter() - t_all:.0f} s)")
     return md, js
+
+
+def _check_input(data: Path, variants: list[str], seeds: list[int], record_evals: str | None) -> None:
+    """Bad input refused before anything is trained (ValueError / FileNotFoundError)."""
+    bad = [v for v in variants if v not in ROWS]
+    if bad or not variants:
+        raise ValueError(f"--variants: unknown {bad}; choose from {list(ROWS)}")
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds must list distinct non-negative integers, got {seeds}")
+    if not (data / "index.json").is_file():
+        raise FileNotFoundError(f"--data {data}: not a dataset (index.json missing); make it with make-demos")
+    paths = {record_path(record_evals, v, k) for v in variants for k in seeds} if record_evals else None
+    if paths is not None and len(paths) < len(variants) * len(seeds):
+        raise ValueError(
+            f"--record-evals {record_evals!r} gives one path to several runs: name {{variant}} and {{seed}}"
+        )
+
+
+def record_path(pattern: str, variant: str, seed: int) -> Path:
+    """``--record-evals``' record path of one (variant, seed); a clear error for a bad pattern."""
+    try:
+        path = Path(pattern.format(variant=variant, seed=seed))
+    except (KeyError, IndexError, ValueError) as e:
+        raise ValueError(f"--record-evals {pattern!r}: only {{variant}} and {{seed}} can be named ({e!r})") from None
+    if path.suffix != ".json":
+        raise ValueError(f"--record-evals takes a .json path pattern, got {pattern!r}")
+    return path
 
 
 def _add_settings(spec: dict, scenes: str, data: Path, tasks: list[str], condition_dropout: float = 0.0):
@@ -409,9 +438,10 @@ def _merge_spec(out: Path, spec: dict, seeds: list[int]) -> tuple[dict, list[int
 
 
 def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_flag: str | None, workers: int,
-                     retime: bool, overrides: dict, scenes: dict | None = None) -> None:  # fmt: skip
+                     retime: bool, overrides: dict, scenes: dict | None = None,
+                     record: Path | None = None) -> None:  # fmt: skip
     """One (variant, seed): train (or load), evaluate (or load; on ``scenes``, the validation scenes,
-    when given), and on the first seed time it."""
+    when given; its result record at ``record``), and on the first seed time it."""
     run = run_dir(out, v, k)
     cfg = TrainConfig.preset(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
     print(f"\n== {v} seed {k}: train (or load) {run}", flush=True)
@@ -428,12 +458,27 @@ def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_f
     command = (f"trivla-min eval --ckpt {run} --{'tasks' if tasks_flag else 'suite'} {tasks_flag or suite} "
                f"--episodes-per-task {n} --seed {seed} --n-action-steps {t_a} --max-steps {spec['max_steps']} "
                f"--out {ev}" + (f" --scenes validation --data {spec['data']}" if val else ""))  # fmt: skip
+    fresh = not (ev / "results.json").is_file()
     res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers, command, train_seed=k,
                        scenes=scenes)  # fmt: skip
     print(f"   {v} seed {k}: success {res['overall']['mean_over_tasks']:.3f}", flush=True)
+    if record is not None:
+        _record_eval(record, ev, res, spec["command"], fresh)
     if first:
         lat = latency_or_load(run, t_a, retime=retime)
         print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
+
+
+def _record_eval(path: Path, ev: Path, res: dict, command: str, fresh: bool) -> None:
+    """The result record of an evaluation this call ran (its provenance is this call's). One made
+    before is left to scripts/record_eval_dir.py, which takes the provenance of the run that made it."""
+    if not fresh:
+        if not path.is_file():
+            print(f"   {ev} was evaluated before this call; its record: scripts/record_eval_dir.py", flush=True)
+        return
+    summary = {key: x for key, x in res.items() if key != "meta"}
+    episodes = read_jsonl(ev / "episodes.jsonl")
+    print(f"   recorded {eval_record(path, res['meta'], summary, episodes, command, threads=1)}", flush=True)
 
 
 if __name__ == "__main__":

@@ -592,10 +592,18 @@ def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: lis
     md = write_results(out, summary, episodes, meta)
     print(md)
     if args.record:
-        keep = ("task", "episode", "variation", "seed", "instruction", "success", "steps")
-        figures = {"meta": meta, **summary, "episodes": [{k: e[k] for k in keep} for e in episodes]}
         threads = 1 if args.workers > 1 else None  # each worker process runs one torch thread
-        print(f"recorded {write_record(args.record, 'eval', figures, command, threads=threads)}")
+        print(f"recorded {eval_record(args.record, meta, summary, episodes, command, threads=threads)}")
+
+
+RECORD_KEYS = ("task", "episode", "variation", "seed", "instruction", "success", "steps")  # per episode
+
+
+def eval_record(path: str | Path, meta: dict, summary: dict, episodes: list[dict], command: str,
+                threads: int | None = None) -> Path:  # fmt: skip
+    """The result record of one evaluation (``--record``): its meta, summary and every episode."""
+    figures = {"meta": meta, **summary, "episodes": [{k: e[k] for k in RECORD_KEYS} for e in episodes]}
+    return write_record(path, "eval", figures, command, threads=threads)
 
 
 if __name__ == "__main__":
