@@ -79,9 +79,9 @@ class ReproPreset(Presets):
         "quick": dict(name="quick", tasks="button-press-topdown,window-open,drawer-open", episodes_per_task=10,
                       vlm_steps=60, video_ae_steps=100, video_unet_steps=150, policy_steps=300,
                       eval_episodes_per_task=10),
-        # the MT10 protocol of docs/RESULTS.md, full system only (`trivla-min ablation` adds the other
-        # two rows on the same data and runs: two more trainings and evaluations)
-        "cpu": dict(name="cpu", tasks="mt10", episodes_per_task=30, variants=("s2s3",)),
+        # the MT10 protocol of docs/RESULTS.md, the paper's full system only (`trivla-min ablation` adds the
+        # other rows on the same data and runs: one more training and evaluation each)
+        "cpu": dict(name="cpu", tasks="mt10", episodes_per_task=30, variants=("full",)),
         # seconds, meaningless numbers: checks the pipeline (tests, a first look at the outputs)
         "tiny": dict(name="tiny", tasks="reach,drawer-close", episodes_per_task=3, vlm_preset="tiny",
                      video_preset="tiny", policy_preset="tiny", vlm_steps=3, video_ae_steps=4, video_unet_steps=4,
