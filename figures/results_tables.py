@@ -511,6 +511,8 @@ HEADLINE = [
     ("MT10, 25 held-out scenes per task, paired: the paper's full system (no CNN; corpus-pretrained "
      "System 2/3) vs policy only, one seed each", "compare", ("compare25_full_vs_policy_only",),
      "full system better (**not reproduced**); our goal >= 0.80 (**missed**)"),
+    ("MT10, all demonstrations, paired: + System 3 (corpus-pretrained) vs policy only, one seed each",
+     "compare", ("compare25_s3_vs_policy_only",), "System 3 adds success (**not reproduced**: it loses)"),
     ("MT10 at 10% of the demonstrations, 25 scenes per task, paired: + System 3 vs policy only, three "
      "training seeds per row", "compare", ("compare25_f10_s3_vs_policy_only_3seeds",),
      "each added system keeps or adds success (**not reproduced**: System 3 loses)"),
