@@ -36,7 +36,7 @@ ROWS = {
     ("full", 1.0): ["eval25_policy_full_mt10"],
     ("policy_only", 0.1): [f"eval25_f10_policy_only_mt10_s{k}" for k in (0, 1, 2)],
     ("s3", 0.1): [f"eval25_f10_s3_mt10_s{k}" for k in (0, 1, 2)],
-    ("s2s3", 0.1): [f"eval25_f10_s2s3_mt10_s{k}" for k in (0, 1)],
+    ("s2s3", 0.1): [f"eval25_f10_s2s3_mt10_s{k}" for k in (0, 1, 2)],
     ("full", 0.1): [f"eval25_f10_full_mt10_s{k}" for k in (0, 1, 2)],
 }
 

@@ -516,8 +516,9 @@ HEADLINE = [
     ("MT10 at 10% of the demonstrations, 25 scenes per task, paired: + System 3 vs policy only, three "
      "training seeds per row", "compare", ("compare25_f10_s3_vs_policy_only_3seeds",),
      "each added system keeps or adds success (**not reproduced**: System 3 loses)"),
-    ("MT10 at 10%, paired: + System 2 and 3 (two training seeds) vs + System 3 (three)", "compare",
-     ("compare25_f10_s2s3_vs_s3_seeds",), "System 2 adds success (**not reproduced**: it loses, on both seeds)"),
+    ("MT10 at 10%, paired: + System 2 and 3 vs + System 3, three training seeds per row", "compare",
+     ("compare25_f10_s2s3_vs_s3_seeds",),
+     "System 2 adds success (**not reproduced**: it loses; on one seed of three within noise)"),
     ("MT10 at 10%, paired: the paper's full system vs policy only, three training seeds per row", "compare",
      ("compare25_f10_full_vs_policy_only_seeds",),
      "the full system keeps its success (**not reproduced**: it loses, on every seed)"),
