@@ -421,6 +421,16 @@ def _cell_compare(name: str, results: Path) -> str:
             f"({d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}), seeds {d['n_seeds'][0]} / {d['n_seeds'][1]}")  # fmt: skip
 
 
+def _cell_sweep(name: str, results: Path) -> str:
+    """Each row's validation success per budget and the budget chosen (a ``trivla-min sweep`` record)."""
+    f = load(name, results, "sweep")["figures"]
+    cells = []
+    for r in f["rows"]:
+        per = " / ".join(f"{r['budgets'][str(b)]['success']:.3f}" for b in f["budgets"])
+        cells.append(f"{r['variant']}: {per} at {' / '.join(map(str, f['budgets']))} steps, **{r['chosen']}** chosen")
+    return "; ".join(cells)
+
+
 def _cell_bench(name: str, results: Path) -> str:
     rows = {(r["variant"], bool(r.get("traced"))): r
             for r in load(name, results, "bench_policy")["figures"]["results"] if r.get("available")}  # fmt: skip
@@ -522,6 +532,9 @@ HEADLINE = [
     ("MT10 at 10%, paired: the paper's full system vs policy only, three training seeds per row", "compare",
      ("compare25_f10_full_vs_policy_only_seeds",),
      "the full system keeps its success (**not reproduced**: it loses, on every seed)"),
+    ("MT10 at 10%: the full system's training budget chosen on validation scenes (`trivla-min sweep`, "
+     "10 training variations per task no demonstration used, seed 1)", "sweep", ("sweep_f10_full_val",),
+     "the larger conditioning needs more steps (**not shown**: the table's 2400 is its best)"),
     ("MT10, 25 scenes per task, paired: the full system with held-out phrasings vs the canonical ones",
      "compare", ("compare25_full_heldout_vs_canonical",),
      "unseen phrasings still work (**partly**: it loses, half as much as policy only)"),
@@ -561,6 +574,7 @@ HEADLINE = [
 ]  # fmt: skip
 _CELLS = {
     "compare": _cell_compare,
+    "sweep": _cell_sweep,
     "bench": _cell_bench,
     "mt50": _cell_mt50,
     "render": _cell_render,
