@@ -535,6 +535,9 @@ HEADLINE = [
     ("MT10 at 10%: the full system's training budget chosen on validation scenes (`trivla-min sweep`, "
      "10 training variations per task no demonstration used, seed 1)", "sweep", ("sweep_f10_full_val",),
      "the larger conditioning needs more steps (**not shown**: the table's 2400 is its best)"),
+    ("MT10 at 10%, 10 validation scenes per task, paired: the full system trained with condition dropout "
+     "0.3 (System 2/3 tokens replaced by a null token at training) vs without, seed 1", "compare",
+     ("compare_val_f10_full_cd03_vs_plain",), "not in the paper (**not decidable at this size**: within noise)"),
     ("MT10, 25 scenes per task, paired: the full system with held-out phrasings vs the canonical ones",
      "compare", ("compare25_full_heldout_vs_canonical",),
      "unseen phrasings still work (**partly**: it loses, half as much as policy only)"),
