@@ -113,13 +113,11 @@ def test_presets_benchmark_record_gives_the_presets_table(tmp_path, capsys):
 def test_sweep_record_renders_its_choice(tmp_path):
     """A sweep record (trivla-min sweep --record) renders as the command's own table: each
     budget's validation success, the paired difference to the table's budget, the choice."""
-    cell = lambda s, d=None: {
-        "success": s,
-        "ci95": [s - 0.1, s + 0.1],
-        "seeds": [1],
-        # noqa: E731
-        **({"vs_reference": {"difference": d, "ci95": [d - 0.05, d + 0.05]}} if d is not None else {}),
-    }
+
+    def cell(s, d=None):
+        paired = {"vs_reference": {"difference": d, "ci95": [d - 0.05, d + 0.05]}} if d is not None else {}
+        return {"success": s, "ci95": [s - 0.1, s + 0.1], "seeds": [1], **paired}
+
     figs = {"label": "mt10_30n x0.1", "reference": 2400, "budgets": [1200, 2400, 4800], "missing": ["s3 at 4800 steps"],
             "rows": [{"variant": "full", "chosen": 4800, "budgets": {
                 "1200": cell(0.3, -0.05), "2400": cell(0.35), "4800": cell(0.41, 0.06)}}]}  # fmt: skip

@@ -356,12 +356,12 @@ def run(
     task_list = resolve_tasks(None if tasks else suite, tasks)
     torch.set_num_threads(1)
     suite = suite if not tasks else ("-".join(task_list) if len(task_list) <= 3 else f"{len(task_list)}tasks")
-    overrides = {k: v for k, v in dict(steps=steps, lr=lr, batch_size=batch_size).items() if v}
-    spec = {"data": str(data.resolve()), "data_label": (label or data.name) + (f" x{fraction:g}" if fraction else ""),
-            "video": str(video.resolve()), "vlm": str(vlm.resolve()), "variants": variants, "preset": preset,
-            "fraction": fraction, "train_overrides": overrides, "eval_seed": eval_seed, "suite": suite,
-            "tasks": task_list, "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps,
-            "max_steps": max_steps, "command": command}  # fmt: skip
+    trained = trained_settings(data, video, vlm, preset, fraction, steps, lr, batch_size, condition_dropout)
+    overrides = trained["train_overrides"]
+    spec = {**trained, "data_label": (label or data.name) + (f" x{fraction:g}" if fraction else ""),
+            "variants": variants, "eval_seed": eval_seed, "suite": suite, "tasks": task_list,
+            "episodes_per_task": episodes_per_task, "n_action_steps": n_action_steps, "max_steps": max_steps,
+            "command": command}  # fmt: skip
     scene_map = _add_settings(spec, scenes, data, task_list, condition_dropout)
     spec, seeds = _merge_spec(out, spec, seeds)
     t_all = time.perf_counter()
@@ -404,13 +404,24 @@ def record_path(pattern: str, variant: str, seed: int) -> Path:
     return path
 
 
+def trained_settings(data, video, vlm, preset: str, fraction, steps, lr, batch_size, condition_dropout) -> dict:
+    """What an ablation's policies are trained from and with, as its record (``ablation.json``)
+    holds it; ``policy_overrides`` only when set, so ablations made before read the same. A sweep
+    compares these to link an ablation's policies (trivla_min.experiments.sweep)."""
+    overrides = {k: v for k, v in dict(steps=steps, lr=lr, batch_size=batch_size).items() if v}
+    out = {"data": str(Path(data).resolve()), "video": str(Path(video).resolve()), "vlm": str(Path(vlm).resolve()),
+           "preset": preset, "fraction": fraction, "train_overrides": overrides}  # fmt: skip
+    if condition_dropout:
+        out["policy_overrides"] = {"condition_dropout": condition_dropout}
+    return out
+
+
 def _add_settings(spec: dict, scenes: str, data: Path, tasks: list[str], condition_dropout: float = 0.0):
     """The validation scenes {task: variations}, recorded in the spec (only then, so held-out
     ablations made before read the same), or None for the held-out ones; data that leave no
-    validation scene are refused here, before training. Condition dropout, when set, is
-    recorded the same way (``policy_overrides``, and in the rows' data label)."""
+    validation scene are refused here, before training. Condition dropout, when set, is named
+    in the rows' data label."""
     if condition_dropout:
-        spec["policy_overrides"] = {"condition_dropout": condition_dropout}
         spec["data_label"] += f" cd{condition_dropout:g}"
     if scenes not in ("heldout", "validation"):
         raise ValueError(f"--scenes must be heldout or validation, got {scenes!r}")

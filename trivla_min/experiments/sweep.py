@@ -84,18 +84,12 @@ def run(data: Path, video: Path, vlm: Path, out: Path, *, budgets, reference: in
 
 def _link_reused(reuse: list[Path], out_b: Path, steps: int, variants, seeds, data, video, vlm, kw: dict) -> None:
     """Link into ``out_b`` the trained policies of the ``reuse`` ablations made with this budget
-    and the sweep's other settings; a run already in ``out_b`` is left alone."""
-    want = {"data": str(Path(data).resolve()), "video": str(Path(video).resolve()), "vlm": str(Path(vlm).resolve()),
-            "preset": kw.get("preset", "cpu"), "fraction": kw.get("fraction")}  # fmt: skip
-    overrides = {k: v for k, v in dict(steps=steps, lr=kw.get("lr"), batch_size=kw.get("batch_size")).items() if v}
+    and the sweep's other training settings; a run already in ``out_b`` is left alone."""
+    want = ablation.trained_settings(data, video, vlm, kw.get("preset", "cpu"), kw.get("fraction"), steps,
+                                     kw.get("lr"), kw.get("batch_size"), kw.get("condition_dropout"))  # fmt: skip
     for r in reuse:
         spec = read_json(r / "ablation.json", what="ablation record")
-        drop = kw.get("condition_dropout")
-        if (
-            {k: spec.get(k) for k in want} != want
-            or spec.get("train_overrides") != overrides
-            or (spec.get("policy_overrides") != ({"condition_dropout": drop} if drop else None))
-        ):
+        if any(spec.get(k) != want.get(k) for k in (*want, "policy_overrides")):
             continue
         for v in variants:
             for k in seeds:
