@@ -33,6 +33,7 @@ FRACTIONS = {1.0: "100% (30 demos / task)", 0.1: "10% (3 demos / task)"}
 ROWS = {
     ("policy_only", 1.0): ["eval25_policy_only_mt10"],
     ("s3", 1.0): ["eval25_s3_mt10_s0"],
+    ("s2s3", 1.0): ["eval25_s2s3_mt10_s0"],
     ("full", 1.0): ["eval25_policy_full_mt10"],
     ("policy_only", 0.1): [f"eval25_f10_policy_only_mt10_s{k}" for k in (0, 1, 2)],
     ("s3", 0.1): [f"eval25_f10_s3_mt10_s{k}" for k in (0, 1, 2)],

@@ -421,13 +421,16 @@ def _cell_compare(name: str, results: Path) -> str:
             f"({d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}), seeds {d['n_seeds'][0]} / {d['n_seeds'][1]}")  # fmt: skip
 
 
-def _cell_sweep(name: str, results: Path) -> str:
-    """Each row's validation success per budget and the budget chosen (a ``trivla-min sweep`` record)."""
-    f = load(name, results, "sweep")["figures"]
+def _cell_sweep(*names: str, results: Path) -> str:
+    """Each row's validation success per budget and the budget chosen, over one or more
+    ``trivla-min sweep`` records (one per row when the rows were swept apart)."""
     cells = []
-    for r in f["rows"]:
-        per = " / ".join(f"{r['budgets'][str(b)]['success']:.3f}" for b in f["budgets"])
-        cells.append(f"{r['variant']}: {per} at {' / '.join(map(str, f['budgets']))} steps, **{r['chosen']}** chosen")
+    for name in names:
+        f = load(name, results, "sweep")["figures"]
+        for r in f["rows"]:
+            per = " / ".join(f"{r['budgets'][str(b)]['success']:.3f}" for b in f["budgets"])
+            steps = " / ".join(map(str, f["budgets"]))
+            cells.append(f"{r['variant']}: {per} at {steps} steps, **{r['chosen']}** chosen")
     return "; ".join(cells)
 
 
@@ -523,6 +526,8 @@ HEADLINE = [
      "full system better (**not reproduced**); our goal >= 0.80 (**missed**)"),
     ("MT10, all demonstrations, paired: + System 3 (corpus-pretrained) vs policy only, one seed each",
      "compare", ("compare25_s3_vs_policy_only",), "System 3 adds success (**not reproduced**: it loses)"),
+    ("MT10, all demonstrations, paired: + System 2 and 3 (additive) vs + System 3, one seed each", "compare",
+     ("compare25_s2s3_vs_s3",), "System 2 adds success (**not reproduced**: it loses, as at 10%)"),
     ("MT10 at 10% of the demonstrations, 25 scenes per task, paired: + System 3 vs policy only, three "
      "training seeds per row", "compare", ("compare25_f10_s3_vs_policy_only_3seeds",),
      "each added system keeps or adds success (**not reproduced**: System 3 loses)"),

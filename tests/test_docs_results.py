@@ -127,3 +127,11 @@ def test_sweep_record_renders_its_choice(tmp_path):
     assert "| full | 0.300 (0.20-0.40) [1]; -0.050 (-0.10 to +0.00) | 0.350 (0.25-0.45) [1] |" in md
     assert "| **4800** |" in md and "--steps 4800" in md and "Not run yet: s3 at 4800 steps." in md
     assert "`trivla-min sweep --budgets 1200,2400,4800`" in md
+    # rows swept by separate commands (one record each) share one headline cell
+    two = dict(figs, rows=[dict(figs["rows"][0], variant="s2s3", chosen=2400)])
+    write_record(tmp_path / "sw2.json", "sweep", two, command="trivla-min sweep --variants s2s3")
+    cell_md = rt._CELLS["sweep"]("sw", "sw2", results=tmp_path)
+    assert cell_md == (
+        "full: 0.300 / 0.350 / 0.410 at 1200 / 2400 / 4800 steps, **4800** chosen; "
+        "s2s3: 0.300 / 0.350 / 0.410 at 1200 / 2400 / 4800 steps, **2400** chosen"
+    )
