@@ -221,6 +221,17 @@ def test_sweep_chooses_a_budget_on_validation_scenes(tiny_repro, tmp_path, capsy
     assert choose({1200: 0.4, 4800: 0.4, 2400: 0.3}, 2400) == 1200
     assert main([*argv[:-4], "--budgets", "2,4", "--reference", "8"]) == 2  # reference not a budget
     assert main([*argv[:-4], "--budgets", "2,2"]) == 2
+    # the chosen budget's held-out row: an ablation linking the sweep's policies, not training them
+    from trivla_min.experiments import ablation
+
+    held = tmp_path / "held"
+    abl = [*argv[:-8], "--lr", "5e-4", "--out", str(held), "--steps", "2"]
+    assert ablation.main([*abl, "--reuse", str(tmp_path / "sweep" / "steps2")]) == 0
+    assert (held / "s3" / "seed0").resolve() == (tmp_path / "sweep" / "steps2" / "s3" / "seed0").resolve()
+    out = capsys.readouterr().out
+    assert "reusing the trained policy" in out and "training s3" not in out
+    assert (held / "s3" / "seed0" / "eval_reach-drawer-close_e1_s0_T5" / "results.json").is_file()  # held out
+    assert ablation.main([*abl, "--reuse", str(tmp_path / "nowhere")]) == 2  # not an ablation directory
 
 
 @pytest.mark.slow

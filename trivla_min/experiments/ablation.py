@@ -263,6 +263,9 @@ def add_arguments(p: argparse.ArgumentParser, out_help: str, episodes: int, epis
     p.add_argument("--condition-dropout", type=float, default=0.0,
                    help="train the System 2/3 rows with condition dropout P (PolicyConfig.condition_dropout; "
                         "not the paper's; policy_only has nothing to drop)")  # fmt: skip
+    p.add_argument("--reuse", type=Path, action="append", default=[],
+                   help="a finished ablation directory (a sweep's OUT/steps<N> is one) whose policies trained "
+                        "with the same settings are linked instead of trained again; repeatable")  # fmt: skip
     p.add_argument("--record", type=Path, help="also write the table as a result record (trivla_min.core.record)")
 
 
@@ -280,7 +283,7 @@ def common_settings(args: argparse.Namespace) -> dict:
                 fraction=args.fraction, lr=args.lr, batch_size=args.batch_size, seeds=int_list(args.seeds, "--seeds"),
                 eval_seed=args.eval_seed, suite=args.suite, tasks=args.tasks, episodes_per_task=args.episodes_per_task,
                 n_action_steps=args.n_action_steps, max_steps=args.max_steps, workers=args.workers, label=args.label,
-                condition_dropout=args.condition_dropout)  # fmt: skip
+                condition_dropout=args.condition_dropout, reuse=args.reuse)  # fmt: skip
 
 
 def run_main(name: str, kind: str, work, args: argparse.Namespace, argv: list[str] | None) -> int:
@@ -345,14 +348,16 @@ def run(
     scenes: str = "heldout",
     condition_dropout: float = 0.0,
     record_evals: str | None = None,
+    reuse=(),
 ) -> tuple[str, dict]:
     """Train, evaluate and time every (variant, seed) of the ablation in ``out`` (what is already
     complete is reused), then write and return its table (Markdown, JSON). ``record_evals``: a
-    record path pattern naming {variant} and {seed}, for each evaluation this call runs. Bad
-    input: ValueError."""
+    record path pattern naming {variant} and {seed}, for each evaluation this call runs.
+    ``reuse``: finished ablation directories whose policies trained with these settings are
+    linked into ``out`` instead of trained. Bad input: ValueError."""
     data, video, vlm, out = Path(data), Path(video), Path(vlm), Path(out)
     variants, seeds = list(variants), list(seeds)
-    _check_input(data, variants, seeds, record_evals)
+    _check_input(data, variants, seeds, record_evals, reuse)
     task_list = resolve_tasks(None if tasks else suite, tasks)
     torch.set_num_threads(1)
     suite = suite if not tasks else ("-".join(task_list) if len(task_list) <= 3 else f"{len(task_list)}tasks")
@@ -364,6 +369,7 @@ def run(
             "command": command}  # fmt: skip
     scene_map = _add_settings(spec, scenes, data, task_list, condition_dropout)
     spec, seeds = _merge_spec(out, spec, seeds)
+    link_reused(reuse, out, trained, variants, seeds)
     t_all = time.perf_counter()
     for v in variants:
         for k in seeds:
@@ -377,8 +383,11 @@ def run(
     return md, js
 
 
-def _check_input(data: Path, variants: list[str], seeds: list[int], record_evals: str | None) -> None:
+def _check_input(data: Path, variants: list[str], seeds: list[int], record_evals: str | None, reuse=()) -> None:
     """Bad input refused before anything is trained (ValueError / FileNotFoundError)."""
+    for r in map(Path, reuse):
+        if not (r / "ablation.json").is_file():
+            raise FileNotFoundError(f"--reuse {r}: not an ablation directory (ablation.json missing)")
     bad = [v for v in variants if v not in ROWS]
     if bad or not variants:
         raise ValueError(f"--variants: unknown {bad}; choose from {list(ROWS)}")
@@ -414,6 +423,24 @@ def trained_settings(data, video, vlm, preset: str, fraction, steps, lr, batch_s
     if condition_dropout:
         out["policy_overrides"] = {"condition_dropout": condition_dropout}
     return out
+
+
+def link_reused(reuse, out: Path, trained: dict, variants, seeds) -> None:
+    """Link into ``out`` the policies of the ``reuse`` ablations trained with ``trained`` (the
+    :func:`trained_settings` of this call); a run already in ``out`` is left alone, and a linked run
+    whose config differs is refused by ``train-policy`` (never overwritten)."""
+    for r in map(Path, reuse):
+        spec = read_json(r / "ablation.json", what="ablation record")
+        if any(spec.get(k) != trained.get(k) for k in (*trained, "policy_overrides")):
+            continue
+        for v in variants:
+            for k in seeds:
+                src, dst = run_dir(r, v, k), run_dir(out, v, k)
+                if (src / "model.json").is_file() and not dst.exists() and not dst.is_symlink():
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    dst.symlink_to(src.resolve(), target_is_directory=True)
+                    steps = trained["train_overrides"].get("steps", "the preset's")
+                    print(f"  reusing the trained policy {src} ({steps} steps) for {dst}", flush=True)
 
 
 def _add_settings(spec: dict, scenes: str, data: Path, tasks: list[str], condition_dropout: float = 0.0):

@@ -24,7 +24,9 @@ paired difference says whether the choice is within noise (about 10 scenes per t
 budgets (held-out evaluation, e.g. the table's own ``runs/abl/f10``): its trained policies are
 linked, not retrained, and their validation evaluations are written beside the held-out ones
 (``eval_*_val``). ``trivla-min train-policy`` refuses a linked run whose config differs, so a
-wrong link can never be overwritten. Everything is resumable: rerun the same command.
+wrong link can never be overwritten. Everything is resumable: rerun the same command. The
+other way round, ``trivla-min ablation --reuse OUT/steps<N>`` evaluates the sweep's policies of
+the chosen budget on the held-out scenes without training them again.
 """
 
 from __future__ import annotations
@@ -45,59 +47,35 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--budgets", default="1200,2400,4800", help="comma-separated training budgets (steps)")
     p.add_argument("--reference", type=int, default=2400, help="the table's own budget (one of --budgets)")
-    p.add_argument("--reuse", type=Path, action="append", default=[], help="finished ablation directory to link")
     args = p.parse_args(argv)
 
     def work(command: str):
         budgets = ablation.int_list(args.budgets, "--budgets")
         return run(args.data, args.video, args.vlm, args.out, budgets=budgets, reference=args.reference,
-                   reuse=args.reuse, command=command, **ablation.common_settings(args))  # fmt: skip
+                   command=command, **ablation.common_settings(args))  # fmt: skip
 
     return ablation.run_main("sweep", "sweep", work, args, argv)
 
 
 def run(data: Path, video: Path, vlm: Path, out: Path, *, budgets, reference: int = 2400, variants=ablation.ROWS,
-        seeds=(0,), reuse=(), command: str = "", **kw) -> tuple[str, dict]:  # fmt: skip
+        seeds=(0,), command: str = "", **kw) -> tuple[str, dict]:  # fmt: skip
     """Train and evaluate every (row, seed, budget) on validation scenes (reusing what is complete,
-    linking ``reuse``'s policies), then write and return the sweep table (Markdown, JSON).
+    linking the policies of ``kw["reuse"]``'s ablations trained at that budget), then write and
+    return the sweep table (Markdown, JSON).
     ``kw``: the other settings of :func:`trivla_min.experiments.ablation.run`. Bad input: ValueError."""
     budgets, variants, seeds, out = list(budgets), list(variants), list(seeds), Path(out)
     if not budgets or len(set(budgets)) != len(budgets) or min(budgets) < 1:
         raise ValueError(f"--budgets must list distinct positive step counts, got {budgets}")
     if reference not in budgets:
         raise ValueError(f"--reference {reference} is not one of --budgets {budgets}")
-    reuse = [Path(r) for r in reuse]
-    for r in reuse:
-        if not (r / "ablation.json").is_file():
-            raise FileNotFoundError(f"--reuse {r}: not an ablation directory (ablation.json missing)")
     for b in sorted(budgets):
         print(f"\n==== budget {b} steps: {', '.join(variants)} on validation scenes", flush=True)
-        out_b = out / f"steps{b}"
-        _link_reused(reuse, out_b, b, variants, seeds, data, video, vlm, kw)
-        ablation.run(data, video, vlm, out_b, variants=variants, seeds=seeds, steps=b, scenes="validation",
-                     command=command, **kw)  # fmt: skip
+        ablation.run(data, video, vlm, out / f"steps{b}", variants=variants, seeds=seeds, steps=b,
+                     scenes="validation", command=command, **kw)  # fmt: skip
     md, js = table(out, sorted(budgets), reference, variants)
     atomic_write_bytes(out / "sweep.md", md.encode())
     atomic_write_json(out / "sweep.json", js)
     return md, js
-
-
-def _link_reused(reuse: list[Path], out_b: Path, steps: int, variants, seeds, data, video, vlm, kw: dict) -> None:
-    """Link into ``out_b`` the trained policies of the ``reuse`` ablations made with this budget
-    and the sweep's other training settings; a run already in ``out_b`` is left alone."""
-    want = ablation.trained_settings(data, video, vlm, kw.get("preset", "cpu"), kw.get("fraction"), steps,
-                                     kw.get("lr"), kw.get("batch_size"), kw.get("condition_dropout"))  # fmt: skip
-    for r in reuse:
-        spec = read_json(r / "ablation.json", what="ablation record")
-        if any(spec.get(k) != want.get(k) for k in (*want, "policy_overrides")):
-            continue
-        for v in variants:
-            for k in seeds:
-                src, dst = ablation.run_dir(r, v, k), ablation.run_dir(out_b, v, k)
-                if (src / "model.json").is_file() and not dst.exists() and not dst.is_symlink():
-                    dst.parent.mkdir(parents=True, exist_ok=True)
-                    dst.symlink_to(src.resolve(), target_is_directory=True)
-                    print(f"  reusing the trained policy {src} ({steps} steps) for {dst}", flush=True)
 
 
 def _budget_runs(out: Path, b: int, v: str) -> tuple[list[dict], list[int]]:
@@ -150,9 +128,10 @@ def markdown(js: dict) -> str:
         lines.append(f"| {r['variant']} | {cells} | **{r['chosen']}** |")
     for r in js["rows"]:
         if r["chosen"] != reference:
-            lines.append(f"\n{r['variant']}: {r['chosen']} steps beat the table's {reference} on validation scenes; "
-                         f"its held-out row: `trivla-min ablation` with the same settings and --steps {r['chosen']} "
-                         "in a new --out.")  # fmt: skip
+            b = r["chosen"]
+            lines.append(f"\n{r['variant']}: {b} steps beat the table's {reference} on validation scenes; "
+                         f"its held-out row: `trivla-min ablation` with the same settings, --steps {b} "
+                         f"and --reuse OUT/steps{b} (its policies linked, not retrained) in a new --out.")  # fmt: skip
     if js.get("missing"):
         lines.append(f"\nNot run yet: {'; '.join(js['missing'])}.")
     lines.append(f"\nValidation scenes (training variations no demonstration used); success (95% CI over seeds "
