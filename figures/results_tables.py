@@ -104,15 +104,22 @@ def compare_table(*names: str, results: Path = RESULTS) -> str:
 
 
 def sweep_table(*names: str, results: Path = RESULTS) -> str:
-    """Training-budget sweeps (``trivla-min sweep --record``), one table each, with its command."""
+    """Training-budget sweeps (``trivla-min sweep --record``) with their commands; records of the
+    same data, budgets and reference (rows swept by separate commands) share one table."""
     from trivla_min.experiments import sweep
 
-    blocks = []
+    groups: dict[tuple, list] = {}
     for n in names:
         rec = load(n, results, "sweep")
-        blocks.append(
-            sweep.markdown(rec["figures"]) + f"\n- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}\n"
-        )
+        f = rec["figures"]
+        groups.setdefault((f.get("label"), tuple(f["budgets"]), f["reference"]), []).append((n, rec))
+    blocks = []
+    for members in groups.values():
+        figs = [rec["figures"] for _, rec in members]
+        joined = {**figs[0], "rows": [r for f in figs for r in f["rows"]],
+                  "missing": [m for f in figs for m in f.get("missing", [])]}  # fmt: skip
+        cmds = "".join(f"\n- `results/{n}.json`: `{current_command(rec)}`; {_machine(rec)}" for n, rec in members)
+        blocks.append(sweep.markdown(joined) + cmds + "\n")
     return "\n".join(blocks)
 
 
@@ -537,9 +544,11 @@ HEADLINE = [
     ("MT10 at 10%, paired: the paper's full system vs policy only, three training seeds per row", "compare",
      ("compare25_f10_full_vs_policy_only_seeds",),
      "the full system keeps its success (**not reproduced**: it loses, on every seed)"),
-    ("MT10 at 10%: the full system's training budget chosen on validation scenes (`trivla-min sweep`, "
-     "10 training variations per task no demonstration used, seed 1)", "sweep", ("sweep_f10_full_val",),
-     "the larger conditioning needs more steps (**not shown**: the table's 2400 is its best)"),
+    ("MT10 at 10%: each row's training budget chosen on validation scenes (`trivla-min sweep`, 10 training "
+     "variations per task no demonstration used, seed 1)", "sweep",
+     ("sweep_f10_policy_only_val", "sweep_f10_s2s3_val", "sweep_f10_full_val"),
+     "the larger conditioning needs more steps (**mixed**: + System 2 and 3 gains at 4800, the full system "
+     "is best at 2400; policy only's 2400 is its worst, within noise of the others)"),
     ("MT10 at 10%, 10 validation scenes per task, paired: the full system trained with condition dropout "
      "0.3 (System 2/3 tokens replaced by a null token at training) vs without, seed 1", "compare",
      ("compare_val_f10_full_cd03_vs_plain",), "not in the paper (**not decidable at this size**: within noise)"),

@@ -130,6 +130,9 @@ def test_sweep_record_renders_its_choice(tmp_path):
     # rows swept by separate commands (one record each) share one headline cell
     two = dict(figs, rows=[dict(figs["rows"][0], variant="s2s3", chosen=2400)])
     write_record(tmp_path / "sw2.json", "sweep", two, command="trivla-min sweep --variants s2s3")
+    both = rt.render("sweep_table sw sw2", tmp_path)
+    assert both.count("| mt10_30n x0.1: row |") == 1 and "| s2s3 | 0.300" in both and "| full | 0.300" in both
+    assert "`trivla-min sweep --variants s2s3`" in both and "`trivla-min sweep --budgets 1200,2400,4800`" in both
     cell_md = rt._CELLS["sweep"]("sw", "sw2", results=tmp_path)
     assert cell_md == (
         "full: 0.300 / 0.350 / 0.410 at 1200 / 2400 / 4800 steps, **4800** chosen; "

@@ -17,7 +17,11 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "make_snapshots.py"
 FIXTURE = ROOT / "tests" / "fixtures" / "snapshots.npz"
-RTOL, ATOL = 1e-5, 1e-6  # floats; integer and bool arrays must be equal
+# Floats within RTOL / ATOL, integer and bool arrays equal. The tolerance covers the float
+# differences between processors (the same commit on Intel Xeon and AMD EPYC differed by up to
+# 1.8e-6 absolute in MiniLM's Q_vl, values of 0.02-0.7: vector paths of different widths sum in
+# another order); a change to the code moves these numbers by orders of magnitude more.
+RTOL, ATOL = 1e-4, 1e-5
 
 
 def _script():
