@@ -1,5 +1,6 @@
 """The data-efficiency rows of the paper's Table 4 on MT10: success with all demonstrations and
-with 10% of them, per variant, from evaluation records in ``results/`` alone.
+with 10% of them, per variant, and at 10% with each row at its own training budget (the one
+``trivla-min sweep`` chose on validation scenes), from evaluation records in ``results/`` alone.
 
     python figures/data_efficiency.py [--results results] [--out figures/out/data_efficiency]
 
@@ -27,18 +28,30 @@ from trivla_min.experiments import stats
 
 ROOT = Path(__file__).resolve().parent.parent
 LABELS = {"policy_only": "policy only (S1)", "s3": "S1 + S3", "s2s3": "S1 + S2 + S3", "full": "full system (no CNN)"}
-FRACTIONS = {1.0: "100% (30 demos / task)", 0.1: "10% (3 demos / task)"}
-# (variant, fraction of the demonstrations) -> evaluation records, one per training seed; all on
-# data/mt10_30n, 2400 steps, lr 5e-4, System 2/3 the shipped corpus-pretrained ones
+GROUPS = {
+    "100%": "100% (30 demos / task)",
+    "10%": "10% (3 demos / task)",
+    "10% chosen": "10%, each row's budget\nchosen on validation",
+}
+SEEDS = (0, 1, 2)
+# (variant, group) -> evaluation records, one per training seed; all on data/mt10_30n, lr 5e-4,
+# System 2/3 the shipped corpus-pretrained ones; 2400 steps except in "10% chosen", where each row
+# has the budget its sweep chose (results/sweep_f10_*_val.json: policy only 1200, s2s3 4800;
+# + System 3 and the full system 2400, so their cells are their 10% cells); records not made yet
+# are reported as not run
 ROWS = {
-    ("policy_only", 1.0): ["eval25_policy_only_mt10"],
-    ("s3", 1.0): ["eval25_s3_mt10_s0"],
-    ("s2s3", 1.0): ["eval25_s2s3_mt10_s0"],
-    ("full", 1.0): ["eval25_policy_full_mt10"],
-    ("policy_only", 0.1): [f"eval25_f10_policy_only_mt10_s{k}" for k in (0, 1, 2)],
-    ("s3", 0.1): [f"eval25_f10_s3_mt10_s{k}" for k in (0, 1, 2)],
-    ("s2s3", 0.1): [f"eval25_f10_s2s3_mt10_s{k}" for k in (0, 1, 2)],
-    ("full", 0.1): [f"eval25_f10_full_mt10_s{k}" for k in (0, 1, 2)],
+    ("policy_only", "100%"): ["eval25_policy_only_mt10"],
+    ("s3", "100%"): ["eval25_s3_mt10_s0"],
+    ("s2s3", "100%"): ["eval25_s2s3_mt10_s0"],
+    ("full", "100%"): ["eval25_policy_full_mt10"],
+    ("policy_only", "10%"): [f"eval25_f10_policy_only_mt10_s{k}" for k in SEEDS],
+    ("s3", "10%"): [f"eval25_f10_s3_mt10_s{k}" for k in SEEDS],
+    ("s2s3", "10%"): [f"eval25_f10_s2s3_mt10_s{k}" for k in SEEDS],
+    ("full", "10%"): [f"eval25_f10_full_mt10_s{k}" for k in SEEDS],
+    ("policy_only", "10% chosen"): [f"eval25_f10_s1200_policy_only_mt10_s{k}" for k in SEEDS],
+    ("s3", "10% chosen"): [f"eval25_f10_s3_mt10_s{k}" for k in SEEDS],
+    ("s2s3", "10% chosen"): [f"eval25_f10_s4800_s2s3_mt10_s{k}" for k in SEEDS],
+    ("full", "10% chosen"): [f"eval25_f10_full_mt10_s{k}" for k in SEEDS],
 }
 
 
@@ -54,22 +67,23 @@ def cells(results: Path) -> tuple[dict, list[str]]:
 
 
 def table(c: dict) -> str:
-    lines = ["| variant | " + " | ".join(FRACTIONS.values()) + " | retention (10% / 100%) |", "|---|---|---|---|"]
+    head = [g.replace("\n", " ") for g in GROUPS.values()]
+    lines = ["| variant | " + " | ".join(head) + " | retention (10% / 100%) |", "|---" * (len(GROUPS) + 2) + "|"]
     for v, label in LABELS.items():
         row = [label]
-        for f in FRACTIONS:
-            s = c.get((v, f))
+        for g in GROUPS:
+            s = c.get((v, g))
             lo, hi = s["ci95"] if s else (0, 0)
             row.append(f"{s['success']:.3f} ({lo:.2f}-{hi:.2f}), {s['records']} seed(s)" if s else "not run")
-        full, tenth = c.get((v, 1.0)), c.get((v, 0.1))
+        full, tenth = c.get((v, "100%")), c.get((v, "10%"))
         row.append(f"{tenth['success'] / full['success']:.2f}" if full and tenth and full["success"] else "-")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 
 def draw(c: dict, out: Path) -> Path:
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    fr = list(FRACTIONS)
+    fig, ax = plt.subplots(figsize=(7.6, 3.8))
+    fr = list(GROUPS)
     x = np.arange(len(fr))
     w = 0.8 / len(LABELS)
     for i, (v, label) in enumerate(LABELS.items()):
@@ -81,10 +95,12 @@ def draw(c: dict, out: Path) -> Path:
         for xi, f in zip(xs, fr):
             if (v, f) not in c:
                 ax.text(xi, 0.02, "not run", rotation=90, ha="center", va="bottom", fontsize=7, color="0.4")
-    ax.set_xticks(x, [FRACTIONS[f] for f in fr])
+            else:
+                ax.text(xi, 0.01, f"{c[(v, f)]['records']}", ha="center", va="bottom", fontsize=7, color="white")
+    ax.set_xticks(x, [GROUPS[f] for f in fr], fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success, 250 held-out scenes (95% CI)")
-    ax.set_title("MT10: success with all and with 10% of the demonstrations", fontsize=10)
+    ax.set_title("MT10: success with all and with 10% of the demonstrations (number in a bar: seeds)", fontsize=10)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return save_figure(fig, out, dpi=120)
