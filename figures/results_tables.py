@@ -546,9 +546,9 @@ HEADLINE = [
      "the full system keeps its success (**not reproduced**: it loses, on every seed)"),
     ("MT10 at 10%: each row's training budget chosen on validation scenes (`trivla-min sweep`, 10 training "
      "variations per task no demonstration used, seed 1)", "sweep",
-     ("sweep_f10_policy_only_val", "sweep_f10_s2s3_val", "sweep_f10_full_val"),
-     "the larger conditioning needs more steps (**mixed**: + System 2 and 3 gains at 4800, the full system "
-     "is best at 2400; policy only's 2400 is its worst, 1200 +0.060 (+0.01 to +0.12))"),
+     ("sweep_f10_policy_only_val", "sweep_f10_s3_val", "sweep_f10_s2s3_val", "sweep_f10_full_val"),
+     "the larger conditioning needs more steps (**mixed**: + System 2 and 3 gains at 4800; + System 3 and the "
+     "full system are best at 2400; policy only's 2400 is its worst, 1200 +0.060 (+0.01 to +0.12))"),
     ("MT10 at 10%, 25 held-out scenes per task, paired, seed 1: + System 2 and 3 at its chosen 4800 steps vs "
      "policy only at its chosen 1200", "compare", ("compare25_f10_chosen_s2s3_vs_policy_only_s1",),
      "each row at its own budget (**not reproduced**: System 2 and 3 still lose; the full system at 2400 "
