@@ -548,11 +548,15 @@ HEADLINE = [
      "variations per task no demonstration used, seed 1)", "sweep",
      ("sweep_f10_policy_only_val", "sweep_f10_s3_val", "sweep_f10_s2s3_val", "sweep_f10_full_val"),
      "the larger conditioning needs more steps (**mixed**: + System 2 and 3 gains at 4800; + System 3 and the "
-     "full system are best at 2400; policy only's 2400 is its worst, 1200 +0.060 (+0.01 to +0.12))"),
+     "full system are best at 2400; policy only's 1200 +0.060 (+0.01 to +0.12) here, -0.001 held out over three "
+     "seeds)"),
     ("MT10 at 10%, 25 held-out scenes per task, paired, seed 1: + System 2 and 3 at its chosen 4800 steps vs "
      "policy only at its chosen 1200", "compare", ("compare25_f10_chosen_s2s3_vs_policy_only_s1",),
-     "each row at its own budget (**not reproduced**: System 2 and 3 still lose; the full system at 2400 "
-     "-0.208)"),
+     "each row at its own budget (**not reproduced**: System 2 and 3 still lose)"),
+    ("MT10 at 10%, paired, three training seeds a side: the full system at its chosen 2400 steps vs policy only "
+     "at its chosen 1200 (policy only's 1200 vs 2400: -0.001, -0.04 to +0.04)", "compare",
+     ("compare25_f10_chosen_full_vs_policy_only_seeds",),
+     "each row at its own budget (**not reproduced**: the full system loses on three seeds)"),
     ("MT10 at 10%, 10 validation scenes per task, paired: the full system trained with condition dropout "
      "0.3 (System 2/3 tokens replaced by a null token at training) vs without, seed 1", "compare",
      ("compare_val_f10_full_cd03_vs_plain",), "not in the paper (**not decidable at this size**: within noise)"),
