@@ -550,8 +550,9 @@ HEADLINE = [
      "the larger conditioning needs more steps (**mixed**: + System 2 and 3 gains at 4800; + System 3 and the "
      "full system are best at 2400; policy only's 1200 +0.060 (+0.01 to +0.12) here, -0.001 held out over three "
      "seeds)"),
-    ("MT10 at 10%, 25 held-out scenes per task, paired: + System 2 and 3 at its chosen 4800 steps (seeds 0-1) vs "
-     "policy only at its chosen 1200 (three seeds)", "compare", ("compare25_f10_chosen_s2s3_vs_policy_only_s01",),
+    ("MT10 at 10%, 25 held-out scenes per task, paired, three training seeds a side: + System 2 and 3 at its "
+     "chosen 4800 steps vs policy only at its chosen 1200", "compare",
+     ("compare25_f10_chosen_s2s3_vs_policy_only_seeds",),
      "each row at its own budget (**not reproduced**: System 2 and 3 still lose)"),
     ("MT10 at 10%, paired, three training seeds a side: the full system at its chosen 2400 steps vs policy only "
      "at its chosen 1200 (policy only's 1200 vs 2400: -0.001, -0.04 to +0.04)", "compare",
