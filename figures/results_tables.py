@@ -548,14 +548,15 @@ HEADLINE = [
      "variations per task no demonstration used, seed 1)", "sweep",
      ("sweep_f10_policy_only_val", "sweep_f10_s3_val", "sweep_f10_s2s3_val", "sweep_f10_full_val"),
      "the larger conditioning needs more steps (**mixed**: + System 2 and 3 gains at 4800; + System 3 and the "
-     "full system are best at 2400; policy only's 1200 +0.060 (+0.01 to +0.12) here, -0.001 held out over three "
-     "seeds)"),
+     "full system are best at 2400; policy only's 1200 {sweep:sweep_f10_policy_only_val:policy_only:1200} here, "
+     "{diff:compare25_f10_policy_only_s1200_vs_s2400_seeds} held out over three seeds)"),
     ("MT10 at 10%, 25 held-out scenes per task, paired, three training seeds a side: + System 2 and 3 at its "
      "chosen 4800 steps vs policy only at its chosen 1200", "compare",
      ("compare25_f10_chosen_s2s3_vs_policy_only_seeds",),
      "each row at its own budget (**not reproduced**: System 2 and 3 still lose)"),
     ("MT10 at 10%, paired, three training seeds a side: the full system at its chosen 2400 steps vs policy only "
-     "at its chosen 1200 (policy only's 1200 vs 2400: -0.001, -0.04 to +0.04)", "compare",
+     "at its chosen 1200 (policy only's 1200 vs 2400: {diff:compare25_f10_policy_only_s1200_vs_s2400_seeds})",
+     "compare",
      ("compare25_f10_chosen_full_vs_policy_only_seeds",),
      "each row at its own budget (**not reproduced**: the full system loses on three seeds)"),
     ("MT10 at 10%, 10 validation scenes per task, paired: the full system trained with condition dropout "
@@ -598,6 +599,34 @@ HEADLINE = [
      "bench", ("bench_policy_traced_amd",),
      "28 ms p50: **met** with traced inference (the same actions; docs/POLICY.md), missed eagerly"),
 ]  # fmt: skip
+_FILL = re.compile(r"\{(?P<kind>diff|sweep):(?P<args>[^}]+)\}")
+
+
+def _difference(d: dict) -> str:
+    return f"{d['difference']:+.3f} ({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"
+
+
+def fill(text: str, results: Path = RESULTS) -> str:
+    """``text`` with each number it quotes taken from its record, so that no headline text holds a
+    number copied by hand: ``{diff:NAME}`` is compare record NAME's paired difference with its
+    interval, ``{sweep:NAME:VARIANT:BUDGET}`` that sweep record's VARIANT at BUDGET against the
+    sweep's reference budget."""
+
+    def one(m: re.Match) -> str:
+        kind, args = m["kind"], m["args"].split(":")
+        if kind == "diff":
+            return _difference(load(args[0], results, "compare")["figures"]["paired"])
+        if len(args) != 3:
+            raise ValueError(f"{m[0]}: want {{sweep:NAME:VARIANT:BUDGET}}")
+        f = load(args[0], results, "sweep")["figures"]
+        rows = [r for r in f["rows"] if r["variant"] == args[1]]
+        if not rows or args[2] not in rows[0]["budgets"] or "vs_reference" not in rows[0]["budgets"][args[2]]:
+            raise ValueError(f"{m[0]}: {args[0]} has no {args[1]} at {args[2]} steps against its reference")
+        return _difference(rows[0]["budgets"][args[2]]["vs_reference"])
+
+    return _FILL.sub(one, text)
+
+
 _CELLS = {
     "compare": _cell_compare,
     "sweep": _cell_sweep,
@@ -612,18 +641,25 @@ _CELLS = {
 }  # each called with the row's record names and results=
 
 
+def quoted(text: str) -> list[str]:
+    """The record names a headline text quotes numbers from (``fill``)."""
+    return [m["args"].split(":")[0] for m in _FILL.finditer(text)]
+
+
 def headline(results: Path = RESULTS) -> str:
     """The README's results table: HEADLINE's rows whose records exist, each cell from its records."""
     lines = ["| what | ours | paper / target, verdict |", "|---|---|---|"]
     have = lambda spec: all((results / f"{n}.json").is_file() for n in spec.split("+"))  # noqa: E731
+    used = []
     for what, kind, names, paper in HEADLINE:
-        if not all(have(n) for n in names):
+        row = [*names, *quoted(what), *quoted(paper)]
+        if not all(have(n) for n in row):
             continue  # not run yet: the row appears once its records do
         cell = _CELLS[kind](*names, results=results)
-        lines.append(f"| {what} | {cell} | {paper} |")
+        lines.append(f"| {fill(what, results)} | {cell} | {fill(paper, results)} |")
+        used += [n for spec in row for n in spec.split("+")]
     lines.append("")
-    names = dict.fromkeys(n for _, _, ns, _ in HEADLINE if all(have(x) for x in ns) for x in ns for n in x.split("+"))
-    lines.append("Records: " + ", ".join(f"`results/{n}.json`" for n in names) + ".")
+    lines.append("Records: " + ", ".join(f"`results/{n}.json`" for n in dict.fromkeys(used)) + ".")
     return "\n".join(lines) + "\n"
 
 

@@ -138,3 +138,27 @@ def test_sweep_record_renders_its_choice(tmp_path):
         "full: 0.300 / 0.350 / 0.410 at 1200 / 2400 / 4800 steps, **4800** chosen; "
         "s2s3: 0.300 / 0.350 / 0.410 at 1200 / 2400 / 4800 steps, **2400** chosen"
     )
+
+
+def test_headline_texts_quote_numbers_from_records(tmp_path):
+    """A headline text's differences come from its records (``{diff:NAME}``), never typed by hand."""
+    import re
+
+    for what, _, _, paper in rt.HEADLINE:
+        for text in (what, paper):
+            typed = re.findall(r"(?<![\w.{])[+-]\d\.\d{2,}", rt._FILL.sub("", text))
+            assert not typed, f"headline text holds a hand-written difference {typed}: {text!r}; use {{diff:NAME}}"
+    paired = {"difference": -0.0123, "ci95": [-0.05, 0.031], "n_seeds": [3, 3]}
+    prov = {"command": "x", "machine": {"cpu": "c"}, "threads": 1, "load_average": [0.5], "date": "d"}
+    write_record(tmp_path / "c.json", "compare", {"paired": paired}, command="trivla-min compare ...")
+    sweep = {"budgets": [1, 2], "reference": 2,
+             "rows": [{"variant": "v", "budgets": {"1": {"vs_reference": paired}, "2": {}}}]}  # fmt: skip
+    (tmp_path / "s.json").write_text(json.dumps({"schema": SCHEMA, "kind": "sweep", "provenance": prov,
+                                                 "figures": sweep}))  # fmt: skip
+    assert rt.fill("a {diff:c} b", tmp_path) == "a -0.012 (-0.05 to +0.03) b"
+    assert rt.fill("{sweep:s:v:1}", tmp_path) == "-0.012 (-0.05 to +0.03)"
+    assert rt.quoted("x {diff:c} {sweep:s:v:1}") == ["c", "s"]
+    with pytest.raises(ValueError, match="no v at 2 steps"):
+        rt.fill("{sweep:s:v:2}", tmp_path)
+    with pytest.raises(FileNotFoundError, match="rerun its command"):
+        rt.fill("{diff:missing}", tmp_path)
