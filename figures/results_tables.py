@@ -103,6 +103,24 @@ def compare_table(*names: str, results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
+def compare_groups(*names: str, results: Path = RESULTS) -> str:
+    """Paired comparisons by Table 3's difficulty groups (``paired_by_difficulty`` of a 50-task
+    ``trivla-min compare --record``): A - B per group and over all tasks, each with its interval."""
+    lines = ["| A | B | easy | middle | hard | mean over tasks | seeds A / B |", "|---|---|---|---|---|---|---|"]
+    for n in names:
+        f = load(n, results, "compare")["figures"]
+        groups = f.get("paired_by_difficulty")
+        if not groups:
+            raise ValueError(f"{n}: no per-difficulty differences (a compare of runs over fewer than 50 tasks, "
+                             "or made before they were recorded); rerun its command")  # fmt: skip
+        cell = lambda d: f"**{d['difference']:+.3f}** ({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"  # noqa: E731
+        a, b = (", ".join(_run_label(x) for x in f[k]) for k in ("a", "b"))
+        cells = [cell(groups[g]) if g in groups else "-" for g in ("easy", "middle", "hard")]
+        d = f["paired"]
+        lines.append(f"| {a} | {b} | " + " | ".join(cells) + f" | {cell(d)} | {d['n_seeds'][0]} / {d['n_seeds'][1]} |")
+    return "\n".join(lines) + "\n"
+
+
 def sweep_table(*names: str, results: Path = RESULTS) -> str:
     """Training-budget sweeps (``trivla-min sweep --record``) with their commands; records of the
     same data, budgets and reference (rows swept by separate commands) share one table."""
@@ -665,7 +683,8 @@ def headline(results: Path = RESULTS) -> str:
 
 GENERATORS = {
     # closed loop
-    "eval_table": eval_table, "compare_table": compare_table, "data_efficiency": data_efficiency,
+    "eval_table": eval_table, "compare_table": compare_table, "compare_groups": compare_groups,
+    "data_efficiency": data_efficiency,
     "sweep_table": sweep_table, "scenes_table": scenes_table, "table3": table3, "headline": headline,
     # chains
     "chains_table": chains_table, "chains_subtasks": chains_subtasks,

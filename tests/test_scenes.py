@@ -127,3 +127,29 @@ def test_compare_command_on_eval_records(tmp_path, capsys):
     assert "A - B, paired on the same scenes: +0.250" in out
     c = read_record(tmp_path / "c.json", "compare")["figures"]
     assert c["paired"]["difference"] == pytest.approx(0.25) and c["success_a"]["success"] == 0.75
+
+
+def test_paired_difference_by_difficulty_group(tmp_path):
+    """Table 3's columns: A - B within easy / middle / hard, reported only where each group holds
+    enough tasks (50-task runs), and rendered by the docs' compare_groups table."""
+    from figures import results_tables as rt
+    from trivla_min.core.record import write_record
+    from trivla_min.sim.tasks import DIFFICULTY, MT10, MT50
+
+    rng = np.random.default_rng(1)
+    a = [_run(0, {t: (rng.random(10) < (0.9 if DIFFICULTY[t] == "easy" else 0.3)) for t in MT50})]
+    b = [_run(0, {t: (rng.random(10) < 0.3) for t in MT50})]
+    g = stats.by_difficulty(a, b, n_boot=300)
+    assert list(g) == ["easy", "middle", "hard"] and [g[k]["tasks"] for k in g] == [28, 11, 11]
+    easy = [t for t in MT50 if DIFFICULTY[t] == "easy"]
+    assert g["easy"]["difference"] == pytest.approx(stats.paired_difference(a, b, 300, tasks=easy)["difference"])
+    assert g["easy"]["ci95"][0] > 0.3 and abs(g["middle"]["difference"]) < g["easy"]["difference"]
+    assert stats.by_difficulty([_run(0, {t: [1] for t in MT10})], [_run(0, {t: [0] for t in MT10})], 100) == {}
+    figures = {"a": ["runs/a"], "b": ["runs/b"], "paired": stats.paired_difference(a, b, 300),
+               "paired_by_difficulty": g}  # fmt: skip
+    write_record(tmp_path / "c.json", "compare", figures, command="trivla-min compare ...")
+    md = rt.compare_groups("c", results=tmp_path)
+    assert f"**{g['hard']['difference']:+.3f}**" in md and md.count("\n") == 3
+    write_record(tmp_path / "m.json", "compare", {**figures, "paired_by_difficulty": {}}, command="x")
+    with pytest.raises(ValueError, match="no per-difficulty differences"):
+        rt.compare_groups("m", results=tmp_path)

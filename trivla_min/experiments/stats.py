@@ -163,6 +163,27 @@ def paired_difference(runs_a: list[dict], runs_b: list[dict], n_boot: int = N_BO
     }
 
 
+def by_difficulty(runs_a: list[dict], runs_b: list[dict], n_boot: int = N_BOOT, seed: int = 0,
+                  min_tasks: int = 5) -> dict:  # fmt: skip
+    """The paired difference within each of the paper's difficulty groups (easy / middle / hard,
+    :data:`trivla_min.sim.tasks.DIFFICULTY`) that the runs' tasks fall in: Table 3's columns, each
+    with its own interval. Empty when the tasks lie in one group or a group holds fewer than
+    ``min_tasks`` (MT10's hard group is 1 task: a group mean of one task is that task)."""
+    from trivla_min.sim.tasks import DIFFICULTY, canonical_task_name
+
+    groups: dict[str, list[str]] = {}
+    for t in sorted(runs_a[0]["scenes"]):
+        groups.setdefault(DIFFICULTY[canonical_task_name(t)], []).append(t)
+    if len(groups) < 2 or min(map(len, groups.values())) < min_tasks:
+        return {}
+    order = [g for g in ("easy", "middle", "hard") if g in groups]
+    out = {}
+    for g in order:
+        d = paired_difference(runs_a, runs_b, n_boot, seed, tasks=groups[g])
+        out[g] = {k: d[k] for k in ("difference", "ci95", "p_a_better", "n_seeds")} | {"tasks": len(groups[g])}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min compare", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="eval result directories of variant A (one per training seed)")
@@ -187,6 +208,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{d['ci95'][1]:+.3f}); A better in {d['p_a_better']:.0%} of {args.n_boot} replicates")  # fmt: skip
         for t, v in d["per_task"].items():
             print(f"  {t:<24} {v:+.2f}")
+        groups = by_difficulty(a, b, args.n_boot)
+        if groups:
+            out["paired_by_difficulty"] = groups
+            for g, x in groups.items():
+                print(f"A - B, {g} ({x['tasks']} tasks): {x['difference']:+.3f} "
+                      f"(95% CI {x['ci95'][0]:+.3f} to {x['ci95'][1]:+.3f})")  # fmt: skip
     if args.record:
         command = "trivla-min compare " + " ".join(map(str, argv if argv is not None else sys.argv[1:]))
         print(f"recorded {write_record(args.record, 'compare', out, command)}")
