@@ -15,7 +15,8 @@ only, and says so (``n_seeds``).
 A paired comparison of variants A and B evaluated on the same scenes draws the scenes once per
 replicate and applies that draw to both (so the scene-to-scene spread, most of the variance,
 cancels), while each variant's seeds are drawn on their own (their trainings are independent).
-It reports the difference A - B with its interval and the share of replicates with A > B.
+It reports the difference A - B with its interval and the share of replicates with A > B, and on
+50-task runs the same within each of the paper's difficulty groups (:func:`by_difficulty`).
 
     trivla-min compare runs/full_s{0,1,2}/eval_mt10 --vs runs/policy_only_s{0,1,2}/eval_mt10
     trivla-min compare results/eval_policy_full_mt10.json --vs results/eval_policy_only_mt10.json
