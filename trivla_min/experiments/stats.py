@@ -33,6 +33,7 @@ import numpy as np
 
 from trivla_min.core.record import read_record, write_record
 from trivla_min.core.utils import read_json
+from trivla_min.sim.tasks import DIFFICULTY, canonical_task_name
 
 N_BOOT = 4000
 
@@ -170,8 +171,6 @@ def by_difficulty(runs_a: list[dict], runs_b: list[dict], n_boot: int = N_BOOT, 
     :data:`trivla_min.sim.tasks.DIFFICULTY`) that the runs' tasks fall in: Table 3's columns, each
     with its own interval. Empty when the tasks lie in one group or a group holds fewer than
     ``min_tasks`` (MT10's hard group is 1 task: a group mean of one task is that task)."""
-    from trivla_min.sim.tasks import DIFFICULTY, canonical_task_name
-
     groups: dict[str, list[str]] = {}
     for t in sorted(runs_a[0]["scenes"]):
         groups.setdefault(DIFFICULTY[canonical_task_name(t)], []).append(t)
