@@ -40,10 +40,11 @@ SEEDS = (0, 1, 2)
 # + System 3 and the full system 2400, so their cells are their 10% cells); records not made yet
 # are reported as not run
 ROWS = {
-    ("policy_only", "100%"): ["eval25_policy_only_mt10"],
-    ("s3", "100%"): ["eval25_s3_mt10_s0"],
-    ("s2s3", "100%"): ["eval25_s2s3_mt10_s0"],
-    ("full", "100%"): ["eval25_policy_full_mt10"],
+    # seed 0 of policy only and the full system at 100% are the shipped checkpoints' evaluations
+    ("policy_only", "100%"): ["eval25_policy_only_mt10", *(f"eval25_policy_only_mt10_s{k}" for k in SEEDS[1:])],
+    ("s3", "100%"): [f"eval25_s3_mt10_s{k}" for k in SEEDS],
+    ("s2s3", "100%"): [f"eval25_s2s3_mt10_s{k}" for k in SEEDS],
+    ("full", "100%"): ["eval25_policy_full_mt10", *(f"eval25_full_mt10_s{k}" for k in SEEDS[1:])],
     ("policy_only", "10%"): [f"eval25_f10_policy_only_mt10_s{k}" for k in SEEDS],
     ("s3", "10%"): [f"eval25_f10_s3_mt10_s{k}" for k in SEEDS],
     ("s2s3", "10%"): [f"eval25_f10_s2s3_mt10_s{k}" for k in SEEDS],

@@ -68,9 +68,11 @@ def test_data_efficiency_cells_come_from_the_records(tmp_path):
     cells, missing = de.cells(tmp_path)
     assert cells, "no data-efficiency record in results/"
     key, names = next((k, v) for k, v in de.ROWS.items() if k in cells)
-    expect = stats.success([stats.load_run(tmp_path / f"{n}.json") for n in names], n_boot=2000)
+    found = [n for n in names if (tmp_path / f"{n}.json").is_file()]  # seeds not run are left out
+    expect = stats.success([stats.load_run(tmp_path / f"{n}.json") for n in found], n_boot=2000)
     assert cells[key]["success"] == expect["success"] and cells[key]["ci95"] == expect["ci95"]
-    for n in names:
+    assert cells[key]["records"] == len(found)
+    for n in found:
         (tmp_path / f"{n}.json").unlink()
     cells2, missing2 = de.cells(tmp_path)
     assert key not in cells2 and set(names) <= set(missing2)
