@@ -83,9 +83,10 @@ def eval_table(*names: str, results: Path = RESULTS) -> str:
 
 
 def _run_label(path: str) -> str:
-    """A compared run's name: a record's stem, or the run above an ``eval_*`` result directory."""
+    """A compared run's name: a record's stem (``results/eval_*.json`` included), or the run above
+    an ``eval_*`` result directory."""
     p = Path(path)
-    return str(p.parent) if p.name.startswith("eval_") else p.stem
+    return p.stem if p.suffix == ".json" else str(p.parent) if p.name.startswith("eval_") else p.name
 
 
 def compare_table(*names: str, results: Path = RESULTS) -> str:
@@ -590,6 +591,10 @@ HEADLINE = [
     ("MetaWorld's 50 tasks (Table 3), one multi-task policy of the paper's full system, 20 "
      "demonstrations per task, one seed", "mt50", ("eval_policy_full_mt50_e10_s0",),
      "TriVLA 0.714 (0.857 / 0.528 / 0.563), VPP multi-task 0.818 / 0.493 / 0.526 (**not reproduced**)"),
+    ("MetaWorld's 50 tasks, paired on the same 500 scenes: the full system vs policy only (the same 20 "
+     "demonstrations per task, steps and schedule), one seed each", "compare", ("compare_mt50_full_vs_policy_only",),
+     "the full system above the policies without priors (**not reproduced**: policy only is above it, most on "
+     "the middle and hard tasks)"),
     ("chains of five subtasks in one scene (CALVIN-style; docs/CHAINS.md): policy only without vs with "
      "the last 8 executed actions as a token, paired", "chains", ("chains_policy_only_h0", "chains_policy_only_h8"),
      "CALVIN policy only 3.68 (not the same benchmark); episodic context not in the paper's ablation"),

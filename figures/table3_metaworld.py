@@ -63,7 +63,7 @@ def draw(mine: dict, out: Path) -> Path:
     rows.append(("VPP multi-task", {g: (VPP_MULTITASK[g], None) for g in GROUPS}))
     rows += [(f"{n} (ours)", r) for n, r in mine.items()]
     cols = (*GROUPS, "mean")
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax = plt.subplots(figsize=(10, 3.6))
     x = np.arange(len(cols))
     w = 0.85 / len(rows)
     for i, (label, r) in enumerate(rows):
@@ -78,7 +78,7 @@ def draw(mine: dict, out: Path) -> Path:
     ax.set_ylabel("success")
     title = "MetaWorld, 50 tasks (paper's Table 3)"
     ax.set_title(title + ("" if mine else ": ours not run yet (no 50-task evaluation record)"), fontsize=10)
-    ax.legend(fontsize=6.5, ncol=2, loc="upper right")
+    ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: no bar hidden
     fig.tight_layout()
     return save_figure(fig, out, dpi=120)
 
