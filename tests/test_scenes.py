@@ -145,11 +145,13 @@ def test_paired_difference_by_difficulty_group(tmp_path):
     assert g["easy"]["difference"] == pytest.approx(stats.paired_difference(a, b, 300, tasks=easy)["difference"])
     assert g["easy"]["ci95"][0] > 0.3 and abs(g["middle"]["difference"]) < g["easy"]["difference"]
     assert stats.by_difficulty([_run(0, {t: [1] for t in MT10})], [_run(0, {t: [0] for t in MT10})], 100) == {}
-    figures = {"a": ["runs/a"], "b": ["runs/b"], "paired": stats.paired_difference(a, b, 300),
+    figures = {"a": ["results/eval_a_mt50.json"], "b": ["runs/b/eval_mt50_e10_s0_T5"],
+               "paired": stats.paired_difference(a, b, 300),
                "paired_by_difficulty": g}  # fmt: skip
     write_record(tmp_path / "c.json", "compare", figures, command="trivla-min compare ...")
     md = rt.compare_groups("c", results=tmp_path)
     assert f"**{g['hard']['difference']:+.3f}**" in md and md.count("\n") == 3
+    assert "| eval_a_mt50 | runs/b |" in md  # a record by its stem, an eval directory by its run
     write_record(tmp_path / "m.json", "compare", {**figures, "paired_by_difficulty": {}}, command="x")
     with pytest.raises(ValueError, match="no per-difficulty differences"):
         rt.compare_groups("m", results=tmp_path)
