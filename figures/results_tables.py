@@ -548,10 +548,12 @@ def _cell_system2(name: str, results: Path) -> str:
 # of them, written beside the numbers it reads.
 HEADLINE = [
     ("MT10, 25 held-out scenes per task, paired: the paper's full system (no CNN; corpus-pretrained "
-     "System 2/3) vs policy only, one seed each", "compare", ("compare25_full_vs_policy_only",),
+     "System 2/3) vs policy only, two training seeds each", "compare", ("compare25_full_vs_policy_only_seeds",),
      "full system better (**not reproduced**); our goal >= 0.80 (**missed**)"),
-    ("MT10, all demonstrations, paired: + System 3 (corpus-pretrained) vs policy only, one seed each",
-     "compare", ("compare25_s3_vs_policy_only",), "System 3 adds success (**not reproduced**: it loses)"),
+    ("MT10, all demonstrations, paired: + System 3 (corpus-pretrained) vs policy only, two training seeds each",
+     "compare", ("compare25_s3_vs_policy_only_seeds",),
+     "System 3 adds success (**not reproduced**: it loses on both seeds, {diff:compare25_s3_vs_policy_only} and "
+     "{diff:compare25_s3_vs_policy_only_s1})"),
     ("MT10, all demonstrations, paired: + System 2 and 3 (additive) vs + System 3, one seed each", "compare",
      ("compare25_s2s3_vs_s3",), "System 2 adds success (**not reproduced**: it loses, as at 10%)"),
     ("MT10 at 10% of the demonstrations, 25 scenes per task, paired: + System 3 vs policy only, three "
