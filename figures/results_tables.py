@@ -554,8 +554,10 @@ HEADLINE = [
      "compare", ("compare25_s3_vs_policy_only_seeds",),
      "System 3 adds success (**not reproduced**: it loses on both seeds, {diff:compare25_s3_vs_policy_only} and "
      "{diff:compare25_s3_vs_policy_only_s1})"),
-    ("MT10, all demonstrations, paired: + System 2 and 3 (additive) vs + System 3, one seed each", "compare",
-     ("compare25_s2s3_vs_s3",), "System 2 adds success (**not reproduced**: it loses, as at 10%)"),
+    ("MT10, all demonstrations, paired: + System 2 and 3 (additive) vs + System 3, two training seeds each",
+     "compare", ("compare25_s2s3_vs_s3_seeds",),
+     "System 2 adds success (**not decidable at this size**: {diff:compare25_s2s3_vs_s3} on seed 0, "
+     "{diff:compare25_s2s3_vs_s3_s1} on seed 1; at 10% it loses)"),
     ("MT10 at 10% of the demonstrations, 25 scenes per task, paired: + System 3 vs policy only, three "
      "training seeds per row", "compare", ("compare25_f10_s3_vs_policy_only_3seeds",),
      "each added system keeps or adds success (**not reproduced**: System 3 loses)"),
