@@ -89,6 +89,12 @@ def _run_label(path: str) -> str:
     return p.stem if p.suffix == ".json" else str(p.parent) if p.name.startswith("eval_") else p.name
 
 
+def _difference(d: dict, bold: bool = False) -> str:
+    """A paired difference with its interval: ``-0.012 (-0.05 to +0.03)``."""
+    v = f"{d['difference']:+.3f}"
+    return f"{f'**{v}**' if bold else v} ({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"
+
+
 def compare_table(*names: str, results: Path = RESULTS) -> str:
     """Paired comparisons (``trivla-min compare --record``): A, B, A - B with intervals."""
     lines = ["| A | B | A | B | A - B, paired on the same scenes (95% CI) | A better in | seeds A / B |",
@@ -98,8 +104,8 @@ def compare_table(*names: str, results: Path = RESULTS) -> str:
         sa, sb, d = f["success_a"], f["success_b"], f["paired"]
         a, b = (", ".join(_run_label(x) for x in f[k]) for k in ("a", "b"))
         lines.append(f"| {a} | {b} | {sa['success']:.3f} ({sa['ci95'][0]:.2f}-{sa['ci95'][1]:.2f}) | "
-                     f"{sb['success']:.3f} ({sb['ci95'][0]:.2f}-{sb['ci95'][1]:.2f}) | **{d['difference']:+.3f}** "
-                     f"({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f}) | {d['p_a_better']:.0%} of replicates | "
+                     f"{sb['success']:.3f} ({sb['ci95'][0]:.2f}-{sb['ci95'][1]:.2f}) | {_difference(d, bold=True)} | "
+                     f"{d['p_a_better']:.0%} of replicates | "
                      f"{d['n_seeds'][0]} / {d['n_seeds'][1]} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -114,11 +120,11 @@ def compare_groups(*names: str, results: Path = RESULTS) -> str:
         if not groups:
             raise ValueError(f"{n}: no per-difficulty differences (a compare of runs over fewer than 50 tasks, "
                              "or made before they were recorded); rerun its command")  # fmt: skip
-        cell = lambda d: f"**{d['difference']:+.3f}** ({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"  # noqa: E731
         a, b = (", ".join(_run_label(x) for x in f[k]) for k in ("a", "b"))
-        cells = [cell(groups[g]) if g in groups else "-" for g in ("easy", "middle", "hard")]
+        cells = [_difference(groups[g], bold=True) if g in groups else "-" for g in ("easy", "middle", "hard")]
         d = f["paired"]
-        lines.append(f"| {a} | {b} | " + " | ".join(cells) + f" | {cell(d)} | {d['n_seeds'][0]} / {d['n_seeds'][1]} |")
+        lines.append(f"| {a} | {b} | " + " | ".join(cells) + f" | {_difference(d, bold=True)} | "
+                     f"{d['n_seeds'][0]} / {d['n_seeds'][1]} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -627,10 +633,6 @@ HEADLINE = [
      "28 ms p50: **met** with traced inference (the same actions; docs/POLICY.md), missed eagerly"),
 ]  # fmt: skip
 _FILL = re.compile(r"\{(?P<kind>diff|sweep):(?P<args>[^}]+)\}")
-
-
-def _difference(d: dict) -> str:
-    return f"{d['difference']:+.3f} ({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})"
 
 
 def fill(text: str, results: Path = RESULTS) -> str:
