@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-chains": ("trivla_min.experiments.chain_eval", "5-subtask chains in one scene: CALVIN's average length"),
     "ablation": ("trivla_min.experiments.ablation", "the paper's Table 4: train, evaluate and time the three variants"),
     "sweep": ("trivla_min.experiments.sweep", "Table 4's second budget per row, chosen on validation scenes"),
+    "oracle": ("trivla_min.experiments.oracle", "bounds: System 1 on features of the TRUE future (privileged)"),
     "reproduce": ("trivla_min.experiments.reproduce", "the end-to-end mini reproduction (README's main job)"),
     "bench": ("trivla_min.bench", "benchmarks: render, system2, system3, policy"),
 }

@@ -43,7 +43,9 @@ def load_run(path: str | Path) -> dict:
     ``--record``): its training seed, and {task: {scene: mean success over that scene's episodes}}."""
     path = Path(path)
     if path.is_file() and path.name != "results.json":
-        rec = read_record(path, kind="eval")
+        rec = read_record(path)
+        if rec.get("kind") not in ("eval", "oracle"):  # an oracle record holds the same episodes (experiments.oracle)
+            raise ValueError(f"{path}: a {rec.get('kind')!r} record, expected an 'eval' or 'oracle' record")
         meta, rows, where = rec["figures"].get("meta", {}), rec["figures"].get("episodes"), str(path)
         if not isinstance(rows, list):
             raise ValueError(f"{path}: eval record without its episodes")

@@ -274,6 +274,47 @@ class MetaWorldEnv(TwoViewObservations):
         a = self._expert.get_action(self._raw_obs)
         return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
 
+    def expert_lookahead(self, offsets: tuple[int, ...]) -> dict[str, np.ndarray]:
+        """PRIVILEGED, for oracle experiments only (trivla_min.experiments.oracle): the two views
+        the scripted expert would see ``k`` steps from now, for each k in ``offsets``, as
+        {view: uint8 (len(offsets), H, W, 3)}. The simulator is saved, the expert rolled forward
+        (views rendered only at the offsets), and everything restored, so the episode goes on
+        exactly as if this had not been called. Past the step limit the last frame repeats, as
+        ``DemoWindows`` clamps a demonstration's future at its end."""
+        self._check_open()
+        if self._raw_obs is None:
+            raise RuntimeError("call reset() before expert_lookahead()")
+        if not offsets or min(offsets) < 1 or list(offsets) != sorted(set(offsets)):
+            raise ValueError(f"offsets must be increasing positive step counts, got {offsets}")
+        env = self._env
+        spec = self.SIM_STATE_SPEC | mujoco.mjtState.mjSTATE_WARMSTART  # the solver's warm start too: bit-exact
+        state = np.empty(mujoco.mj_stateSize(self.model, spec), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        warm = np.empty(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_WARMSTART), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, warm, mujoco.mjtState.mjSTATE_WARMSTART)
+        stable = None if env._last_stable_obs is None else env._last_stable_obs.copy()
+        saved = (state, self._raw_obs.copy(), self.steps, env.curr_path_length, env._prev_obs.copy(), stable,
+                 env._did_see_sim_exception)  # fmt: skip
+        views = (self.config.static_camera, self.config.wrist_camera)
+        frames: dict[str, list[np.ndarray]] = {v: [] for v in views}
+        try:
+            step, last = self.steps, None
+            for k in range(1, max(offsets) + 1):
+                if step < self.config.max_steps:
+                    self._raw_obs, *_ = env.step(self.expert_action())
+                    step, last = step + 1, None
+                if k in offsets:
+                    last = last or {v: self.render_view(v) for v in views}
+                    for v in views:
+                        frames[v].append(last[v])
+        finally:
+            state, self._raw_obs, self.steps, env.curr_path_length, env._prev_obs, env._last_stable_obs, \
+                env._did_see_sim_exception = saved  # fmt: skip
+            mujoco.mj_setState(self.model, self.data, state, spec)
+            mujoco.mj_forward(self.model, self.data)  # positions for whatever reads them before the next step
+            mujoco.mj_setState(self.model, self.data, warm, mujoco.mjtState.mjSTATE_WARMSTART)  # mj_forward moved it
+        return {name: np.stack(frames[cam]) for name, cam in zip(("static", "wrist"), views)}
+
     # -- lifetime --------------------------------------------------------------------------
 
     def _close_simulator(self) -> None:
