@@ -133,3 +133,73 @@ def run_probes(model: VideoModel, data, ks=(4, 8, 16), every: int = 3, pool: int
                 "rmse_m": float(np.sqrt(((y - pred) ** 2).sum(1).mean())), "lambda": lam,
             })  # fmt: skip
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Probes that can tell (issue 31): intervals over episodes, baselines that see what F_p sees,
+# targets a predictor can know, and a probe that reads F_p's tokens by attention as the policy does
+# ---------------------------------------------------------------------------------------------
+
+
+def bootstrap_r2(y: np.ndarray, preds: dict[str, np.ndarray], episodes: np.ndarray, n_boot: int = 1000,
+                 seed: int = 0) -> dict[str, list[float]]:  # fmt: skip
+    """95% percentile intervals of R^2 for each prediction, resampling held-out EPISODES (the
+    unit that is independent; frames of one episode are not), the same draw for every prediction,
+    plus ``"<a> - <b>"`` intervals of the paired differences of all pairs."""
+    rng = np.random.default_rng(seed)
+    ug = np.unique(episodes)
+    rows = [np.flatnonzero(episodes == g) for g in ug]
+    names = list(preds)
+    draws = {n: [] for n in names}
+    for _ in range(n_boot):
+        idx = np.concatenate([rows[i] for i in rng.integers(0, len(ug), len(ug))])
+        for n in names:
+            draws[n].append(r2(y[idx], preds[n][idx]))
+    out = {n: [float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5))] for n, v in draws.items()}
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            d = np.array(draws[a]) - np.array(draws[b])
+            out[f"{a} - {b}"] = [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
+    return out
+
+
+def attention_probe_predict(tok_tr: np.ndarray, y_tr: np.ndarray, tok_te: np.ndarray, queries: int = 4,
+                            steps: int = 400, lr: float = 3e-3, weight_decay: float = 1e-2,
+                            seed: int = 0) -> np.ndarray:  # fmt: skip
+    """A small learned reader of a token set, as the policy's Video Former reads F_p::
+
+        X' = X + P                                     X (N_tok, C) tokens, P learned positions
+        Z = softmax(Q (X' W_k)^T / sqrt(d)) X' W_v    Q (queries, d) learned
+        y_hat = W_o flatten(Z)
+
+    trained with AdamW on standardised tokens and targets (full batch of training frames, fixed
+    steps and weight decay: no selection on held-out episodes). tok_* (N, N_tok, C) -> (N_te, D_y)."""
+    g = torch.Generator().manual_seed(seed)
+    mu, sd = tok_tr.mean((0, 1)), tok_tr.std((0, 1)) + 1e-6
+    ym, ys = y_tr.mean(0), y_tr.std(0) + 1e-9
+    x = torch.as_tensor((tok_tr - mu) / sd, dtype=torch.float32)
+    xt = torch.as_tensor((tok_te - mu) / sd, dtype=torch.float32)
+    y = torch.as_tensor((y_tr - ym) / ys, dtype=torch.float32)
+    c, d = x.shape[-1], 32
+    params = {
+        "pos": torch.zeros(x.shape[1], c),
+        "q": torch.randn(queries, d, generator=g) * 0.1,
+        "k": torch.randn(c, d, generator=g) / c**0.5,
+        "v": torch.randn(c, d, generator=g) / c**0.5,
+        "o": torch.randn(queries * d, y.shape[1], generator=g) / (queries * d) ** 0.5,
+    }
+    for p in params.values():
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW(params.values(), lr=lr, weight_decay=weight_decay)
+
+    def predict(tokens: torch.Tensor) -> torch.Tensor:
+        tokens = tokens + params["pos"]
+        att = torch.softmax(params["q"] @ (tokens @ params["k"]).transpose(1, 2) / d**0.5, -1)  # (N, Q, N_tok)
+        return (att @ (tokens @ params["v"])).flatten(1) @ params["o"]
+
+    for _ in range(steps):
+        opt.zero_grad()
+        F.mse_loss(predict(x), y).backward()
+        opt.step()
+    with torch.no_grad():
+        return predict(xt).numpy().astype(np.float64) * ys + ym
