@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import PolicyConfig, RandomVideoFeatures, RandomVLM, TriVLAPolicy
+from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
+from trivla_min.system1.standins import RandomVideoFeatures, RandomVLM
 
 META = torch.device("meta")
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")

@@ -10,7 +10,8 @@ from trivla_min.core.config import as_saved
 from trivla_min.core.images import random_shift
 from trivla_min.core.utils import config_to_dict, read_jsonl, torch_threads
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import PolicyConfig, RandomVideoFeatures, RandomVLM, TriVLAPolicy, policy_from_checkpoint
+from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy, policy_from_checkpoint
+from trivla_min.system1.standins import RandomVideoFeatures, RandomVLM
 from trivla_min.system1.train import TrainConfig, build_condition_cache, train
 
 INSTR = "reach the red goal"
