@@ -59,7 +59,8 @@ from trivla_min.data.captions import CLAUSE_FACTS
 from trivla_min.data.dataset import Normalizer
 from trivla_min.experiments.evaluate import plan_episodes, run_episode
 from trivla_min.sim.env import MetaWorldEnv
-from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy, policy_from_checkpoint, source_overrides
+from trivla_min.system1.checkpoint import policy_from_checkpoint, source_overrides
+from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
 from trivla_min.system1.train import TrainConfig, step_draws
 from trivla_min.system1.train import train as train_policy
 from trivla_min.system2.train import ClauseBank, SigLIPHead, VLMTrainConfig, load_frames, siglip_loss

@@ -63,7 +63,8 @@ def test_two_gloo_processes_match_one_process(tiny_dataset, tmp_path):
     import torch.multiprocessing as mp
 
     from trivla_min.core.distributed import World
-    from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy, policy_from_checkpoint
+    from trivla_min.system1.checkpoint import policy_from_checkpoint
+    from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
     from trivla_min.system1.train import train
 
     mp.spawn(_worker, args=(2, _free_port(), str(tiny_dataset), str(tmp_path / "ddp")), nprocs=2, join=True)
@@ -94,7 +95,7 @@ def test_train_policy_command_under_torchrun(tiny_dataset, tmp_path):
     by rank 0, with the weights of the same command run as one process."""
     import subprocess
 
-    from trivla_min.system1.policy import policy_from_checkpoint
+    from trivla_min.system1.checkpoint import policy_from_checkpoint
 
     args = ["--data", str(tiny_dataset), "--preset", "tiny", "--steps", "3", "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -10,7 +10,8 @@ from trivla_min.core.config import as_saved
 from trivla_min.core.images import random_shift
 from trivla_min.core.utils import config_to_dict, read_jsonl, torch_threads
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy, policy_from_checkpoint
+from trivla_min.system1.checkpoint import policy_from_checkpoint
+from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
 from trivla_min.system1.standins import RandomVideoFeatures, RandomVLM
 from trivla_min.system1.train import TrainConfig, build_condition_cache, train
 
@@ -295,7 +296,7 @@ def test_condition_cache_pads_variable_length_q_vl(tiny_dataset, tmp_path):
 
 
 def test_source_errors_name_what_is_missing(tiny_dataset, tmp_path):
-    from trivla_min.system1.policy import load_policy_with_sources, source_identity
+    from trivla_min.system1.checkpoint import load_policy_with_sources, source_identity
     from trivla_min.system1.train import main, train_with_sources
 
     with pytest.raises(ValueError, match="pass --video RUN"):

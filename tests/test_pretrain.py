@@ -173,7 +173,7 @@ def test_shipped_policy_finds_its_shipped_sources_after_the_folder_moves(tiny_da
     import shutil
 
     from trivla_min.experiments.pretrain import VIDEO_FILES, VLM_FILES
-    from trivla_min.system1.policy import load_policy_with_sources
+    from trivla_min.system1.checkpoint import load_policy_with_sources
     from trivla_min.system1.train import TrainConfig, train_with_sources
 
     runs = _pretrain_tiny(tiny_dataset, tmp_path)
@@ -196,7 +196,7 @@ def test_shipped_policy_finds_its_shipped_sources_after_the_folder_moves(tiny_da
 def test_every_shipped_checkpoint_verifies_and_loads():
     """The repository's own checkpoints/: every file's sha256, the 40 MB limit, and each model loads."""
     from trivla_min.core.utils import repo_root
-    from trivla_min.system1.policy import load_policy_with_sources
+    from trivla_min.system1.checkpoint import load_policy_with_sources
     from trivla_min.system2.train import load_vlm
     from trivla_min.system3.train import load_video_model
 

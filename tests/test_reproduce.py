@@ -109,7 +109,7 @@ def test_policy_batches_both_views_through_system3(tiny_repro):
     import numpy as np
     import torch
 
-    from trivla_min.system1.policy import load_policy_with_sources
+    from trivla_min.system1.checkpoint import load_policy_with_sources
 
     policy = load_policy_with_sources(tiny_repro / "ablation" / "s3" / "seed0")
     video = policy.sources["video"]

@@ -8,9 +8,9 @@ import json
 import pytest
 import torch
 
+from trivla_min.core.config import VIDEO_TRAINING_KEYS
 from trivla_min.system3.train import VideoTrainConfig
 from trivla_min.system3.video import (
-    TRAINING_KEYS,
     AutoencoderConfig,
     VideoConfig,
     VideoModel,
@@ -75,7 +75,7 @@ def test_training_config_holds_the_model_config_and_reads_the_old_flat_layout():
     cfg = VideoTrainConfig.preset("fast")
     assert cfg.model == VideoConfig.preset("fast") and (cfg.ae_steps, cfg.unet_steps) == (1000, 2500)
     # before 2026-12-17 one flat dict held model and training fields (as checkpoints/system3 does)
-    flat = {**dataclasses.asdict(cfg.model), **{k: getattr(cfg, k) for k in TRAINING_KEYS}}
+    flat = {**dataclasses.asdict(cfg.model), **{k: getattr(cfg, k) for k in VIDEO_TRAINING_KEYS}}
     assert VideoConfig.from_dict(json.loads(json.dumps(flat))) == cfg.model  # training keys dropped
     back = VideoTrainConfig.from_dict(json.loads(json.dumps(flat)))
     assert back.model == cfg.model and back.ae_steps == 1000 and back.language_dropout == cfg.language_dropout

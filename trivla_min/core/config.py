@@ -4,9 +4,9 @@ Every config is a dataclass that mixes in :class:`Presets`: its named presets ar
 attribute ``PRESETS`` ({name: field values that differ from the defaults}) and
 ``Cls.preset(name, **overrides)`` builds one. Model and training settings are apart (the
 trainers' configs hold the model's config as one sub-config, never a copy of its fields); a
-config saved by an older version reads back through ``Cls.from_dict`` (its ``LEGACY`` table
-renames or drops the keys that changed). ``--set`` changes any field, nested sub-configs
-included, by name::
+config saved by an older version reads back through ``Cls.from_dict`` (:data:`LEGACY`, one table
+for every config class, renames or drops the keys that changed). ``--set`` changes any field,
+nested sub-configs included, by name::
 
     trivla-min train-policy ... --set train.ema_decay=0.995 --set policy.head.width=96
     trivla-min train-video ... --set unet_lr=2e-4 --set video.unet.feature_size=4
@@ -27,13 +27,10 @@ from typing import Any, ClassVar
 
 
 class Presets:
-    """Mixin of a config dataclass: ``PRESETS`` names field values, ``preset`` builds from them.
-
-    ``LEGACY`` maps a key that older saved configs have to its new name (or to None: dropped), so
-    that ``from_dict`` reads every config this repository has written."""
+    """Mixin of a config dataclass: ``PRESETS`` names field values, ``preset`` builds from them;
+    ``from_dict`` reads every config this repository has written (:data:`LEGACY`)."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {"default": {}}
-    LEGACY: ClassVar[dict[str, str | None]] = {}
 
     @classmethod
     def preset(cls, name: str, **overrides: Any):
@@ -69,9 +66,24 @@ def as_saved(cfg: Any) -> Any:
     return json.loads(json.dumps(cfg))
 
 
+# System 3's training settings, which configs saved before 2026-12-17 held beside the model's
+# (now trivla_min.system3.train.VideoTrainConfig); dropped when such a config is read as a model's
+VIDEO_TRAINING_KEYS = ("ae_steps", "ae_batch", "ae_lr", "unet_steps", "unet_batch", "unet_lr", "heldout_slots",
+                       "data_tasks", "data_episodes_per_task", "seed", "save_every", "language_dropout")  # fmt: skip
+
+# Config migration, in one place: per config class (by name; the names are unique in the package),
+# each key that older saved configs hold, mapped to its new name or to None (dropped), so that
+# ``from_dict`` reads every config this repository has written.
+LEGACY: dict[str, dict[str, str | None]] = {
+    "PolicyConfig": {"preset": None},  # trivla_min.system1.policy; saved before 2026-12-17: named the preset
+    "TrainConfig": {"preset": "policy_preset"},  # trivla_min.system1.train; the name before 2026-12-17
+    "VideoConfig": dict.fromkeys(VIDEO_TRAINING_KEYS),  # trivla_min.system3.video
+}
+
+
 def upgrade_keys(cls: type, d: dict) -> dict:
-    """``d`` with ``cls.LEGACY``'s renames applied and lists as tuples; unknown keys refused."""
-    legacy = getattr(cls, "LEGACY", {})
+    """``d`` with :data:`LEGACY`'s renames for ``cls`` applied and lists as tuples; unknown keys refused."""
+    legacy = LEGACY.get(cls.__name__, {})
     out = {}
     for k, v in d.items():
         k = legacy.get(k, k) if k in legacy else k

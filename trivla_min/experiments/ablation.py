@@ -52,8 +52,8 @@ from trivla_min.experiments.evaluate import eval_record, evaluate, repeats_note,
 from trivla_min.experiments.paper import TABLE4, TABLE4_OVERHEAD
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, resolve_tasks
+from trivla_min.system1.checkpoint import CHECKPOINT_KIND, load_policy_with_sources
 from trivla_min.system1.latency import time_policy
-from trivla_min.system1.policy import CHECKPOINT_KIND, load_policy_with_sources
 from trivla_min.system1.train import TrainConfig, train, train_with_sources
 
 ROWS = ("policy_only", "s3", "s2s3", "full")

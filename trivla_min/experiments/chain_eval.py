@@ -40,7 +40,7 @@ from trivla_min.core.record import write_record
 from trivla_min.core.utils import derive_seed, sha256_file, write_results_dir
 from trivla_min.sim.chain_scene import ChainEnv
 from trivla_min.sim.chain_tasks import canonical_instruction, heldout_instructions, judge, sample_chains, subtask_starts
-from trivla_min.system1.policy import load_policy_with_sources
+from trivla_min.system1.checkpoint import load_policy_with_sources
 from trivla_min.viz.chain import ChainRecorder, chain_episode_log, record_rrd
 from trivla_min.viz.viser_app import export_html
 

@@ -67,7 +67,7 @@ from trivla_min.sim.scenes import N_EVAL_SCENES, eval_scenes
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, canonical_task_name, resolve_tasks
 from trivla_min.sim.variations import TRAIN_VARIATIONS
-from trivla_min.system1.policy import CHECKPOINT_KIND, load_policy_with_sources, policy_from_checkpoint
+from trivla_min.system1.checkpoint import CHECKPOINT_KIND, load_policy_with_sources, policy_from_checkpoint
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

@@ -42,18 +42,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from trivla_min.core.checkpoints import verify_if_shipped
 from trivla_min.core.config import Presets, check_positive
-from trivla_min.core.distributed import autocast, resolve_device
+from trivla_min.core.distributed import autocast
 from trivla_min.core.images import random_shift, to_unit_range
 from trivla_min.core.text import TextEncoder
 from trivla_min.core.tracing import TracedCall
-from trivla_min.core.utils import load_checkpoint
-from trivla_min.data.dataset import Normalizer
 from trivla_min.system1.action_head import DiTActionHead, DiTConfig
-from trivla_min.system1.sources import load_source as load
-from trivla_min.system1.sources import source_identity as identity
-from trivla_min.system1.sources import source_overrides as overrides
 from trivla_min.system1.state_encoder import StateEncoder
 from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig
 
@@ -117,7 +111,6 @@ class PolicyConfig(Presets):
         "paper": dict(width=1536, cnn_channels=(64, 128, 256, 512), vl_dim=2048, head=_head_sizes("paper", chunk=10),
                       video_former=VideoFormerConfig.PRESETS["paper"]),
     }  # fmt: skip
-    LEGACY: ClassVar[dict] = {"preset": None}  # configs saved before 2026-12-17 name their preset
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -527,104 +520,11 @@ class TriVLAPolicy(nn.Module):
         return action
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoints
-# ---------------------------------------------------------------------------------------------
+def __getattr__(name: str):
+    """Checkpoint loading moved to trivla_min.system1.checkpoint; the chapters still import its
+    names from here (PEP 562: looked up on first use, so the two modules import in either order)."""
+    from trivla_min.system1 import checkpoint
 
-CHECKPOINT_KIND = "trivla-policy"
-
-
-def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
-    """Rebuild a policy (weights, config, normalisers) saved by :mod:`trivla_min.system1.train`."""
-
-    verify_if_shipped(directory)  # a folder of checkpoints/: every file against MANIFEST.json
-    state, cfg_dict, extra = load_checkpoint(directory, CHECKPOINT_KIND, name=name)
-    cfg = PolicyConfig.from_dict(cfg_dict)
-    policy = TriVLAPolicy(cfg)
-    policy.load_state_dict(state)
-    norm = extra["normalization"]
-    policy.set_normalizers(Normalizer.from_stats(norm["state"]), Normalizer.from_stats(norm["action"]))
-    policy.eval()
-    return policy
-
-
-# ---------------------------------------------------------------------------------------------
-# Frozen System 2 / 3 sources: run directories of ours or Hugging Face model directories
-# (trivla_min.system1.sources; the names stay importable from here)
-# ---------------------------------------------------------------------------------------------
-
-SOURCE_KINDS = {"video": "System 3 (trivla-min train-video)", "vlm": "System 2 (trivla-min train-vlm)"}
-
-
-def source_identity(kind: str, run_dir, options: dict | None = None) -> dict:
-    """{kind, path (resolved), config_sha256[, format, options]} of a System 2/3 source: what a
-    policy checkpoint records so that evaluation re-attaches the same frozen module."""
-
-    return identity(kind, run_dir, options)
-
-
-def load_source(kind: str, run_dir, device="cpu", dtype="float32", options: dict | None = None):
-    """The frozen module of a source directory (trivla_min.system1.sources.load_source), eval mode."""
-
-    return load(kind, run_dir, device=device, dtype=dtype, options=options)
-
-
-def source_overrides(video=None, vlm=None, image_size: int = 64) -> dict:
-    """PolicyConfig fields that must match the loaded sources: the Video Former's frames T,
-    feature_channels C and feature_size H_p of F_p (System 3), and vl_dim D_vl of Q_vl (System 2)."""
-
-    return overrides(video, vlm, image_size)
-
-
-def load_policy_with_sources(
-    run, video=None, vlm=None, name: str = "model", device="cpu", dtype="float32"
-) -> TriVLAPolicy:
-    """:func:`policy_from_checkpoint` plus the frozen System 2/3 recorded in its checkpoint
-    (``extra["sources"]``), re-attached, all on ``device``. ``video`` / ``vlm``: run or Hugging
-    Face directories that override the recorded ones (their F_p / Q_vl shapes must match the
-    policy's config); ``dtype`` bfloat16 loads Hugging Face sources in bf16."""
-    from pathlib import Path
-
-    policy = policy_from_checkpoint(run, name=name).to(resolve_device(device))
-    _, _, extra = load_checkpoint(run, CHECKPOINT_KIND, name=name)
-    recorded = extra.get("sources") or {}
-    given = {"video": video, "vlm": vlm}
-    loaded = {}
-    for kind in ("video", "vlm"):
-        if kind not in policy.config.encoders:
-            continue
-        options = None
-        if given[kind] is not None:
-            path = Path(given[kind])
-            if kind in recorded and recorded[kind]["path"] == str(path.resolve()):
-                options = recorded[kind].get("options")
-        elif kind in recorded:
-            path, options = Path(recorded[kind]["path"]), recorded[kind].get("options")
-            if not path.is_absolute():  # a shipped policy records its sources relative to itself
-                path = (Path(run) / path).resolve()
-            try:
-                now = source_identity(kind, path, options)["config_sha256"]
-            except FileNotFoundError:
-                raise FileNotFoundError(
-                    f"policy {run} was trained on {SOURCE_KINDS[kind]} from {path}, which is missing now "
-                    f"(no model.json or model config there): restore it or pass --{kind} RUN"
-                ) from None
-            if now != recorded[kind]["config_sha256"]:
-                raise ValueError(
-                    f"{SOURCE_KINDS[kind]} run {path} has changed since policy {run} was trained (config "
-                    f"{now[:12]} != recorded {recorded[kind]['config_sha256'][:12]}): pass --{kind} to override"
-                )
-        else:
-            raise ValueError(
-                f"policy {run} (variant {policy.config.variant!r}) records no {SOURCE_KINDS[kind]} run: "
-                f"pass --{kind} RUN"
-            )
-        loaded[kind] = load_source(kind, path, device=policy.device, dtype=dtype, options=options)
-    want = source_overrides(**loaded, image_size=policy.config.image_size)
-    vf = policy.config.video_former
-    for key, v in want.get("video_former", {}).items():
-        if vf[key] != v:
-            raise ValueError(f"System 3 run gives F_p with {key} = {v}, the policy's Video Former expects {vf[key]}")
-    if "vl_dim" in want and want["vl_dim"] != policy.config.vl_dim:
-        raise ValueError(f"System 2 run gives Q_vl of width {want['vl_dim']}, policy expects {policy.config.vl_dim}")
-    return policy.attach_sources(**loaded)
+    if name in checkpoint.__all__:
+        return getattr(checkpoint, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

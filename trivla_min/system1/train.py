@@ -63,19 +63,15 @@ from trivla_min.core.utils import (
 from trivla_min.data.dataset import DemoDataset, DemoWindows, WindowConfig, check_trainable
 from trivla_min.data.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.system1.action_head import EMBODIMENT_DIMS
-from trivla_min.system1.flow import sample_tau
-from trivla_min.system1.policy import (
+from trivla_min.system1.checkpoint import (
     CHECKPOINT_KIND,
-    DROPPABLE,
-    VARIANTS,
-    PolicyConfig,
-    TriVLAPolicy,
     load_source,
     policy_from_checkpoint,
     source_identity,
     source_overrides,
-    video_features,
 )
+from trivla_min.system1.flow import sample_tau
+from trivla_min.system1.policy import DROPPABLE, VARIANTS, PolicyConfig, TriVLAPolicy, video_features
 from trivla_min.system1.sources import sources_device
 
 STATE_KIND = "trivla-policy-train-state"
@@ -109,7 +105,6 @@ class TrainConfig(Presets):
         "cpu": dict(),
         "paper": dict(policy_preset="paper", steps=100_000, batch_size=256, lr=1e-4, warmup=1000, save_every=5000),
     }
-    LEGACY: ClassVar[dict] = {"preset": "policy_preset"}  # the name before 2026-12-17
 
     def __post_init__(self):
         if self.policy_preset not in PolicyConfig.PRESETS:
@@ -550,12 +545,12 @@ def train_with_sources(
     directory of ours or a Hugging Face model directory (trivla_min.system1.sources; ``source_options``
     {kind: options} e.g. {"vlm": {"select_layer": 12}}). Under torchrun, rank 0 builds the cache.
 
-    1. load the frozen modules (:func:`trivla_min.system1.policy.load_source`);
+    1. load the frozen modules (:func:`trivla_min.system1.sources.load_source`);
     2. set the Video Former's T, C, H_p and vl_dim from them (:func:`source_overrides`);
     3. build ``out/condition_cache`` once (F_p^static, F_p^wrist, Q_vl per window), or reuse it
        if complete and made from the same sources (path + config hash), data and windows;
     4. :func:`train` on the cache, recording the sources in the checkpoint's ``extra["sources"]``
-       so that :func:`trivla_min.system1.policy.load_policy_with_sources` re-attaches them."""
+       so that :func:`trivla_min.system1.checkpoint.load_policy_with_sources` re-attaches them."""
     given = {"video": video, "vlm": vlm}
     need = _frozen_runs(cfg.variant, given)
     dev = distributed.resolve_device(device)

@@ -38,7 +38,15 @@ import torch.nn.functional as F
 
 from trivla_min.core import training
 from trivla_min.core.checkpoints import verify_if_shipped
-from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
+from trivla_min.core.config import (
+    VIDEO_TRAINING_KEYS,
+    Presets,
+    apply_overrides,
+    as_saved,
+    check_positive,
+    describe,
+    parse_assignments,
+)
 from trivla_min.core.distributed import add_runtime_args, autocast, init, resolve_device, world, wrap_ddp
 from trivla_min.core.images import to_uint8
 from trivla_min.core.utils import (
@@ -58,7 +66,7 @@ from trivla_min.data.dataset import VIEWS, DemoDataset, check_trainable
 from trivla_min.data.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.system3.latency import measure
 from trivla_min.system3.probes import run_probes
-from trivla_min.system3.video import TRAINING_KEYS, VideoConfig, VideoModel, diffusion_loss, psnr
+from trivla_min.system3.video import VideoConfig, VideoModel, diffusion_loss, psnr
 
 KIND = "trivla-video"
 
@@ -118,8 +126,8 @@ class VideoTrainConfig(Presets):
         """A saved config; one saved before 2026-12-17 is flat (model and training fields in one
         dict, as the model's checkpoint config), and is split here."""
         if "video" not in d and "autoencoder" in d:
-            d = {"video": {k: v for k, v in d.items() if k not in TRAINING_KEYS},
-                 **{k: v for k, v in d.items() if k in TRAINING_KEYS}}  # fmt: skip
+            d = {"video": {k: v for k, v in d.items() if k not in VIDEO_TRAINING_KEYS},
+                 **{k: v for k, v in d.items() if k in VIDEO_TRAINING_KEYS}}  # fmt: skip
         return super().from_dict(d)
 
 

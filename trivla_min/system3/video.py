@@ -120,12 +120,6 @@ class VideoUNetConfig:
         return sum(self.widths[n - 1 - m] for m in self.feature_blocks)
 
 
-# the training settings that configs saved before 2026-12-17 held beside the model's (now in
-# trivla_min.system3.train.VideoTrainConfig); dropped when such a config is read as a model's
-TRAINING_KEYS = ("ae_steps", "ae_batch", "ae_lr", "unet_steps", "unet_batch", "unet_lr", "heldout_slots",
-                 "data_tasks", "data_episodes_per_task", "seed", "save_every", "language_dropout")  # fmt: skip
-
-
 @dataclass
 class VideoConfig(Presets):
     """The whole System 3 model: autoencoder, UNet, the video it predicts and its sampler.
@@ -163,7 +157,6 @@ class VideoConfig(Presets):
                                 head_dim=64, time_dim=1280, feature_size=16),
                       video_stride=1, sample_steps=25),
     }  # fmt: skip
-    LEGACY: ClassVar[dict] = dict.fromkeys(TRAINING_KEYS)
 
     def __post_init__(self):
         if isinstance(self.autoencoder, dict):
