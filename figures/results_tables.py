@@ -538,18 +538,23 @@ def _cell_system3(name: str, results: Path) -> str:
             f"({f['sample_steps']} steps): **{f['ratio_2views']:.1f}x**")  # fmt: skip
 
 
-def _cell_system2(name: str, results: Path) -> str:
+def _system2_layers(name: str, results: Path) -> tuple[int, int, dict[int, float]]:
+    """The shipped ``fast`` System 2's layer k, its last layer and the CPU p50 (ms) per layer."""
     rows = [r for r in load(name, results, "bench_system2")["figures"]["rows"]
             if r["preset"] == "fast" and r["dtype"] == "float32" and r["select_layer"] is not None]  # fmt: skip
     cpu = {r["select_layer"]: r["cpu_p50_ms"] for r in rows}
     from trivla_min.system2.vlm import VLMConfig
 
-    k, last = VLMConfig.preset("fast").select_layer, max(cpu)
+    return VLMConfig.preset("fast").select_layer, max(cpu), cpu
+
+
+def _cell_system2(name: str, results: Path) -> str:
+    k, last, cpu = _system2_layers(name, results)
     return (f"layer {k} of {last}: {cpu[k]:.1f} ms vs layer {last}: {cpu[last]:.1f} ms CPU p50: "
             f"**{cpu[last] / cpu[k]:.1f}x** less")  # fmt: skip
 
 
-# The README's headline rows: (what was measured, how the cell is drawn, its records, the paper's
+# docs/RESULTS.md's headline rows: (what was measured, how the cell is drawn, its records, the paper's
 # number or our target and the verdict). The cell comes from the records; the verdict is a reading
 # of them, written beside the numbers it reads.
 HEADLINE = [
@@ -676,7 +681,7 @@ def quoted(text: str) -> list[str]:
 
 
 def headline(results: Path = RESULTS) -> str:
-    """The README's results table: HEADLINE's rows whose records exist, each cell from its records."""
+    """docs/RESULTS.md's results table: HEADLINE's rows whose records exist, each cell from its records."""
     lines = ["| what | ours | paper / target, verdict |", "|---|---|---|"]
     have = lambda spec: all((results / f"{n}.json").is_file() for n in spec.split("+"))  # noqa: E731
     used = []
@@ -692,11 +697,53 @@ def headline(results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
+def findings(results: Path = RESULTS) -> str:
+    """The README's findings in plain words, every number in them from its record."""
+    from trivla_min.experiments import paper
+
+    cmp = lambda n: load(n, results, "compare")["figures"]  # noqa: E731
+    full = cmp("compare25_full_vs_policy_only_seeds")
+    f10, mt50 = cmp("compare25_f10_full_vs_policy_only_seeds"), cmp("compare_mt50_full_vs_policy_only")
+    s2_on_s3 = cmp("compare25_s2s3_vs_s3_seeds")["paired"]
+    po_ch, full_ch = (_chain_group(s, results)["avg_len"] for s in ("chains_policy_only_h0+chains_policy_only_s1",
+                                                                     "chains_full+chains_full_s1"))  # fmt: skip
+    s3 = load("bench_system3_fast_amd", results, "bench_system3")["figures"]["ratio_2views"]
+    k, last, cpu = _system2_layers("bench_system2_amd", results)
+    traced = [r for r in load("bench_policy_traced_amd", results, "bench_policy")["figures"]["results"]
+              if r.get("available") and r["variant"] == "full" and r.get("traced")][0]["chunk_p50_ms"]  # fmt: skip
+    video = load("prior_probes_full", results, "prior_probes")["figures"]["video"]["probe_mt10"]
+    fp, clean = (_video_r2(video["pretrained"], f, "hand", 8) for f in ("one_step", "clean_latent"))
+    vlm = load("prior_probes_full", results, "prior_probes")["figures"]["vlm"]["probe_mt10"]
+    scenes = sum(full["success_a"]["scenes_per_task"].values())
+    return "\n".join([
+        f"- **The paper's success claims are not reproduced at this size.** On MT10's {scenes} held-out "
+        f"scenes the paper's full system solves {full['success_a']['success']:.2f} of them and the policy alone "
+        f"{full['success_b']['success']:.2f}, a paired difference of {_difference(full['paired'])} over "
+        f"{full['paired']['n_seeds'][0]} training seeds a row; every row with System 2 or 3 is below the policy "
+        f"alone. With a tenth of the demonstrations the gap grows to {_difference(f10['paired'])}: the priors buy "
+        "no data efficiency here (the figure below).",
+        f"- **Nor on the other benchmarks.** On MetaWorld's 50 tasks (Table 3) the full system solves "
+        f"{mt50['success_a']['success']:.2f} against the paper's {paper.METAWORLD_MEAN:.2f}, and the policy alone "
+        f"{mt50['success_b']['success']:.2f} on the same scenes; on chains of five instructions in one scene "
+        f"(CALVIN-style) the full system completes {full_ch:.2f} of five on average, the policy alone {po_ch:.2f}.",
+        f"- **The mechanics are reproduced.** One forward pass of System 3 is {s3:.0f}x cheaper than sampling its "
+        f"video; System 2 stopped at layer {k} of {last} is {cpu[last] / cpu[k]:.1f}x cheaper than at its last; the "
+        f"full system's action chunk takes {traced:.1f} ms on one CPU thread with traced inference, under the "
+        f"{paper.CHUNK_TARGET_MS:.0f} ms target.",
+        "- **Why, as far as the probes tell.** System 3's one-step features predict where the hand will be no "
+        f"better than the current frame's own latent (R^2 {fp:.2f} against {clean:.2f}), so to the policy they are "
+        "more inputs to fit, not a prior. System 2's prior is real (caption retrieval "
+        f"{vlm['pretrained']['top1']:.2f} against {vlm['random_init']['top1']:.2f} untrained), yet adding it to "
+        f"System 3 changes success by {_difference(s2_on_s3)}.",
+    ]) + "\n"  # fmt: skip
+
+
 GENERATORS = {
     # closed loop
     "eval_table": eval_table, "compare_table": compare_table, "compare_groups": compare_groups,
     "data_efficiency": data_efficiency,
     "sweep_table": sweep_table, "scenes_table": scenes_table, "table3": table3, "headline": headline,
+    "findings": findings,
     # chains
     "chains_table": chains_table, "chains_subtasks": chains_subtasks,
     # priors

@@ -6,7 +6,7 @@
 #   DEVICE=cpu bash scripts/gpu_check.sh OUT   # the same steps on the CPU (how the script is tested
 #                                              # on machines without a GPU; slower, ~10 min on 2 cores)
 #
-# Needs the venv of scripts/setup.sh with a CUDA build of torch (README, "Bringing your own torch").
+# Needs the venv of scripts/setup.sh with a CUDA build of torch (docs/GPU.md, "Setup with your own torch").
 # Send OUT/gpu_check.log with a report: it holds the GPU's name, torch's CUDA version and every
 # number printed. Nothing is downloaded; no step needs real SVD or VLM weights.
 set -euo pipefail
@@ -30,7 +30,7 @@ print(f"python {platform.python_version()}, torch {torch.__version__}, CUDA buil
       f"cuDNN {torch.backends.cudnn.version() if torch.cuda.is_available() else None}")
 if dev.startswith("cuda"):
     if not torch.cuda.is_available():
-        sys.exit("error: torch sees no CUDA GPU; install a CUDA build of torch (README, 'Bringing your own torch')")
+        sys.exit("error: torch sees no CUDA GPU; install a CUDA build of torch (docs/GPU.md, 'Setup with your own torch')")
     for i in range(torch.cuda.device_count()):
         p = torch.cuda.get_device_properties(i)
         print(f"GPU {i}: {p.name}, {p.total_memory / 2**30:.1f} GiB, capability {p.major}.{p.minor}, "

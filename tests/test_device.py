@@ -255,7 +255,7 @@ def test_source_options_from_the_command_line():
 
 
 def test_train_and_eval_with_full_size_sources(tiny_dataset, hf_dirs, tmp_path):
-    """The README's GPU commands on tiny random configs: condition cache, a few training steps
+    """docs/GPU.md's GPU commands on tiny random configs: condition cache, a few training steps
     and one closed-loop episode through each full-size source, re-attached from the checkpoint."""
     import json
 

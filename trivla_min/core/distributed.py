@@ -69,7 +69,7 @@ def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
         if not torch.cuda.is_available():
             raise ValueError(
                 f"--device {name}: this torch ({torch.__version__}) sees no CUDA GPU; install a CUDA build "
-                "of torch (README, 'Bringing your own torch') or use --device cpu"
+                "of torch (docs/GPU.md, 'Setup with your own torch') or use --device cpu"
             )
         if dev.index is None:
             dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
