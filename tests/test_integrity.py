@@ -244,11 +244,46 @@ def instructions_file(content):
     return cmd
 
 
+def no_evaluation(monkeypatch) -> None:
+    """The outputs must be refused before the evaluation runs: running it fails the test."""
+    from trivla_min.experiments import evaluate as ev
+
+    def ran(*a, **k):
+        raise AssertionError("the evaluation ran before its output paths were checked")
+
+    monkeypatch.setattr(ev, "evaluate", ran)
+
+
+def record_at(where: str, *extra: str):
+    """``eval --record PATH`` where PATH is made by ``where`` from (data, run, tmp)."""
+
+    def cmd(d, r, t):
+        return evaluate(d, r, t, "--record", where.format(d=d, r=r, t=t), *extra)
+
+    return cmd
+
+
+def _manifest_copy(tmp: Path) -> None:
+    shutil.copy(Path(__file__).resolve().parent.parent / "checkpoints" / "MANIFEST.json", tmp / "MANIFEST.json")
+
+
+def _compare_record(tmp: Path) -> None:
+    from trivla_min.core.record import write_record
+
+    write_record(tmp / "cmp.json", "compare", {"paired": {}}, command="trivla-min compare A --vs B")
+
+
+def _foreign_results(tmp: Path) -> None:
+    (tmp / "other").mkdir()
+    (tmp / "other" / "results.json").write_text(json.dumps({"accuracy": 0.9, "note": "another tool's results"}))
+
+
 @dataclass
 class Case:
     id: str
     damage: str  # the table's first column
-    target: str  # what is copied and damaged: "data", "run" (finished), "partial" (train_state only), "none"
+    target: str  # what is copied and damaged: "data", "run" (finished), "partial" (train_state only), "none",
+    # "both" (a copy of the dataset and of the finished run)
     apply: Callable | None
     command: Callable  # (data, run, tmp) -> trivla-min argv
     rc: int
@@ -355,6 +390,30 @@ CASES = [
          with_flags(make_demos, "--post-success-steps", "-5"), 2, "--post-success-steps must be at least 0"),
     Case("eval-workers", "`eval --workers 0`", "run", None, lambda d, r, t: evaluate(d, r, t, workers="0"), 2,
          "--workers must be at least 1"),
+    # outputs never overwrite a file they did not create; every output path checked before the work
+    Case("record-index", "`eval --record` a dataset's `index.json`", "both", None, record_at("{d}/index.json"), 2,
+         "is not a trivla-min result record: refusing to overwrite it", patch=no_evaluation),
+    Case("record-manifest", "`eval --record` a copy of `checkpoints/MANIFEST.json`", "run", None,
+         record_at("{t}/MANIFEST.json"), 2, "is not a trivla-min result record", patch=no_evaluation,
+         extra={"setup": _manifest_copy}),
+    Case("record-model", "`eval --record` the run's own `model.json`", "run", None, record_at("{r}/model.json"), 2,
+         "is not a trivla-min result record", patch=no_evaluation),
+    Case("record-other-kind", "`eval --record` an existing `compare` record", "run", None,
+         record_at("{t}/cmp.json"), 2, "holds a 'compare' record, this command writes 'eval'", patch=no_evaluation,
+         extra={"setup": _compare_record}),
+    Case("record-dir", "`eval --record` a directory (named `*.json`)", "run", None, record_at("{t}/rec.json"), 2,
+         "is a directory", patch=no_evaluation, extra={"dir": "rec.json"}),
+    Case("record-force", "`eval --record` a JSON file that is not a record, with `--force`", "run", None,
+         record_at("{t}/notes.json", "--force"), 0, "recorded", kept=False,
+         extra={"setup": lambda t: (t / "notes.json").write_text('{"note": "not a record"}')}),
+    Case("eval-out-dataset", "a dataset as `eval --out`", "both", None,
+         lambda d, r, t: [*evaluate(d, r, t)[:-1], d], 2, "holds a trivla-min dataset (dataset.json)",
+         patch=no_evaluation),
+    Case("eval-out-foreign", "`eval --out` a directory holding another program's `results.json`", "run", None,
+         lambda d, r, t: [*evaluate(d, r, t)[:-1], f"{t}/other"], 2, "holds a results.json that is not",
+         patch=no_evaluation, extra={"setup": _foreign_results}),
+    Case("run-out-dataset", "a dataset as `train-policy --out`", "data", None, lambda d, r, t: train(d, d, t), 2,
+         "holds a trivla-min dataset (dataset.json)"),
     Case("eval-instructions-str", "`eval --instructions` file with a string instead of a list", "run", None,
          instructions_file({"reach": "reach the goal"}), 2, "must be a non-empty list of non-empty strings"),
 ]  # fmt: skip
@@ -425,9 +484,9 @@ def test_fault(case: Case, tiny_dataset, tiny_run, tmp_path, capsys, monkeypatch
     data, run = tmp_path / "data", tmp_path / "run"
     if case.target in ("run", "partial"):
         data = Path(tiny_dataset)  # intact, and the path the run was trained on (config.json records it)
-    elif case.target == "data":
+    elif case.target in ("data", "both"):
         shutil.copytree(tiny_dataset, data, ignore=shutil.ignore_patterns(LOCK_NAME))
-    if case.target in ("run", "partial"):
+    if case.target in ("run", "partial", "both"):
         shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns(LOCK_NAME))
         if case.target == "partial":
             for f in ("model.json", "model.safetensors"):
@@ -436,8 +495,10 @@ def test_fault(case: Case, tiny_dataset, tiny_run, tmp_path, capsys, monkeypatch
         (tmp_path / case.extra["file"]).write_text("not a directory\n")
     if "dir" in case.extra:
         (tmp_path / case.extra["dir"]).mkdir()
+    if "setup" in case.extra:
+        case.extra["setup"](tmp_path)
     if case.apply is not None:
-        case.apply(run if case.target in ("run", "partial") else data)
+        case.apply(run if case.target in ("run", "partial", "both") else data)
     if case.patch is not None:
         case.patch(monkeypatch)
     before = {"data": _snapshot(data), "run": _snapshot(run), "tmp": sorted(p.name for p in tmp_path.iterdir())}

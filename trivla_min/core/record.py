@@ -83,15 +83,21 @@ def provenance(command: str | None = None, threads: int | None = None) -> dict:
 
 
 def write_record(
-    path: str | os.PathLike, kind: str, figures: dict, command: str | None = None, threads: int | None = None
+    path: str | os.PathLike,
+    kind: str,
+    figures: dict,
+    command: str | None = None,
+    threads: int | None = None,
+    force: bool = False,
 ) -> Path:
-    """Write a result record atomically; returns its path."""
+    """Write a result record atomically; returns its path. An existing file there must be a
+    record of the same ``kind`` (a rerun), else it is refused unless ``force``
+    (trivla_min.core.outputs.check_record_path; commands call it before their work too)."""
+    from trivla_min.core.outputs import check_record_path
 
     if not kind or not isinstance(figures, dict):
         raise ValueError("a record needs a kind and a dict of figures")
-    path = Path(path)
-    if path.suffix != ".json":
-        raise ValueError(f"--record takes a .json path, got {path}")
+    path = check_record_path(path, kind, force=force)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(
         path, {"schema": SCHEMA, "kind": kind, "provenance": provenance(command, threads), "figures": figures}

@@ -46,6 +46,7 @@ import numpy as np
 
 from trivla_min.core.checkpoints import verify_if_shipped
 from trivla_min.core.distributed import add_runtime_args, resolve_device
+from trivla_min.core.outputs import check_output_dir, check_output_file, check_record_path, json_with
 from trivla_min.core.record import write_record
 from trivla_min.core.utils import (
     atomic_write_json,
@@ -460,6 +461,8 @@ def _eval_chains(args, argv) -> int:
 
     if args.instructions is not None and str(args.instructions) not in ("heldout",):
         raise ValueError("--suite chains takes --instructions heldout or none (its phrasings are templated)")
+    if args.record is not None:  # before the chains run
+        check_record_path(args.record, "chains", force=args.force)
     agent, render, size = chain_eval.policy_agent(args.ckpt, args.trace)
     out = args.out or default_out_dir() / f"chains_{args.ckpt.name}_s{args.seed}"
     command = "trivla-min eval " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -522,11 +525,29 @@ def _parser() -> argparse.ArgumentParser:
         help="held-out scenes (the results), or validation: training variations --data never used",
     )
     p.add_argument("--data", type=Path, help="with --scenes validation: the policy's dataset")
+    p.add_argument("--force", action="store_true", help="let --record replace a file that is not an eval record")
     p.add_argument("--trace", action="store_true",
                    help="traced inference: head, Video Former and System 2/3 as frozen TorchScript graphs "
                         "(the same actions, lower latency; docs/POLICY.md)")  # fmt: skip
     add_runtime_args(p)
     return p
+
+
+EVAL_FILES = {"results.json": json_with("meta", "overall", "per_task"), "results.md": lambda p: p.is_file(),
+              "episodes.jsonl": lambda p: p.is_file()}  # what an evaluation writes in --out  # fmt: skip
+
+
+def check_outputs(args, out: Path) -> None:
+    """Refuse, before any work, an output that would overwrite what this evaluation did not make:
+    ``--out`` (a dataset, a checkpoint, another program's results.json), ``--record`` (anything
+    but an eval record, unless --force), ``--record-rrd`` / ``--record-html`` (trivla_min.core.outputs)."""
+    check_output_dir(out, "an evaluation's results", own=EVAL_FILES)
+    if args.record is not None:
+        check_record_path(args.record, "chains" if args.suite == "chains" else "eval", force=args.force)
+    if args.record_rrd is not None:
+        check_output_file(args.record_rrd, ".rrd", "--record-rrd")
+    if args.record_html is not None:
+        check_output_file(args.record_html, ".html", "--record-html")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -545,13 +566,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--scenes validation needs --data (the dataset whose unused training variations to use)")
         scenes = validation_scenes(args.data, tasks) if args.data is not None else None
         recorders = _viewers() if (args.record_rrd or args.record_html) else None
+        name = args.suite or ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
+        out = args.out or args.ckpt / f"eval_{name}_s{args.seed}"
+        if args.out is None and verify_if_shipped(args.ckpt) is not None:  # a shipped folder stays as listed
+            out = default_out_dir() / f"eval_{args.ckpt.name}_{name}_s{args.seed}"
+        check_outputs(args, out)  # every output path, before the evaluation runs
     except (KeyError, ValueError, RuntimeError, OSError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) and e.args else e}", file=sys.stderr)
         return 2
-    name = args.suite or ("-".join(tasks) if len(tasks) <= 3 else f"{len(tasks)}tasks")
-    out = args.out or args.ckpt / f"eval_{name}_s{args.seed}"
-    if args.out is None and verify_if_shipped(args.ckpt) is not None:  # a shipped folder stays as listed
-        out = default_out_dir() / f"eval_{args.ckpt.name}_{name}_s{args.seed}"
     t0 = time.perf_counter()
     try:
         summary, episodes, log = evaluate(args.ckpt, tasks, args.episodes_per_task, args.seed, instructions,
@@ -593,17 +615,18 @@ def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: lis
     print(md)
     if args.record:
         threads = 1 if args.workers > 1 else None  # each worker process runs one torch thread
-        print(f"recorded {eval_record(args.record, meta, summary, episodes, command, threads=threads)}")
+        rec = eval_record(args.record, meta, summary, episodes, command, threads=threads, force=args.force)
+        print(f"recorded {rec}")
 
 
 RECORD_KEYS = ("task", "episode", "variation", "seed", "instruction", "success", "steps")  # per episode
 
 
 def eval_record(path: str | Path, meta: dict, summary: dict, episodes: list[dict], command: str,
-                threads: int | None = None) -> Path:  # fmt: skip
+                threads: int | None = None, force: bool = False) -> Path:  # fmt: skip
     """The result record of one evaluation (``--record``): its meta, summary and every episode."""
     figures = {"meta": meta, **summary, "episodes": [{k: e[k] for k in RECORD_KEYS} for e in episodes]}
-    return write_record(path, "eval", figures, command, threads=threads)
+    return write_record(path, "eval", figures, command, threads=threads, force=force)
 
 
 if __name__ == "__main__":

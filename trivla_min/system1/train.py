@@ -48,6 +48,7 @@ import torch
 from trivla_min.core import distributed, training
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
+from trivla_min.core.outputs import check_output_dir, json_with
 from trivla_min.core.utils import (
     DirLock,
     JsonlLogger,
@@ -354,7 +355,7 @@ def train(
     ``stop_at``: stop after that step without finishing (as a kill would; returns None).
     ``source_info``: {kind: source_identity(...)} of the frozen System 2/3 runs, saved in the
     checkpoint's ``extra["sources"]`` (see :func:`train_with_sources`)."""
-    out = Path(out)
+    out = check_run_dir(out)
     pcfg = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **(policy_overrides or {}))
     dev = distributed.resolve_device(device)
     distributed.resolve_dtype(dtype)
@@ -393,6 +394,16 @@ def train(
     final = run.finish(len(dataset))
     say(f"saved {out / 'model.json'} after {run.elapsed:.0f} s of training")
     return _attach(final.eval(), sources)
+
+
+RUN_FILES = {"config.json": json_with("policy", "train"), "metrics.jsonl": lambda p: p.is_file()}
+
+
+def check_run_dir(out: str | Path) -> Path:
+    """Refuse a ``--out`` that is a file, a dataset, the checkpoints' folder, or another program's
+    run (its config.json): training writes config.json and metrics.jsonl there (the kind of a
+    model.json / train_state.json there is checked when it is loaded)."""
+    return check_output_dir(out, "a train-policy run", own=RUN_FILES, allow=("model.json", "train_state.json"))
 
 
 def _windows(dataset: DemoDataset, pcfg: PolicyConfig) -> DemoWindows:
@@ -556,6 +567,7 @@ def train_with_sources(
        if complete and made from the same sources (path + config hash), data and windows;
     4. :func:`train` on the cache, recording the sources in the checkpoint's ``extra["sources"]``
        so that :func:`trivla_min.system1.policy.load_policy_with_sources` re-attaches them."""
+    check_run_dir(out)
     given = {"video": video, "vlm": vlm}
     need = _frozen_runs(cfg.variant, given)
     dev = distributed.resolve_device(device)
