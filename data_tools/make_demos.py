@@ -359,6 +359,12 @@ def main(argv: list[str] | None = None) -> int:
         if value < low:
             print(f"error: {flag} must be at least {low}, got {value}", file=sys.stderr)
             return 2
+    most = {"--episodes-per-task": (args.episodes_per_task, ds.MAX_EPISODES_PER_TASK), "--workers": (args.workers, 256),
+            "--max-attempts": (args.max_attempts, 1000)}  # fmt: skip
+    for flag, (value, high) in most.items():  # stated maxima, before anything is sized by them
+        if value > high:
+            print(f"error: {flag} must be at most {high}, got {value}", file=sys.stderr)
+            return 2
     if not 0 <= args.action_noise <= 1:
         print(f"error: --action-noise must be in [0, 1], got {args.action_noise}", file=sys.stderr)
         return 2

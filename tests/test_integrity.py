@@ -232,6 +232,12 @@ def evaluate(d, r, t, *extra, workers: str = "1"):
             "--workers", workers, "--out", f"{t}/eval", *extra]  # fmt: skip
 
 
+def setting(argv: list[str], flag: str, value: str) -> list[str]:
+    """``argv`` with ``flag``'s value replaced."""
+    i = argv.index(flag)
+    return [*argv[: i + 1], value, *argv[i + 2 :]]
+
+
 def with_flags(cmd, *flags):
     return lambda d, r, t: [*cmd(d, r, t), *flags]
 
@@ -242,6 +248,29 @@ def instructions_file(content):
         return evaluate(d, r, t, "--instructions", f"{t}/phr.json")
 
     return cmd
+
+
+def _huge_episodes(spec, _):
+    spec["episodes_per_task"] = 10**12
+    return spec
+
+
+def deep_json(name: str, depth: int = 100_000):
+    def damage(root: Path) -> None:
+        (root / name).write_text("[" * depth + "]" * depth)
+
+    return damage
+
+
+def small_json_limit(monkeypatch) -> None:
+    from trivla_min.core import utils
+
+    monkeypatch.setattr(utils, "MAX_JSON_BYTES", 1024)
+
+
+def deep_instructions(d, r, t):
+    Path(t, "phr.json").write_text('{"reach": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    return evaluate(d, r, t, "--instructions", f"{t}/phr.json")
 
 
 def no_evaluation(monkeypatch) -> None:
@@ -390,6 +419,27 @@ CASES = [
          with_flags(make_demos, "--post-success-steps", "-5"), 2, "--post-success-steps must be at least 0"),
     Case("eval-workers", "`eval --workers 0`", "run", None, lambda d, r, t: evaluate(d, r, t, workers="0"), 2,
          "--workers must be at least 1"),
+    # a trusted number is bounded before it sizes memory or time
+    Case("huge-episodes", "`dataset.json` asks for 10**12 episodes per task", "data",
+         edit_json("dataset.json", _huge_episodes), train, 2, "more than the 100000 a dataset may hold"),
+    Case("huge-episodes-inspect", "same, `inspect`", "data", edit_json("dataset.json", _huge_episodes),
+         inspect_fast, 1, "more than the 100000 a dataset may hold"),
+    Case("deep-json", "`dataset.json` a list nested 100,000 deep", "data", deep_json("dataset.json"), train, 2,
+         "nests lists or objects too deeply"),
+    Case("deep-instructions", "`eval --instructions` file nested 100,000 deep", "run", None, deep_instructions, 2,
+         "nests lists or objects too deeply"),
+    Case("huge-json", "`index.json` larger than the JSON limit (256 MiB; simulated: limit patched to 1 KiB)", "data",
+         None, train, 2, "a JSON file of ours may hold", patch=small_json_limit),
+    Case("batch-size", "`train-policy --batch-size 100000`", "data", None, with_flags(train, "--batch-size", "100000"),
+         2, "batch_size must be at most 4096"),
+    Case("threads-many", "`train-policy --threads 100000`", "data", None, with_flags(train, "--threads", "100000"), 2,
+         "--threads must be at least 1 and at most 256"),
+    Case("eval-episodes", "`eval --episodes-per-task 100000`", "run", None,
+         lambda d, r, t: setting(evaluate(d, r, t), "--episodes-per-task", "100000"), 2,
+         "--episodes-per-task must be at most 1000", patch=no_evaluation),
+    Case("demos-episodes", "`make-demos --episodes-per-task 10**12`", "none", None,
+         lambda d, r, t: setting(make_demos(d, r, t), "--episodes-per-task", str(10**12)), 2,
+         "--episodes-per-task must be at most 100000"),
     # outputs never overwrite a file they did not create; every output path checked before the work
     Case("record-index", "`eval --record` a dataset's `index.json`", "both", None, record_at("{d}/index.json"), 2,
          "is not a trivla-min result record: refusing to overwrite it", patch=no_evaluation),

@@ -82,6 +82,12 @@ def run_command(main, argv: list[str] | None = None) -> int:
             raise
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except (RecursionError, MemoryError) as e:  # input that sizes work past what the machine holds
+        if os.environ.get("TRIVLA_TRACEBACK") == "1":
+            raise
+        what = "an input nests too deeply to process" if isinstance(e, RecursionError) else "out of memory"
+        print(f"error: {what} ({type(e).__name__}); check the numbers and files given", file=sys.stderr)
+        return 2
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -94,10 +94,19 @@ def read_json(path: str | os.PathLike, what: str = "file") -> Any:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
+    size = path.stat().st_size
+    if size > MAX_JSON_BYTES:  # before it is read into memory
+        raise ValueError(f"{what} {path} is {size} bytes, more than the {MAX_JSON_BYTES} a JSON file of ours may "
+                         "hold; it is not one")  # fmt: skip
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{what} {path} is not valid JSON ({e}); it may be truncated or corrupt") from e
+    except RecursionError:
+        raise ValueError(f"{what} {path} nests lists or objects too deeply to read; it is not one of ours") from None
+
+
+MAX_JSON_BYTES = 256 * 2**20  # the largest index.json here is a few MB
 
 
 def read_json_object(path: str | os.PathLike, what: str = "file", required: dict | None = None) -> dict:

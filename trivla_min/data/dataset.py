@@ -214,6 +214,12 @@ def build_index(root: str | os.PathLike) -> dict:
 #       first time this process reads it (DemoDataset.array).
 #   full: the sha256 of every array up front (inspect's default).
 VERIFY_MODES = ("fast", "full")
+# Stated maxima of the numbers dataset.json holds, checked before they size anything (a list of
+# expected episodes, an image buffer): far above any dataset here (MT50 x 30 episodes at 64 px).
+MAX_EPISODES_PER_TASK = 100_000
+MAX_IMAGE_SIZE = 1024
+MAX_TASKS = 1000
+MAX_EPISODES = 200_000  # tasks x episodes_per_task
 SMALL_ARRAYS = ("state", "action", "success")
 _EPISODE_KEYS = {"length": int, "sha256": dict, "variation": int, "seed": int, "instruction": str}
 _INDEX_KEYS = {"episodes": list, "per_task": dict, "num_episodes": int, "num_steps": int, "stats": dict}
@@ -273,6 +279,12 @@ def read_spec(root: str | os.PathLike) -> dict:
         raise DatasetError(f"{root}/dataset.json: 'tasks' lists a task twice ({tasks})")
     if spec["episodes_per_task"] < 1 or spec["image_size"] < 1:
         raise DatasetError(f"{root}/dataset.json: 'episodes_per_task' and 'image_size' must be positive")
+    for key, most in (("episodes_per_task", MAX_EPISODES_PER_TASK), ("image_size", MAX_IMAGE_SIZE)):
+        if spec[key] > most:  # checked before anything is sized by it
+            raise DatasetError(f"{root}/dataset.json: {key!r} is {spec[key]}, more than the {most} a dataset may hold")
+    if len(tasks) > MAX_TASKS or len(tasks) * spec["episodes_per_task"] > MAX_EPISODES:
+        raise DatasetError(f"{root}/dataset.json: {len(tasks)} tasks x {spec['episodes_per_task']} episodes is more "
+                           f"than the {MAX_EPISODES} episodes (and {MAX_TASKS} tasks) a dataset may hold")  # fmt: skip
     return spec
 
 
@@ -353,6 +365,10 @@ def _check_index_shape(root: Path, spec: dict, index: dict) -> None:
     where = f"{root}/index.json"
     if index.get("format") != FORMAT or index.get("version") != VERSION:
         raise DatasetError(f"{where} is not a {FORMAT} v{VERSION} index")
+    n_expected = len(spec["tasks"]) * spec["episodes_per_task"]
+    if n_expected > 2 * len(index["episodes"]) + 1000:  # before the expected list is built: the files bound it
+        raise DatasetError(f"{where} lists {len(index['episodes'])} episodes, dataset.json asks for {n_expected} "
+                           f"({len(spec['tasks'])} tasks x {spec['episodes_per_task']})")  # fmt: skip
     expected = _expected_episodes(spec)
     seen: dict[tuple, int] = {}
     for i, ep in enumerate(index["episodes"]):

@@ -533,6 +533,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+MAX_EPISODES_PER_TASK = 1000  # 20 repeats of each of the 50 held-out scenes
+MAX_WORKERS = 64
 EVAL_FILES = {"results.json": json_with("meta", "overall", "per_task"), "results.md": lambda p: p.is_file(),
               "episodes.jsonl": lambda p: p.is_file()}  # what an evaluation writes in --out  # fmt: skip
 
@@ -559,6 +561,13 @@ def main(argv: list[str] | None = None) -> int:
                             ("--max-steps", args.max_steps), ("--n-action-steps", args.n_action_steps)):  # fmt: skip
             if value is not None and value < 1:
                 raise ValueError(f"{flag} must be at least 1, got {value}")
+        for flag, value, most in (
+            ("--episodes-per-task", args.episodes_per_task, MAX_EPISODES_PER_TASK),
+            ("--workers", args.workers, MAX_WORKERS),
+            ("--max-steps", args.max_steps, 500),
+        ):
+            if value > most:  # stated maxima: the evaluation's time is sized by them
+                raise ValueError(f"{flag} must be at most {most}, got {value}")
         device = str(resolve_device(args.device))  # spawned workers get the resolved name
         tasks = resolve_tasks(args.suite, args.tasks)
         instructions = _load_instructions(args.instructions, tasks) if args.instructions else None

@@ -80,6 +80,12 @@ from trivla_min.system1.policy import (
 from trivla_min.system1.sources import sources_device
 
 STATE_KIND = "trivla-policy-train-state"
+# Stated maxima (the paper's recipe: 100k steps, batch 256): a larger number is a typo that would
+# run out of memory (a batch) or for weeks (steps) before any other check
+MAX_STEPS = 10_000_000
+MAX_BATCH = 4096
+MAX_CACHE_DRAWS = 64
+MAX_THREADS = 256
 
 
 @dataclass
@@ -119,6 +125,10 @@ class TrainConfig(Presets):
         if self.variant not in VARIANTS:
             raise ValueError(f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
         check_positive(self, "steps", "batch_size", "save_every", "log_every")
+        for name, most in (("steps", MAX_STEPS), ("batch_size", MAX_BATCH), ("cache_draws", MAX_CACHE_DRAWS)):
+            v = getattr(self, name)
+            if isinstance(v, int) and v > most:  # a stated maximum, before it sizes memory or time
+                raise ValueError(f"TrainConfig.{name} must be at most {most}, got {v}")
         if not 0 < self.lr < 1:
             raise ValueError(f"TrainConfig.lr must be in (0, 1), got {self.lr}")
         if not 0 <= self.ema_decay < 1:
@@ -697,8 +707,8 @@ def main(argv: list[str] | None = None) -> int:
     distributed.add_runtime_args(p)
     args = p.parse_args(argv)
     args.data = resolve_lerobot(args.data)  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
-    if args.threads < 1:
-        print(f"error: --threads must be at least 1, got {args.threads}", file=sys.stderr)
+    if not 1 <= args.threads <= MAX_THREADS:
+        print(f"error: --threads must be at least 1 and at most {MAX_THREADS}, got {args.threads}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr, cache_draws=args.cache_draws)
