@@ -48,6 +48,7 @@ import torch
 from trivla_min.core import distributed, training
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
+from trivla_min.core.outputs import check_output_dir, json_with
 from trivla_min.core.utils import (
     DirLock,
     JsonlLogger,
@@ -75,6 +76,12 @@ from trivla_min.system1.policy import DROPPABLE, VARIANTS, PolicyConfig, TriVLAP
 from trivla_min.system1.sources import sources_device
 
 STATE_KIND = "trivla-policy-train-state"
+# Stated maxima (the paper's recipe: 100k steps, batch 256): a larger number is a typo that would
+# run out of memory (a batch) or for weeks (steps) before any other check
+MAX_STEPS = 10_000_000
+MAX_BATCH = 4096
+MAX_CACHE_DRAWS = 64
+MAX_THREADS = 256
 
 
 @dataclass
@@ -113,6 +120,10 @@ class TrainConfig(Presets):
         if self.variant not in VARIANTS:
             raise ValueError(f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
         check_positive(self, "steps", "batch_size", "save_every", "log_every")
+        for name, most in (("steps", MAX_STEPS), ("batch_size", MAX_BATCH), ("cache_draws", MAX_CACHE_DRAWS)):
+            v = getattr(self, name)
+            if isinstance(v, int) and v > most:  # a stated maximum, before it sizes memory or time
+                raise ValueError(f"TrainConfig.{name} must be at most {most}, got {v}")
         if not 0 < self.lr < 1:
             raise ValueError(f"TrainConfig.lr must be in (0, 1), got {self.lr}")
         if not 0 <= self.ema_decay < 1:
@@ -349,7 +360,7 @@ def train(
     ``stop_at``: stop after that step without finishing (as a kill would; returns None).
     ``source_info``: {kind: source_identity(...)} of the frozen System 2/3 runs, saved in the
     checkpoint's ``extra["sources"]`` (see :func:`train_with_sources`)."""
-    out = Path(out)
+    out = check_run_dir(out)
     pcfg = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **(policy_overrides or {}))
     dev = distributed.resolve_device(device)
     distributed.resolve_dtype(dtype)
@@ -388,6 +399,16 @@ def train(
     final = run.finish(len(dataset))
     say(f"saved {out / 'model.json'} after {run.elapsed:.0f} s of training")
     return _attach(final.eval(), sources)
+
+
+RUN_FILES = {"config.json": json_with("policy", "train"), "metrics.jsonl": lambda p: p.is_file()}
+
+
+def check_run_dir(out: str | Path) -> Path:
+    """Refuse a ``--out`` that is a file, a dataset, the checkpoints' folder, or another program's
+    run (its config.json): training writes config.json and metrics.jsonl there (the kind of a
+    model.json / train_state.json there is checked when it is loaded)."""
+    return check_output_dir(out, "a train-policy run", own=RUN_FILES, allow=("model.json", "train_state.json"))
 
 
 def _windows(dataset: DemoDataset, pcfg: PolicyConfig) -> DemoWindows:
@@ -551,6 +572,7 @@ def train_with_sources(
        if complete and made from the same sources (path + config hash), data and windows;
     4. :func:`train` on the cache, recording the sources in the checkpoint's ``extra["sources"]``
        so that :func:`trivla_min.system1.checkpoint.load_policy_with_sources` re-attaches them."""
+    check_run_dir(out)
     given = {"video": video, "vlm": vlm}
     need = _frozen_runs(cfg.variant, given)
     dev = distributed.resolve_device(device)
@@ -680,8 +702,8 @@ def main(argv: list[str] | None = None) -> int:
     distributed.add_runtime_args(p)
     args = p.parse_args(argv)
     args.data = resolve_lerobot(args.data)  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
-    if args.threads < 1:
-        print(f"error: --threads must be at least 1, got {args.threads}", file=sys.stderr)
+    if not 1 <= args.threads <= MAX_THREADS:
+        print(f"error: --threads must be at least 1 and at most {MAX_THREADS}, got {args.threads}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr, cache_draws=args.cache_draws)
