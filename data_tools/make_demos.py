@@ -388,7 +388,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def chapter_dataset(tasks: list[str] | str, episodes_per_task: int, out: str | os.PathLike, workers: int = 2) -> Path:
+def chapter_dataset(
+    tasks: list[str] | str, episodes_per_task: int, out: str | os.PathLike, workers: int = 2, probe_set: bool = False
+) -> Path:
     """The demonstrations a chapter works on, found or made in one call (every chapter uses this).
 
     ``$TRIVLA_DATA``, when set, names a dataset to use instead (it must be complete: its
@@ -396,7 +398,9 @@ def chapter_dataset(tasks: list[str] | str, episodes_per_task: int, out: str | o
     ``python -m data_tools.make_demos --tasks ... --episodes-per-task ... --out ...``
     (:func:`generate`), which returns at once when the dataset is already complete and resumes one
     that a kill left half made; a chapter therefore never depends on another chapter having run.
-    ``tasks``: names or a suite (``"mt10"``)."""
+    ``tasks``: names or a suite (``"mt10"``). ``probe_set``: the held-out variations 40-49 only
+    (``make_demos --probe-set``: scenes no trainer and no shipped checkpoint has seen; trainers
+    refuse such a set), in ``OUT/demos_<...>_e<episodes>_probe``."""
     given = os.environ.get("TRIVLA_DATA")
     if given:
         if not (Path(given) / "index.json").is_file():
@@ -407,8 +411,8 @@ def chapter_dataset(tasks: list[str] | str, episodes_per_task: int, out: str | o
     suite = isinstance(tasks, str) and tasks.strip().lower() in SUITES
     task_list = resolve_tasks(suite=tasks) if suite else resolve_tasks(tasks=tasks)
     label = tasks.strip().lower() if suite else "-".join(task_list) if len(task_list) <= 3 else f"{len(task_list)}tasks"
-    data = Path(out) / f"demos_{label}_e{episodes_per_task}"
-    generate(data, dataset_spec(task_list, episodes_per_task), workers=workers)
+    data = Path(out) / f"demos_{label}_e{episodes_per_task}{'_probe' if probe_set else ''}"
+    generate(data, dataset_spec(task_list, episodes_per_task, probe_set=probe_set), workers=workers)
     return data
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-CHAPTERS = sorted((ROOT / "chapters").glob("[0-9][0-9]_*.py"))
+CHAPTERS = sorted((ROOT / "chapters").glob("[0-9][0-9]*_*.py"))  # 00_..., 01b_appendix_...
 
 
 def _cells(chapter):
