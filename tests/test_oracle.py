@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from trivla_min.experiments.oracle import FutureOracle, main
+from trivla_min.experiments.oracle import CaptionOracle, FutureOracle, main, scene_caption
 from trivla_min.experiments.stats import load_run
 from trivla_min.sim.env import MetaWorldEnv
 from trivla_min.system3.video import VideoConfig, VideoModel
@@ -89,3 +89,56 @@ def test_oracle_trains_evaluates_and_records_a_pairable_run(tiny_dataset, tmp_pa
     assert main(argv) == 0  # rerun: the trained policy and the finished task are reused
     with pytest.raises(ValueError, match="--blend"):
         main([*argv, "--blend", "0.5"])
+
+
+def test_scene_caption_states_the_privileged_positions():
+    env = MetaWorldEnv("drawer-open")
+    try:
+        env.reset(variation=3)
+        p = env.privileged()
+        text = scene_caption("drawer-open", p["raw_obs"])
+    finally:
+        env.close()
+    x, y, z = (int(round(100 * v)) for v in p["object_pos"])
+    gx, gy, gz = (int(round(100 * v)) for v in p["goal_pos"])
+    assert text == f"open the drawer. the drawer handle is at {x} {y} {z} cm. the goal is at {gx} {gy} {gz} cm."
+    with pytest.raises(ValueError, match="39 finite"):
+        scene_caption("drawer-open", np.full(39, np.nan))
+    with pytest.raises(ValueError, match="39 finite"):
+        scene_caption("drawer-open", np.zeros(4))
+
+
+def test_caption_oracle_reads_the_scene_not_the_images():
+    from trivla_min.system2.train import load_vlm
+
+    oracle = CaptionOracle(load_vlm("checkpoints/system2")[0])
+    img = torch.zeros(1, 3, 64, 64, dtype=torch.uint8)
+    with pytest.raises(RuntimeError, match="bind_env"):
+        oracle(img, img, ["x"])
+    env = MetaWorldEnv("reach")
+    try:
+        env.reset(variation=1)
+        oracle.bind_env(env)
+        q, mask = oracle(img, img, ["ignored"])
+        q2, _ = oracle(torch.full_like(img, 255), img, ["ignored too"])
+        env.reset(variation=7)  # another goal: another caption, other tokens
+        q3, _ = oracle(img, img, ["ignored"])
+    finally:
+        env.close()
+    assert q.shape[0] == 1 and q.shape[-1] == oracle.cfg.lm_width and mask.all()
+    torch.testing.assert_close(q, q2)
+    assert q3.shape != q.shape or not torch.allclose(q, q3)
+
+
+@pytest.mark.parametrize("on", ["policy_only", "full"])
+def test_caption_oracle_trains_and_evaluates(tiny_dataset, tmp_path, on):
+    argv = ["--mode", "s2", "--on", on, "--data", str(tiny_dataset), "--vlm", "checkpoints/system2",
+            "--preset", "tiny", "--steps", "3", "--out", str(tmp_path / "run"), "--tasks", "reach",
+            "--episodes-per-task", "1", "--max-steps", "8", "--record", str(tmp_path / "s2.json")]  # fmt: skip
+    if on == "full":
+        argv += ["--video", "checkpoints/system3"]
+    assert main(argv) == 0
+    assert len(load_run(tmp_path / "s2.json")["scenes"]["reach"]) == 1
+    with pytest.raises(ValueError, match="--video"):
+        main([a for a in argv if a not in ("--video", "checkpoints/system3")] if on == "full"
+             else [*argv, "--video", "checkpoints/system3"])  # fmt: skip

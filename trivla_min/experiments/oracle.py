@@ -15,7 +15,15 @@ sentence token plus Q_p from the same Video Former) on features of the TRUE futu
          a dose-response between copying the current frame (lambda = 0) and O1 (lambda = 1);
          the real F_p is placed on this curve by its prediction error (docs/RESULTS.md)
 
-The future is privileged by construction: at training it comes from the demonstration
+and for System 2::
+
+    S2   Q_vl = LM_{1..k}(E_word(caption(s_t^priv)))                                  (B, L, D)
+         the shipped System 2's language model (same layer k) over the TRUE scene caption: the
+         task's instruction and the object's and goal's positions in cm, from MetaWorld's
+         privileged observation; on top of policy only (--on policy_only) or of the full system
+         with the real System 3 (--on full)
+
+The future (and the caption) is privileged by construction: at training it comes from the demonstration
 (``DemoWindows``' future frames, the same T and stride as System 3), in closed loop from a
 look-ahead (:meth:`trivla_min.sim.env.MetaWorldEnv.expert_lookahead`: save the simulator, roll
 the scripted expert forward, render, restore). The policy's own inputs are unchanged: its two
@@ -23,6 +31,10 @@ views, its 4-D state and the instruction. These are bounds for a reader, never a
 
     trivla-min oracle --mode o1 --data data/mt10_30n --video checkpoints/system3 --fraction 0.1 \\
         --steps 2400 --lr 5e-4 --seed 0 --out runs/oracle/o1_f10_s0 --record results/oracle_o1_f10_s0.json
+
+    trivla-min oracle --mode s2 --on policy_only --data data/mt10_30n --vlm checkpoints/system2 \\
+        --fraction 0.1 --steps 2400 --lr 5e-4 --seed 0 --out runs/oracle/s2_f10_s0 \\
+        --record results/oracle_s2_f10_s0.json
 
 One command trains (resumable: rerun it) and evaluates on the held-out scenes that
 ``trivla-min eval`` uses (resumable per task), then writes a result record of kind ``oracle``
@@ -45,6 +57,7 @@ import torch
 
 from trivla_min.core.record import write_record
 from trivla_min.core.utils import atomic_write_json, read_json
+from trivla_min.data.captions import object_noun, object_position
 from trivla_min.data.dataset import DemoDataset, DemoWindows, WindowConfig
 from trivla_min.experiments.evaluate import (
     RECORD_KEYS,
@@ -55,14 +68,21 @@ from trivla_min.experiments.evaluate import (
     write_results,
 )
 from trivla_min.sim.env import MetaWorldEnv
+from trivla_min.sim.language import canonical_instruction
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import resolve_tasks
-from trivla_min.system1.policy import policy_from_checkpoint
+from trivla_min.system1.checkpoint import policy_from_checkpoint
+from trivla_min.system1.policy import video_features
+from trivla_min.system1.sources import source_identity, source_overrides
 from trivla_min.system1.train import TrainConfig, train
+from trivla_min.system2.train import load_vlm
 from trivla_min.system3.train import load_video_model
 from trivla_min.system3.video import add_noise, interpolate_features
 
-MODES = ("o1", "o2", "o3")
+VIDEO_MODES = ("o1", "o2", "o3")
+MODES = (*VIDEO_MODES, "s2")
+# The System 2 oracle's rows: which encoders System 1 reads when Q_vl is the true caption's tokens
+S2_ON = {"policy_only": ("images", "instruction", "vlm"), "full": ("video", "vlm")}
 O2_T = 0.5  # noise level of O2's pass: abar(0.5) = 0.49, half signal and half noise (trained on t ~ U(0, 1))
 
 
@@ -72,8 +92,8 @@ class FutureOracle:
     windows whose future is known (training)."""
 
     def __init__(self, video, mode: str = "o1", blend: float = 1.0):
-        if mode not in MODES:
-            raise ValueError(f"oracle mode must be one of {MODES}, got {mode!r}")
+        if mode not in VIDEO_MODES:
+            raise ValueError(f"the video oracle's mode must be one of {VIDEO_MODES}, got {mode!r}")
         if not 0 <= blend <= 1:
             raise ValueError(f"the O3 blend lambda must be in [0, 1], got {blend}")
         self.video, self.mode, self.blend = video.eval(), mode, float(blend)
@@ -133,6 +153,59 @@ class FutureOracle:
                 for v in ("static", "wrist")}  # fmt: skip
 
 
+def scene_caption(task: str, privileged: np.ndarray) -> str:
+    """The true scene in words, from MetaWorld's privileged observation (39 floats): the task's
+    instruction, the object's and the goal's positions in whole centimetres (world x y z)::
+
+        "pull the drawer open. the drawer handle is at 3 71 9 cm. the goal is at 3 55 9 cm."
+    """
+    p = np.asarray(privileged, dtype=np.float64)
+    if p.shape != (39,) or not np.isfinite(p).all():
+        raise ValueError(f"a scene caption needs MetaWorld's 39 finite observation floats, got shape {p.shape}")
+
+    def cm(xyz) -> str:
+        return " ".join(str(int(round(100 * float(v)))) for v in xyz)
+
+    return (f"{canonical_instruction(task)}. the {object_noun(task)} is at {cm(object_position(task, p))} cm. "
+            f"the goal is at {cm(p[36:39])} cm.")  # fmt: skip
+
+
+class CaptionOracle:
+    """A System 2 stand-in that reads the true scene: Q_vl = h_k of the frozen language model of
+    System 2 over the caption of the privileged state (:func:`scene_caption`), text only::
+
+        Q_vl = LM_{1..k}(E_word([CLS] caption(s_t^priv) [SEP]))        (B, L, D)
+
+    the same layer k and width D as the shipped System 2, so System 1 reads it through the same
+    projection W. Call signature of a VLM source: ``(static, wrist, instructions) -> (Q_vl, mask)``;
+    in closed loop the caption comes from the bound simulator (:meth:`bind_env`)."""
+
+    def __init__(self, vlm):
+        self.vlm, self.cfg, self.env = vlm.eval(), vlm.cfg, None
+
+    @torch.no_grad()
+    def tokens(self, captions: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.vlm.text_states(list(captions), self.cfg.select_layer)
+
+    def identity(self, vlm_path) -> dict:
+        return {
+            "kind": "vlm",
+            "format": "oracle",
+            "path": "oracle:s2",
+            "system2": str(Path(vlm_path)),
+            "options": {"caption": "instruction + object and goal xyz in cm", "select_layer": self.cfg.select_layer},
+        }
+
+    def bind_env(self, env: MetaWorldEnv) -> None:
+        self.env = env
+
+    def __call__(self, static: torch.Tensor, wrist: torch.Tensor, instructions) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.env is None:
+            raise RuntimeError("the caption oracle reads the simulator's state: bind_env(env) first")
+        text = scene_caption(self.env.task, self.env.privileged()["raw_obs"])
+        return self.tokens([text] * static.shape[0])
+
+
 # ---------------------------------------------------------------------------------------------
 # Training: the oracle's features of every window in a condition cache, then System 1 on it
 # ---------------------------------------------------------------------------------------------
@@ -182,18 +255,85 @@ def train_oracle(data: Path, video: Path, out: Path, mode: str, blend: float, cf
     return oracle
 
 
+def build_caption_cache(windows: DemoWindows, oracle: CaptionOracle, video, out: Path, batch_size: int = 64) -> Path:
+    """``out/{Q_vl,Q_vl_mask}.npy`` from the true captions of every window (padded to the longest
+    caption, mask False), plus ``F_p_{static,wrist}.npy`` of the real System 3 ``video`` when given
+    (the full system's row); the CachedWindows layout, ``cache.json`` written last."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cache.json").unlink(missing_ok=True)  # incomplete until rewritten
+    n, arrays, t0 = len(windows), {}, time.perf_counter()
+    captions = [scene_caption(windows[i]["task"], windows[i]["privileged"].numpy()) for i in range(n)]
+    longest = max(len(oracle.vlm.tokenizer(c)["input_ids"]) for c in captions)
+    for start in range(0, n, batch_size):
+        stop = min(n, start + batch_size)
+        q, mask = oracle.tokens(captions[start:stop])
+        pad = longest - q.shape[1]
+        outs = {"Q_vl": torch.nn.functional.pad(q, (0, 0, 0, pad)),
+                "Q_vl_mask": torch.nn.functional.pad(mask, (0, pad), value=False)}  # fmt: skip
+        if video is not None:
+            items = [windows[i] for i in range(start, stop)]
+            views = [torch.stack([it[v] for it in items]) for v in ("static", "wrist")]
+            outs["F_p_static"], outs["F_p_wrist"] = video_features(video, *views, [it["instruction"] for it in items])
+        for key, v in outs.items():
+            dtype = np.bool_ if v.dtype == torch.bool else np.float16
+            if key not in arrays:
+                arrays[key] = np.lib.format.open_memmap(out / f"{key}.npy", "w+", dtype, (n, *v.shape[1:]))
+            arrays[key][start:stop] = v.cpu().numpy().astype(dtype)
+        if (start // batch_size) % 20 == 0:
+            print(f"  caption cache {stop}/{n} windows, {time.perf_counter() - t0:.0f} s", flush=True)
+    for a in arrays.values():
+        a.flush()
+    atomic_write_json(out / "cache.json", {"windows": n, "keys": sorted(arrays), "dataset": str(windows.data.root),
+                                           "meta": {"oracle": oracle.identity("")["options"],
+                                                    "video": video is not None}})  # fmt: skip
+    return out
+
+
+def train_caption_oracle(data: Path, vlm: Path, video: Path | None, out: Path, on: str, cfg: TrainConfig):
+    """System 1 with Q_vl = the true caption's tokens, on top of policy only (its CNN and sentence
+    token + Q_vl) or of the full system (Q_vl + the real System 3's Q_p); resumable (rerun)."""
+    if on not in S2_ON:
+        raise ValueError(f"--on must be one of {sorted(S2_ON)}, got {on!r}")
+    if (on == "full") != (video is not None):
+        raise ValueError(
+            "the System 2 oracle on the full system needs --video (System 3); on policy only it takes none"
+        )
+    oracle = CaptionOracle(load_vlm(vlm)[0])
+    frozen_video = load_video_model(video) if video is not None else None
+    cache = out / "condition_cache"
+    meta = {"oracle": oracle.identity("")["options"], "video": frozen_video is not None}
+    if not (cache / "cache.json").is_file() or read_json(cache / "cache.json").get("meta") != meta:
+        dataset = DemoDataset(data, episodes_per_task=cfg.episodes_per_task, fraction=cfg.fraction)
+        wcfg = WindowConfig(chunk=10, with_video=False, with_privileged=True)
+        print(f"building the caption oracle's condition cache {cache} (on {on})", flush=True)
+        build_caption_cache(DemoWindows(dataset, wcfg), oracle, frozen_video, cache)
+    variant = "s2s3" if on == "policy_only" else "full"  # encoders set below: the s2s3 row without System 3
+    cfg = dataclasses.replace(cfg, variant=variant, condition_cache=str(cache))
+    overrides = {"encoders": S2_ON[on], **source_overrides(video=frozen_video, vlm=oracle)}
+    info = {"vlm": oracle.identity(vlm)}
+    if video is not None:
+        info["video"] = source_identity("video", video)
+    train(data, out, cfg, overrides, source_info=info)
+    return oracle, frozen_video
+
+
 # ---------------------------------------------------------------------------------------------
 # Closed loop on the held-out scenes of trivla-min eval, resumable per task
 # ---------------------------------------------------------------------------------------------
 
 
-def evaluate_oracle(run: Path, oracle: FutureOracle, tasks: list[str], episodes: int, seed: int,
-                    n_action_steps: int, max_steps: int = 500) -> tuple[dict, list[dict]]:  # fmt: skip
-    """(summary, episodes) of the oracle-conditioned policy; each finished task in run/eval/<task>.json."""
+def evaluate_oracle(run: Path, oracle, tasks: list[str], episodes: int, seed: int,
+                    n_action_steps: int, max_steps: int = 500, video=None) -> tuple[dict, list[dict]]:  # fmt: skip
+    """(summary, episodes) of the oracle-conditioned policy; each finished task in run/eval/<task>.json.
+    ``oracle``: a FutureOracle (System 3's place) or a CaptionOracle (System 2's; ``video`` then the
+    real System 3 of the full system's row, or None)."""
     torch.set_num_threads(1)
     policy = policy_from_checkpoint(run)
     policy.config.n_action_steps = n_action_steps
-    policy.attach_sources(video=oracle)
+    if isinstance(oracle, CaptionOracle):
+        policy.attach_sources(video=video, vlm=oracle)
+    else:
+        policy.attach_sources(video=oracle)
     policy.instructions(sorted({p["instruction"] for t in tasks for p in plan_episodes(t, 1, seed)}))
     folder = run / f"eval_e{episodes}_s{seed}_T{n_action_steps}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -228,7 +368,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=MODES, required=True)
     p.add_argument("--blend", type=float, default=1.0, help="O3's lambda (0 = copy s_t, 1 = the true future)")
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--video", type=Path, required=True, help="the System 3 whose autoencoder / UNet the oracle uses")
+    p.add_argument(
+        "--video",
+        type=Path,
+        help="o1-o3: the System 3 whose autoencoder / UNet the oracle uses; "
+        "s2 --on full: the real System 3 beside the caption oracle",
+    )
+    p.add_argument("--vlm", type=Path, help="s2: the System 2 whose language model reads the true caption")
+    p.add_argument(
+        "--on",
+        default="policy_only",
+        choices=sorted(S2_ON),
+        help="s2: the row the caption oracle joins (policy only, or the full system)",
+    )
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--fraction", type=float)
     p.add_argument("--steps", type=int)
@@ -246,22 +398,32 @@ def main(argv: list[str] | None = None) -> int:
     if args.record is not None and args.record.suffix != ".json":
         raise ValueError(f"--record takes a .json path, got {args.record}")
     if args.mode != "o3" and args.blend != 1.0:
-        raise ValueError("--blend is O3's lambda; drop it for --mode o1 / o2")
+        raise ValueError("--blend is O3's lambda; drop it for --mode o1 / o2 / s2")
+    if args.mode == "s2" and args.vlm is None:
+        raise ValueError("--mode s2 needs --vlm (the System 2 whose language model reads the caption)")
+    if args.mode != "s2" and (args.video is None or args.vlm is not None):
+        raise ValueError(f"--mode {args.mode} needs --video (System 3) and takes no --vlm")
     torch.set_num_threads(1)
     given = {k: v for k, v in dict(steps=args.steps, lr=args.lr).items() if v is not None}
     cfg = TrainConfig.preset(args.preset, variant="s3", fraction=args.fraction, seed=args.seed, **given)
     t0 = time.perf_counter()
-    oracle = train_oracle(args.data, args.video, args.out, args.mode, args.blend, cfg)
+    video = None
+    if args.mode == "s2":
+        oracle, video = train_caption_oracle(args.data, args.vlm, args.video, args.out, args.on, cfg)
+    else:
+        oracle = train_oracle(args.data, args.video, args.out, args.mode, args.blend, cfg)
     t_train = time.perf_counter() - t0
     tasks = resolve_tasks(None if args.tasks else args.suite, args.tasks)
     summary, episodes = evaluate_oracle(args.out, oracle, tasks, args.episodes_per_task, args.eval_seed,
-                                        args.n_action_steps, args.max_steps)  # fmt: skip
+                                        args.n_action_steps, args.max_steps, video=video)  # fmt: skip
     command = "trivla-min oracle " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = {"ckpt": str(args.out), "command": command, "tasks": tasks, "episodes_per_task": args.episodes_per_task,
             "seed": args.eval_seed, "max_steps": args.max_steps, "n_action_steps": args.n_action_steps,
             "instructions": "canonical", "train_seed": args.seed, "note": repeats_note(args.episodes_per_task),
             "scenes": "heldout",
-            "scene_protocol": SCENE_PROTOCOL, "oracle": oracle.identity(args.video),
+            "scene_protocol": SCENE_PROTOCOL,
+            "oracle": oracle.identity(args.vlm if args.mode == "s2" else args.video),
+            "on": args.on if args.mode == "s2" else "s3",
             "train_seconds_this_call": t_train, "wall_seconds": time.perf_counter() - t0,
             "episode_seconds": sum(e["seconds"] for e in episodes)}  # fmt: skip
     print(write_results(args.out / "eval_results", summary, episodes, meta))
