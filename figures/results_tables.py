@@ -697,6 +697,42 @@ def headline(results: Path = RESULTS) -> str:
     return "\n".join(lines) + "\n"
 
 
+GATE_MIN = 0.10  # docs/RESULTS.md, "Where the gain goes", rule 1: fixed before the oracle runs
+GATE_SEEDS = 3
+
+
+def gate_verdict(paired: dict) -> str:
+    """The oracle gate's decision (docs/RESULTS.md rules 1-2) from a paired difference: "headroom"
+    (at least +0.10, interval above zero), "no headroom" (below +0.10 and the interval reaching
+    zero) or "more seeds" (one of the two only)."""
+    big, above = paired["difference"] >= GATE_MIN, paired["ci95"][0] > 0
+    return "headroom" if big and above else "more seeds" if big or above else "no headroom"
+
+
+_GATE_WORDS = {
+    "headroom": "System 1 can use a future here, so our System 3's quality is the gap: the next work is a "
+    "System 3 that predicts",
+    "no headroom": "no headroom for a video prior in this setting, even a perfect one",
+    "more seeds": "between the two outcomes the rules name: more seeds before any verdict",
+}
+
+
+def oracle_gate(name: str, results: Path = RESULTS) -> str:
+    """docs/RESULTS.md's gate paragraph: the decision the rules written before the runs give for
+    compare record ``name`` (O1 against policy only), with its numbers and how many seeds it has."""
+    f = load(name, results, "compare")["figures"]
+    d, (na, nb) = f["paired"], f["paired"]["n_seeds"]
+    verdict = gate_verdict(d)
+    seeds = (f"{na} of the {GATE_SEEDS} O1 seeds the rules ask for, so the decision is provisional"
+             if na < GATE_SEEDS else f"{na} O1 seeds")  # fmt: skip
+    return (
+        f"**Gate: {verdict}.** O1 (System 1 on the true future's latents) minus policy only, paired on "
+        f"the same scenes: {_difference(d, bold=True)}, O1 {f['success_a']['success']:.3f} against "
+        f"{f['success_b']['success']:.3f} ({seeds}; policy only {nb} seeds). By rule 1 "
+        f"(at least {GATE_MIN:+.2f} with the interval above zero) that reads: {_GATE_WORDS[verdict]}.\n"
+    )
+
+
 def findings(results: Path = RESULTS) -> str:
     """The README's findings in plain words, every number in them from its record."""
     from trivla_min.experiments import paper
@@ -735,7 +771,25 @@ def findings(results: Path = RESULTS) -> str:
         "more inputs to fit, not a prior. System 2's prior is real (caption retrieval "
         f"{vlm['pretrained']['top1']:.2f} against {vlm['random_init']['top1']:.2f} untrained), yet adding it to "
         f"System 3 changes success by {_difference(s2_on_s3)}.",
+        *_oracle_finding(results),
     ]) + "\n"  # fmt: skip
+
+
+ORACLE_O1 = "compare25_f10_oracle_o1_vs_policy_only"
+
+
+def _oracle_finding(results: Path) -> list[str]:
+    """The oracle bounds' bullet, once O1's paired comparison is recorded."""
+    if not (results / f"{ORACLE_O1}.json").is_file():
+        return ["- **Where the gain goes (oracle bounds)**: decision rules written, runs in progress "
+                "([docs/RESULTS.md](docs/RESULTS.md))."]  # fmt: skip
+    f = load(ORACLE_O1, results, "compare")["figures"]
+    d = f["paired"]
+    n = d["n_seeds"][0]
+    return [f"- **Would a perfect video prior help?** System 1 fed System 3's latents of the TRUE future (an "
+            f"oracle, 10% of the data) changes success by {_difference(d)} against the policy alone "
+            f"({n} seed{'s' if n > 1 else ''}{'' if n >= GATE_SEEDS else ', provisional'}): "
+            f"{_GATE_WORDS[gate_verdict(d)]}."]  # fmt: skip
 
 
 GENERATORS = {
@@ -743,7 +797,7 @@ GENERATORS = {
     "eval_table": eval_table, "compare_table": compare_table, "compare_groups": compare_groups,
     "data_efficiency": data_efficiency,
     "sweep_table": sweep_table, "scenes_table": scenes_table, "table3": table3, "headline": headline,
-    "findings": findings,
+    "findings": findings, "oracle_gate": oracle_gate,
     # chains
     "chains_table": chains_table, "chains_subtasks": chains_subtasks,
     # priors
