@@ -10,7 +10,8 @@ from torch import nn
 
 from trivla_min.core.tracing import TracedCall
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
+from trivla_min.system1.deploy import DeployedPolicy
+from trivla_min.system1.policy import PolicyConfig
 from trivla_min.system2.vlm import VLM, VLMConfig
 from trivla_min.system3 import video
 
@@ -82,7 +83,7 @@ def test_traced_policy_gives_the_eager_actions(variant):
     vlm = VLM(VLMConfig.preset("tiny")).eval()
     f = vm.features(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), ["x"])
     vf = {"frames": f.shape[1], "feature_channels": f.shape[2], "feature_size": f.shape[3]}
-    p = TriVLAPolicy(PolicyConfig.preset("tiny", variant=variant, video_former=vf, vl_dim=vlm.cfg.lm_width))
+    p = DeployedPolicy(PolicyConfig.preset("tiny", variant=variant, video_former=vf, vl_dim=vlm.cfg.lm_width))
     p.attach_sources(video=vm, vlm=vlm).eval()
     p.set_normalizers(_norm(), _norm())
     cases = [

@@ -14,7 +14,7 @@ trivla_min.system3.video.VideoModel) of the ``--systems`` presets (default ``fas
 checkpoints' sizes; random weights: the cost does not depend on the weights). Chunk rate = 1000 /
 p50 chunk ms; action rate = chunk rate x n_action_steps (actions executed per chunk), the figure
 the paper's "Hz" mixes up with it. Weights are untrained. ``--trace``: eager modules (off), traced
-inference (on: TriVLAPolicy.set_tracing, frozen TorchScript graphs giving the same actions), or
+inference (on: DeployedPolicy.set_tracing, frozen TorchScript graphs giving the same actions), or
 both, each variant timed both ways in the same process.
 """
 
@@ -33,8 +33,9 @@ from trivla_min.core.utils import print_json_line
 from trivla_min.data.dataset import Normalizer
 from trivla_min.experiments.paper import CHUNK_TARGET_MS as TARGET_MS
 from trivla_min.experiments.paper import TABLE4_OVERHEAD as PAPER_OVERHEAD
+from trivla_min.system1.deploy import DeployedPolicy
 from trivla_min.system1.latency import time_policy
-from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
+from trivla_min.system1.policy import PolicyConfig
 
 
 def _sources(variant: str, systems: str = "fast") -> tuple[dict, dict, str | None]:
@@ -79,7 +80,7 @@ def bench_variant(
         return {"variant": variant, "available": False, "reason": missing}
     vl_dim = {"vl_dim": sources["vlm"].cfg.lm_width} if "vlm" in sources else {}
     torch.manual_seed(0)
-    policy = TriVLAPolicy(PolicyConfig.preset(preset, variant=variant, video_former=vf, **vl_dim)).to(device)
+    policy = DeployedPolicy(PolicyConfig.preset(preset, variant=variant, video_former=vf, **vl_dim)).to(device)
     policy.attach_sources(**{k: v.to(device) for k, v in sources.items()}).eval()
     policy.compute_dtype = dtype
     policy.set_tracing(trace)

@@ -101,7 +101,9 @@ class TracedCall:
         return got
 
     def _eager(self, args):
-        fn = getattr(self.module, self.method)
+        # the class's method, bound: an instance may route its own attribute to this wrapper
+        # (trivla_min.system1.deploy sends the Video Former's forward here while traced)
+        fn = getattr(type(self.module), self.method).__get__(self.module)
         if self.names is None:
             return fn(*args, **self.fixed)
         if len(self.names) != len(args):

@@ -334,7 +334,7 @@ def run(agent, render: bool, size: int, out: Path, command: str, chains: int = 1
 
 def policy_agent(ckpt: Path, trace: bool = False):
     """(agent, render, image size) of a trained policy with its System 2/3 re-attached;
-    ``trace``: traced inference (TriVLAPolicy.set_tracing: the same actions, lower latency)."""
+    ``trace``: traced inference (DeployedPolicy.set_tracing: the same actions, lower latency)."""
     if not (Path(ckpt) / "model.json").is_file():
         raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing)")
     import torch

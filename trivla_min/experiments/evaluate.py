@@ -114,7 +114,7 @@ def _load_policy(
 ):  # fmt: skip
     """The checkpoint's policy with its frozen System 2/3 re-attached (recorded runs, or overrides),
     on ``device``, computing in ``dtype`` (bfloat16 = autocast; trivla_min.core.distributed);
-    ``trace``: traced inference (TriVLAPolicy.set_tracing: the same actions, less overhead)."""
+    ``trace``: traced inference (DeployedPolicy.set_tracing: the same actions, less overhead)."""
 
     key = (ckpt, n_action_steps, video, vlm, device, dtype, trace)
     if key not in _POLICY and is_lerobot_policy(ckpt):  # LeRobot's policy, in LeRobot's Python

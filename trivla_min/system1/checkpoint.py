@@ -18,7 +18,8 @@ from trivla_min.core.checkpoints import verify_if_shipped
 from trivla_min.core.distributed import resolve_device
 from trivla_min.core.utils import load_checkpoint
 from trivla_min.data.dataset import Normalizer
-from trivla_min.system1.policy import PolicyConfig, TriVLAPolicy
+from trivla_min.system1.deploy import DeployedPolicy
+from trivla_min.system1.policy import PolicyConfig
 from trivla_min.system1.sources import SOURCE_KINDS, load_source, source_identity, source_overrides
 
 __all__ = ["CHECKPOINT_KIND", "load_policy_with_sources", "load_source", "policy_from_checkpoint",
@@ -27,13 +28,14 @@ __all__ = ["CHECKPOINT_KIND", "load_policy_with_sources", "load_source", "policy
 CHECKPOINT_KIND = "trivla-policy"
 
 
-def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
-    """Rebuild a policy (weights, config, normalisers) saved by :mod:`trivla_min.system1.train`."""
+def policy_from_checkpoint(directory, name: str = "model") -> DeployedPolicy:
+    """Rebuild a policy (weights, config, normalisers) saved by :mod:`trivla_min.system1.train`, as
+    a :class:`~trivla_min.system1.deploy.DeployedPolicy` (a TriVLAPolicy that can run traced)."""
 
     verify_if_shipped(directory)  # a folder of checkpoints/: every file against MANIFEST.json
     state, cfg_dict, extra = load_checkpoint(directory, CHECKPOINT_KIND, name=name)
     cfg = PolicyConfig.from_dict(cfg_dict)
-    policy = TriVLAPolicy(cfg)
+    policy = DeployedPolicy(cfg)
     policy.load_state_dict(state)
     norm = extra["normalization"]
     policy.set_normalizers(Normalizer.from_stats(norm["state"]), Normalizer.from_stats(norm["action"]))
@@ -43,7 +45,7 @@ def policy_from_checkpoint(directory, name: str = "model") -> TriVLAPolicy:
 
 def load_policy_with_sources(
     run, video=None, vlm=None, name: str = "model", device="cpu", dtype="float32"
-) -> TriVLAPolicy:
+) -> DeployedPolicy:
     """:func:`policy_from_checkpoint` plus the frozen System 2/3 recorded in its checkpoint
     (``extra["sources"]``), re-attached, all on ``device``. ``video`` / ``vlm``: run or Hugging
     Face directories that override the recorded ones (their F_p / Q_vl shapes must match the

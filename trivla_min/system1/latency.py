@@ -31,7 +31,7 @@ def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "
     params_src = sum(p.numel() for src in policy.sources.values() for p in src.parameters())
     with torch_threads(threads), torch.no_grad():
         t0 = time.perf_counter()
-        policy.predict_action_chunk(obs, instruction)  # with traced inference (set_tracing): the tracing
+        policy.predict_action_chunk(obs, instruction)  # traced inference (DeployedPolicy.set_tracing): the tracing
         first = time.perf_counter() - t0
         for _ in range(4):
             policy.predict_action_chunk(obs, instruction)
@@ -50,7 +50,7 @@ def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "
         "chunk_p90_ms": chunk["p90_ms"],
         "chunk_min_ms": float(min(policy.timer.samples["chunk"]) * 1e3),  # least disturbed by other load
         "first_call_ms": first * 1e3,  # warm-up's first call: lazy setup, and the tracing when traced
-        "traced": policy.graphs is not None,
+        "traced": getattr(policy, "graphs", None) is not None,  # DeployedPolicy.set_tracing
         "chunk_rate_hz": rate,
         "action_rate_hz": rate * steps,
         "n_action_steps": steps,

@@ -46,7 +46,6 @@ from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.distributed import autocast
 from trivla_min.core.images import random_shift, to_unit_range
 from trivla_min.core.text import TextEncoder
-from trivla_min.core.tracing import TracedCall
 from trivla_min.system1.action_head import DiTActionHead, DiTConfig
 from trivla_min.system1.state_encoder import StateEncoder
 from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig
@@ -277,7 +276,6 @@ class TriVLAPolicy(nn.Module):
         self.timer = Timer()
         self.generator = torch.Generator().manual_seed(0)  # on the CPU by design: same noise on any device
         self.compute_dtype = "float32"  # inference precision; "bfloat16" = autocast (trivla_min.core.distributed)
-        self.graphs: dict | None = None  # traced inference (set_tracing); None = eager
         self._queue: deque = deque()
 
     # -- wiring ----------------------------------------------------------------------------
@@ -289,34 +287,7 @@ class TriVLAPolicy(nn.Module):
                 if isinstance(src, nn.Module):
                     src.eval()
                 self.sources[name] = src
-        if self.graphs is not None:
-            self.set_tracing(True)  # the new sources' graphs
         return self
-
-    def set_tracing(self, on: bool = True) -> TriVLAPolicy:
-        """Traced inference (trivla_min.core.tracing): ``predict_action_chunk`` runs the head's K
-        Euler steps, the Video Former and System 2/3 (when they offer ``traced()``) as frozen
-        TorchScript graphs, one per input shape, each checked against the eager module on its
-        first call; float32 only (bfloat16 runs eagerly). The same actions, less per-operator
-        overhead (docs/POLICY.md, "Traced inference"). Weights are frozen into the graphs: call
-        this again after changing them (``load_state_dict`` does)."""
-        if not on:
-            self.graphs = None
-            return self
-        cfg = self.config
-        names = ("q_s", "cond", "cond_mask", "noise")
-        self.graphs = {"head": TracedCall(self.head, "head", method="sample", names=names, embodiment=cfg.embodiment)}
-        if "video" in cfg.encoders:
-            self.graphs["video_former"] = TracedCall(self.video_former, "video former")
-        for name, src in self.sources.items():
-            self.graphs[name] = src.traced() if hasattr(src, "traced") else src
-        return self
-
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        if self.graphs is not None:
-            self.set_tracing(True)  # graphs hold the old weights
-        return out
 
     @property
     def device(self) -> torch.device:
@@ -328,13 +299,11 @@ class TriVLAPolicy(nn.Module):
 
     # -- conditioning ------------------------------------------------------------------------
 
-    def encode(self, batch: dict, train: bool = False, graphs: dict | None = None):
+    def encode(self, batch: dict, train: bool = False):
         """batch -> (Q_s (B, 1, D), cond (B, N, D), cond mask (B, N) bool or None). Keys: static,
         wrist uint8 (B, 3, H, W), state (B, 4) normalised, instruction list[str]; optional
-        precomputed F_p_static, F_p_wrist (B, T, C, H_p, W_p), Q_vl (B, N, D_vl), Q_vl_mask.
-        ``graphs``: traced inference's callables (:meth:`set_tracing`), None = the modules."""
+        precomputed F_p_static, F_p_wrist (B, T, C, H_p, W_p), Q_vl (B, N, D_vl), Q_vl_mask."""
         cfg, tm = self.config, self.timer
-        graphs = graphs or {}
         tokens, masks = [], []  # masks[i]: None or (B, N_i) bool, for variable-length Q_vl
         static, wrist = batch["static"], batch["wrist"]
         dev = static.device
@@ -356,18 +325,18 @@ class TriVLAPolicy(nn.Module):
             if "F_p_static" in batch:
                 f_static, f_wrist = batch["F_p_static"], batch["F_p_wrist"]
             else:
-                src = graphs["video"] if "video" in graphs else self._source("video")
+                src = self._source("video")
                 with tm.section("system3"), torch.no_grad():
                     f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
             with tm.section("video_former"):
-                q_p = graphs.get("video_former", self.video_former)(f_static, f_wrist)
+                q_p = self.video_former(f_static, f_wrist)
                 tokens.append(self._dropped(q_p, "video", batch, train))
                 masks.append(None)
         if "vlm" in cfg.encoders:
             if "Q_vl" in batch:
                 q_vl, vl_mask = batch["Q_vl"], batch.get("Q_vl_mask")
             else:
-                src = graphs["vlm"] if "vlm" in graphs else self._source("vlm")
+                src = self._source("vlm")
                 with tm.section("system2"), torch.no_grad():
                     q_vl = src(static, wrist, list(batch["instruction"]))
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
@@ -482,20 +451,20 @@ class TriVLAPolicy(nn.Module):
         if self.config.action_history:
             batch.update({k: v.to(dev) for k, v in self._past().items()})
 
-        traced = self.graphs is not None and not was_training and self.compute_dtype == "float32"
-        graphs = self.graphs if traced else None
-        emb = self.config.embodiment
         with self.timer.section("chunk"), autocast(dev, self.compute_dtype):
-            q_s, cond, cond_mask = self.encode(batch, graphs=graphs)
+            q_s, cond, cond_mask = self.encode(batch)
             with self.timer.section("head"):
-                noise = self.head.initial_noise(1, emb, self.generator, dev)
-                if graphs:
-                    a = graphs["head"](q_s, cond, cond_mask, noise)
-                else:
-                    a = self.head.sample(q_s, cond, cond_mask, emb, noise=noise)
+                a = self.sample_actions(q_s, cond, cond_mask)
         self.train(was_training)
         a = self.action_norm.unnormalize(a[0].float().cpu().numpy())  # to the CPU before NumPy
         return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    def sample_actions(self, q_s: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor | None) -> torch.Tensor:
+        """a_{t..t+H-1} (B, H, D_a), normalised: K Euler steps of the head from eps ~ N(0, I), drawn
+        from the policy's generator."""
+        emb = self.config.embodiment
+        noise = self.head.initial_noise(cond.shape[0], emb, self.generator, cond.device)
+        return self.head.sample(q_s, cond, cond_mask, emb, noise=noise)
 
     def _past(self) -> dict:
         """past_actions (1, k, D_a) and past_mask (1, k) of the actions executed since the episode
@@ -520,11 +489,15 @@ class TriVLAPolicy(nn.Module):
         return action
 
 
+MOVED = ("CHECKPOINT_KIND", "load_policy_with_sources", "load_source", "policy_from_checkpoint", "source_identity",
+         "source_overrides")  # fmt: skip
+
+
 def __getattr__(name: str):
     """Checkpoint loading moved to trivla_min.system1.checkpoint; the chapters still import its
     names from here (PEP 562: looked up on first use, so the two modules import in either order)."""
+    if name not in MOVED:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     from trivla_min.system1 import checkpoint
 
-    if name in checkpoint.__all__:
-        return getattr(checkpoint, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(checkpoint, name)

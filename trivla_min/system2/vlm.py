@@ -40,7 +40,6 @@ from torch import nn
 from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.images import to_unit_range
 from trivla_min.core.text import load_minilm, load_tokenizer
-from trivla_min.core.tracing import TracedCall
 
 LM_KINDS = ("minilm", "tiny", "scratch")
 
@@ -140,7 +139,7 @@ def pixel_shuffle(x: torch.Tensor, r: int) -> torch.Tensor:
     row-major order inside the block: token (i, j) = [P(ri, rj), P(ri, rj+1), ..., P(ri+r-1, rj+r-1)].
     """
     b, n, c = x.shape
-    h = math.isqrt(int(n))  # int(): under torch.jit.trace the sizes are tensors
+    h = math.isqrt(int(n))  # int(): in a traced graph the sizes are tensors
     if h * h != n or h % r:
         raise ValueError(f"pixel_shuffle needs a square grid divisible by {r}, got {n} tokens")
     x = x.reshape(b, h // r, r, h // r, r, c)  # (B, h/r, r, w/r, r, C)
@@ -350,7 +349,20 @@ class VLM(nn.Module):
     # -- the LM ------------------------------------------------------------------------------------
     def run_lm(self, e: torch.Tensor, mask: torch.Tensor, select_layer: int | None = None, all_layers: bool = False):
         """h_0 = embeddings(e); h_j = layer_j(h_{j-1}); returns h_k (B, N, D), or [h_0, ..., h_k]."""
-        return self.lm_layers(e, self.additive_mask(mask, e.dtype), select_layer, all_layers)
+        k = self.cfg.select_layer if select_layer is None else select_layer
+        if not 0 <= k <= len(self.lm.encoder.layer):
+            raise ValueError(
+                f"select_layer {k} out of range: this VLM keeps layers 0..{len(self.lm.encoder.layer)} "
+                f"(build it with a larger VLMConfig.select_layer to read deeper layers)"
+            )
+        attn = self.additive_mask(mask, e.dtype)
+        h = self.lm.embeddings(inputs_embeds=e)
+        hs = [h]
+        for layer in self.lm.encoder.layer[:k]:
+            out = layer(h, attention_mask=attn)
+            h = out[0] if isinstance(out, tuple) else out
+            hs.append(h)
+        return hs if all_layers else h
 
     @staticmethod
     def additive_mask(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
@@ -360,28 +372,6 @@ class VLM(nn.Module):
             return None
         attn = torch.zeros(mask.shape, dtype=dtype, device=mask.device)
         return attn.masked_fill(~mask, torch.finfo(dtype).min)[:, None, None, :]
-
-    def lm_layers(self, e: torch.Tensor, attn: torch.Tensor | None = None, select_layer: int | None = None,
-                  all_layers: bool = False):  # fmt: skip
-        """:meth:`run_lm` on the additive mask of :meth:`additive_mask` (no branch on tensor
-        values: the form trivla_min.core.tracing traces)."""
-        k = self.cfg.select_layer if select_layer is None else select_layer
-        if not 0 <= k <= len(self.lm.encoder.layer):
-            raise ValueError(
-                f"select_layer {k} out of range: this VLM keeps layers 0..{len(self.lm.encoder.layer)} "
-                f"(build it with a larger VLMConfig.select_layer to read deeper layers)"
-            )
-        h = self.lm.embeddings(inputs_embeds=e)
-        hs = [h]
-        for layer in self.lm.encoder.layer[:k]:
-            out = layer(h, attention_mask=attn)
-            h = out[0] if isinstance(out, tuple) else out
-            hs.append(h)
-        return hs if all_layers else h
-
-    def traced(self) -> TracedVLM:
-        """This VLM for inference with its vision tower and LM layers as frozen traces (same outputs)."""
-        return TracedVLM(self)
 
     def forward(
         self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str], select_layer: int | None = None
@@ -421,21 +411,6 @@ class VLM(nn.Module):
         missing = [k for k in missing if not (self._lm_from_package() and k.startswith("lm."))]
         if missing or unexpected:
             raise ValueError(f"VLM checkpoint does not match the model: missing {missing}, unexpected {unexpected}")
-
-
-class TracedVLM:
-    """``VLM.__call__`` for inference with the vision tower (:meth:`VLM.encode_images`) and the LM
-    layers (:meth:`VLM.lm_layers`) run as frozen traces (trivla_min.core.tracing: one graph per
-    sequence length, each checked against the module once); the sequence is built eagerly."""
-
-    def __init__(self, vlm: VLM):
-        self.vlm, self.cfg = vlm, vlm.cfg
-        self.images = TracedCall(vlm, "system2 vision", method="encode_images")
-        self.layers = TracedCall(vlm, "system2 LM", method="lm_layers")
-
-    def __call__(self, static: torch.Tensor, wrist: torch.Tensor, instructions: list[str]):
-        e, mask = self.vlm.embed(self.images(static, wrist), instructions)
-        return self.layers(e, self.vlm.additive_mask(mask, e.dtype)).float(), mask
 
 
 def pool(q: torch.Tensor, mask: torch.Tensor, positions: slice | None = None) -> torch.Tensor:

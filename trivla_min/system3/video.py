@@ -45,7 +45,6 @@ from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.core.images import to_unit_range
 from trivla_min.core.text import TextEncoder
-from trivla_min.core.tracing import TracedCall
 
 # ---------------------------------------------------------------------------------------------
 # Configs and presets
@@ -634,9 +633,8 @@ class VideoModel(nn.Module):
 
     @torch.no_grad()
     def features_from(self, images: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """:meth:`features` with the frozen noise on l_emb tokens already built: tensors only, the
-        inference path that ``trivla_min.core.tracing`` traces (images uint8 (B, 3, H, W), ctx
-        (B, L, D), mask (B, L) -> F_p)."""
+        """:meth:`features` with the frozen noise on l_emb tokens already built: tensors only
+        (images uint8 (B, 3, H, W), ctx (B, L, D), mask (B, L) -> F_p)."""
         return self.features(images, (ctx, mask))
 
     @torch.no_grad()
@@ -644,10 +642,6 @@ class VideoModel(nn.Module):
         """F_p^view for several views (e.g. static and wrist) in one batched pass: {view: F_p}."""
         images, ctx, mask = self.views_inputs(views, texts)
         return per_view(views, self.features(images, (ctx, mask), noise=noise))
-
-    def traced(self) -> TracedVideoModel:
-        """This model for inference with its one-step feature pass as a frozen trace (same F_p)."""
-        return TracedVideoModel(self)
 
     @torch.no_grad()
     def one_step_prediction(self, images: torch.Tensor, texts, noise=None) -> torch.Tensor:
@@ -668,23 +662,6 @@ def per_view(views: dict, f: torch.Tensor) -> dict[str, torch.Tensor]:
     """Split a batched pass's output (V B, ...), stacked as :meth:`VideoModel.views_inputs` stacks
     the views, back into {view: (B, ...)}."""
     return dict(zip(views, f.split(f.shape[0] // len(views), 0)))
-
-
-class TracedVideoModel:
-    """``VideoModel.features_views`` for inference with the one UNet pass (:meth:`VideoModel.features_from`:
-    autoencoder, UNet to the last feature block, interpolation) run as a frozen trace
-    (trivla_min.core.tracing: one graph per instruction length, each checked against the module
-    once); l_emb is looked up eagerly. Fresh noise draws (``noise`` given) run the module itself."""
-
-    def __init__(self, model: VideoModel):
-        self.model, self.cfg = model, model.cfg
-        self.graph = TracedCall(model, "system3", method="features_from")
-
-    def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
-        if noise is not None:
-            return self.model.features_views(views, texts, noise=noise)
-        images, ctx, mask = self.model.views_inputs(views, texts)
-        return per_view(views, self.graph(images, ctx, mask))
 
 
 def count_parameters(module: nn.Module) -> int:
