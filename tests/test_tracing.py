@@ -105,3 +105,26 @@ def test_traced_policy_gives_the_eager_actions(variant):
     p.set_tracing(False)
     p.reset(seed=0)
     np.testing.assert_allclose(p.predict_action_chunk(*cases[0]), eager[0], atol=0)  # eager again
+    assert "forward" not in vars(p.video_former)  # the graph served the traced calls only
+
+
+@pytest.mark.parametrize("trace", [False, True])
+def test_timer_times_each_part_once_per_chunk_from_outside(trace):
+    from trivla_min.system1.standins import RandomVideoFeatures
+
+    vlm = VLM(VLMConfig.preset("tiny")).eval()
+    vm = RandomVideoFeatures(frames=2, channels=8, size=4)  # features() only: timed as one call too
+    vf = {"frames": 2, "feature_channels": 8, "feature_size": 4}
+    cfg = PolicyConfig.preset("tiny", variant="s2s3", video_former=vf, vl_dim=vlm.cfg.lm_width, action_history=2)
+    p = DeployedPolicy(cfg).attach_sources(video=vm, vlm=vlm).eval().set_tracing(trace)
+    p.set_normalizers(_norm(), _norm())
+    p.predict_action_chunk(_obs(0), "open the drawer")  # untimed (and traced)
+    assert not p.timer.samples
+    p.timer.enabled = True
+    for _ in range(2):
+        p.predict_action_chunk(_obs(0), "open the drawer")
+    parts = ["image_encoder", "instruction", "system3", "video_former", "system2", "history", "state_encoder",
+             "head", "chunk"]  # fmt: skip
+    assert sorted(p.timer.samples) == sorted(parts)
+    assert all(len(v) == 2 and min(v) > 0 for v in p.timer.samples.values())
+    assert sum(p.timer.samples[k][0] for k in parts[:-1]) < p.timer.samples["chunk"][0]

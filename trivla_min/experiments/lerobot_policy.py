@@ -43,7 +43,8 @@ import numpy as np
 
 from trivla_min.core.utils import percentiles_ms
 from trivla_min.experiments.lerobot_server import pack, read
-from trivla_min.system1.policy import VIEWS, Timer
+from trivla_min.system1.latency import Timer
+from trivla_min.system1.policy import VIEWS
 
 SERVER = Path(__file__).with_name("lerobot_server.py")
 DEFAULT_ENV = Path.home() / ".cache" / "trivla-min" / "lerobot-env"

@@ -1,4 +1,5 @@
-"""The policy as evaluation and the benchmarks run it: :class:`TriVLAPolicy` plus traced inference.
+"""The policy as evaluation and the benchmarks run it: :class:`TriVLAPolicy` plus traced inference
+and a latency timer, both wrapped around the model from outside.
 
 Tracing wraps the model from outside, here: ``DeployedPolicy.set_tracing(True)`` runs the head's
 K Euler steps, the Video Former and System 2/3 (ours: :class:`TracedVLM`, :class:`TracedVideoModel`)
@@ -6,6 +7,12 @@ as frozen TorchScript graphs (trivla_min.core.tracing: one per input shape, each
 the eager module on its first call), in eval mode and float32 only (training and bfloat16 run
 eagerly). The same actions, less per-operator overhead (docs/POLICY.md, "Traced inference").
 Weights are frozen into the graphs, so ``load_state_dict`` and ``attach_sources`` trace again.
+
+Timing: ``policy.timer`` (trivla_min.system1.latency.Timer) records, while enabled, each
+``predict_action_chunk`` ("chunk") and its parts: the image encoder, the instruction (l_emb and
+W), System 3, the Video Former, System 2, the state encoder, the history token and the head's K
+Euler steps ("head"), each with CUDA synchronised at its ends; forward hooks and wrappers, so
+the policy's code is untouched.
 
     policy = load_policy_with_sources(run)     # a DeployedPolicy (trivla_min.system1.checkpoint)
     policy.set_tracing(True)                   # then predict_action_chunk / select_action as usual
@@ -16,6 +23,7 @@ from __future__ import annotations
 import torch
 
 from trivla_min.core.tracing import TracedCall
+from trivla_min.system1.latency import Timer
 from trivla_min.system1.policy import TriVLAPolicy
 from trivla_min.system2.vlm import VLM
 from trivla_min.system3.video import VideoModel, per_view
@@ -55,6 +63,41 @@ class TracedVideoModel:
         return per_view(views, self.graph(images, ctx, mask))
 
 
+class _TimedSource:
+    """A System 2/3 source whose one call per chunk (``vlm(...)``, or ``features_views``: both
+    views at once, one call per view for a source without it) is timed as one section."""
+
+    def __init__(self, src, timer: Timer, name: str):
+        self.src, self.timer, self.name = src, timer, name
+
+    def __call__(self, *args, **kw):
+        with self.timer.section(self.name):
+            return self.src(*args, **kw)
+
+    def features_views(self, views: dict, texts, **kw) -> dict:
+        with self.timer.section(self.name):
+            if hasattr(self.src, "features_views"):
+                return self.src.features_views(views, texts, **kw)
+            return {k: self.src.features(v, texts, **kw) for k, v in views.items()}
+
+    def __getattr__(self, attr: str):
+        return getattr(self.src, attr)
+
+
+class _TimedCall:
+    """``fn`` whose calls begin section ``name`` of ``timer`` (a module's forward hook ends it)."""
+
+    def __init__(self, fn, timer: Timer, name: str):
+        self.fn, self.timer, self.name = fn, timer, name
+
+    def __call__(self, *args, **kw):
+        self.timer.begin(self.name)
+        return self.fn(*args, **kw)
+
+    def __getattr__(self, attr: str):
+        return getattr(self.fn, attr)
+
+
 def traced_source(src):
     """The traced form of a System 2/3 source of ours; any other source (Hugging Face, stand-ins) as it is."""
     if isinstance(src, VLM):
@@ -64,13 +107,25 @@ def traced_source(src):
     return src
 
 
+SECTIONS = {"video": "system3", "vlm": "system2"}  # the timer's names of the sources' sections
+HOOKED = ("image_encoder", "video_former", "state_encoder", "history_encoder")  # modules timed by their name
+
+
 class DeployedPolicy(TriVLAPolicy):
-    """:class:`TriVLAPolicy` with :meth:`set_tracing` (module docstring); the same math and weights."""
+    """:class:`TriVLAPolicy` with :meth:`set_tracing` and ``timer`` (module docstring); the same
+    math and weights."""
 
     def __init__(self, config):
         super().__init__(config)
         self.graphs: dict | None = None  # traced inference (set_tracing); None = eager
         self._traced = False  # True inside predict_action_chunk while the graphs are in use
+        self.timer = Timer()
+        for name in HOOKED:
+            if hasattr(self, name):
+                self.timer.hook(getattr(self, name), "history" if name == "history_encoder" else name)
+        if "instruction" in config.encoders:  # from the l_emb lookup to the end of W l_emb
+            self.instructions = _TimedCall(self.instructions, self.timer, "instruction")
+            self.timer.hook(self.instruction_proj, "instruction", begin=False)
 
     def set_tracing(self, on: bool = True) -> DeployedPolicy:
         """Traced inference on (module docstring) or off; returns the policy."""
@@ -87,6 +142,10 @@ class DeployedPolicy(TriVLAPolicy):
         return self
 
     def predict_action_chunk(self, obs: dict, instruction: str | None = None):
+        with self.timer.section("chunk"):
+            return self._predict(obs, instruction)
+
+    def _predict(self, obs: dict, instruction: str | None):
         # the graphs serve inference only: an eval-mode float32 policy's predict_action_chunk
         if self.graphs is None or self.training or self.compute_dtype != "float32":
             return super().predict_action_chunk(obs, instruction)
@@ -103,13 +162,15 @@ class DeployedPolicy(TriVLAPolicy):
 
     def _source(self, name: str):
         src = super()._source(name)
-        return self.graphs.get(name, src) if self._traced else src
+        src = self.graphs.get(name, src) if self._traced else src
+        return _TimedSource(src, self.timer, SECTIONS[name]) if self.timer.enabled else src
 
     def sample_actions(self, q_s, cond, cond_mask):
-        if not self._traced:
-            return super().sample_actions(q_s, cond, cond_mask)
-        noise = self.head.initial_noise(cond.shape[0], self.config.embodiment, self.generator, cond.device)
-        return self.graphs["head"](q_s, cond, cond_mask, noise)
+        with self.timer.section("head"):
+            if not self._traced:
+                return super().sample_actions(q_s, cond, cond_mask)
+            noise = self.head.initial_noise(cond.shape[0], self.config.embodiment, self.generator, cond.device)
+            return self.graphs["head"](q_s, cond, cond_mask, noise)
 
     def attach_sources(self, video=None, vlm=None) -> DeployedPolicy:
         super().attach_sources(video=video, vlm=vlm)

@@ -1,19 +1,68 @@
 """The policy's latency per action chunk: what ``bench policy`` prints and the ablation records.
 
-:func:`time_policy` times ``predict_action_chunk`` on a fixed random observation with a given
-number of torch threads (p50/p90/min of the chunk, p50/p90 of each part: System 3, System 2,
-the instruction, the head), and counts the parameters (policy, frozen System 2/3).
+:class:`Timer` collects wall-clock durations per named section; it is attached to a policy from
+outside (trivla_min.system1.deploy.DeployedPolicy: hooks on the encoders, the sources and the
+head), so the model's code carries no timing. :func:`time_policy` times ``predict_action_chunk``
+on a fixed random observation with a given number of torch threads (p50/p90/min of the chunk,
+p50/p90 of each part: System 3, System 2, the instruction, the head), and counts the parameters
+(policy, frozen System 2/3).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections import defaultdict
 
 import numpy as np
 import torch
+from torch import nn
 
 from trivla_min.core.utils import percentiles_ms, torch_threads
 from trivla_min.system1.policy import TriVLAPolicy
+
+
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+class Timer:
+    """Collects wall-clock durations (s) per named section while ``enabled``. A section runs from
+    :meth:`begin` to :meth:`end` (or is a ``with`` :meth:`section`); CUDA is synchronised at both
+    ends, since its kernels run asynchronously."""
+
+    def __init__(self):
+        self.enabled = False
+        self.samples: dict[str, list[float]] = defaultdict(list)
+        self._open: dict[str, float] = {}
+
+    def begin(self, name: str) -> None:
+        if self.enabled:
+            _sync()
+            self._open[name] = time.perf_counter()
+
+    def end(self, name: str) -> None:
+        t0 = self._open.pop(name, None)
+        if t0 is not None and self.enabled:
+            _sync()  # wait for the section's kernels before reading the clock
+            self.samples[name].append(time.perf_counter() - t0)
+
+    @contextlib.contextmanager
+    def section(self, name: str):
+        self.begin(name)
+        yield
+        self.end(name)
+
+    def hook(self, module: nn.Module, name: str, begin: bool = True) -> None:
+        """Time every call of ``module`` as section ``name`` (``begin=False``: only end it there)."""
+        if begin:
+            module.register_forward_pre_hook(lambda m, args: self.begin(name))
+        module.register_forward_hook(lambda m, args, out: self.end(name))
+
+    def clear(self) -> None:
+        self.samples = defaultdict(list)
+        self._open = {}
 
 
 def time_policy(policy: TriVLAPolicy, threads: int, n: int, instruction: str = "open the drawer") -> dict:

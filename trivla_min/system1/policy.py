@@ -31,9 +31,7 @@ actions clipped to [-1, 1], :meth:`select_action` -> (4,) (executes chunks, re-p
 
 from __future__ import annotations
 
-import contextlib
-import time
-from collections import defaultdict, deque
+from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar
@@ -195,11 +193,6 @@ class InstructionEmbeddings:
         return torch.stack([self._cache[t] for t in texts])  # (B, 384)
 
 
-# ---------------------------------------------------------------------------------------------
-# Latency bookkeeping: each encoder and the head timed separately
-# ---------------------------------------------------------------------------------------------
-
-
 def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[str], noise=None):
     """(F_p^static, F_p^wrist) from a System 3 source: one batched UNet pass over both views
     when the source has ``features_views`` (trivla_min.system3.video.VideoModel), else one call per view.
@@ -210,33 +203,6 @@ def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[s
         f = src.features_views({"static": static, "wrist": wrist}, texts, **kw)
         return f["static"], f["wrist"]
     return src.features(static, texts, **kw), src.features(wrist, texts, **kw)
-
-
-def _sync() -> None:
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        torch.cuda.synchronize()
-
-
-class Timer:
-    """Collects wall-clock durations (s) per named section while ``enabled``."""
-
-    def __init__(self):
-        self.enabled = False
-        self.samples: dict[str, list[float]] = defaultdict(list)
-
-    @contextlib.contextmanager
-    def section(self, name: str):
-        if not self.enabled:
-            yield
-            return
-        _sync()
-        t0 = time.perf_counter()
-        yield
-        _sync()  # CUDA runs asynchronously: wait for the section's kernels before reading the clock
-        self.samples[name].append(time.perf_counter() - t0)
-
-    def clear(self) -> None:
-        self.samples = defaultdict(list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,7 +239,6 @@ class TriVLAPolicy(nn.Module):
         self.sources: dict = {}  # frozen System 2 / 3, NOT registered (not in the state dict)
         self.state_norm = None  # dataset.Normalizer for q_t and actions, set by training / loading
         self.action_norm = None
-        self.timer = Timer()
         self.generator = torch.Generator().manual_seed(0)  # on the CPU by design: same noise on any device
         self.compute_dtype = "float32"  # inference precision; "bfloat16" = autocast (trivla_min.core.distributed)
         self._queue: deque = deque()
@@ -303,50 +268,44 @@ class TriVLAPolicy(nn.Module):
         """batch -> (Q_s (B, 1, D), cond (B, N, D), cond mask (B, N) bool or None). Keys: static,
         wrist uint8 (B, 3, H, W), state (B, 4) normalised, instruction list[str]; optional
         precomputed F_p_static, F_p_wrist (B, T, C, H_p, W_p), Q_vl (B, N, D_vl), Q_vl_mask."""
-        cfg, tm = self.config, self.timer
+        cfg = self.config
         tokens, masks = [], []  # masks[i]: None or (B, N_i) bool, for variable-length Q_vl
         static, wrist = batch["static"], batch["wrist"]
         dev = static.device
         if "images" in cfg.encoders:
-            with tm.section("image_encoder"):
-                s, w = to_unit_range(static), to_unit_range(wrist)
-                if train and cfg.shift_augment:
-                    shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
-                    s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])
-                    w = random_shift(w, cfg.shift_augment, self.generator, None if shift is None else shift[:, 1])
-                tokens.append(self.image_encoder(s, w))
-                masks.append(None)
+            s, w = to_unit_range(static), to_unit_range(wrist)
+            if train and cfg.shift_augment:
+                shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
+                s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])
+                w = random_shift(w, cfg.shift_augment, self.generator, None if shift is None else shift[:, 1])
+            tokens.append(self.image_encoder(s, w))
+            masks.append(None)
         if "instruction" in cfg.encoders:
-            with tm.section("instruction"):
-                emb = self.instructions(list(batch["instruction"])).to(dev)  # MiniLM runs on the CPU
-                tokens.append(self.instruction_proj(emb).unsqueeze(1))
-                masks.append(None)
-        if "video" in cfg.encoders:
+            emb = self.instructions(list(batch["instruction"])).to(dev)  # W l_emb; MiniLM runs on the CPU
+            tokens.append(self.instruction_proj(emb).unsqueeze(1))
+            masks.append(None)
+        if "video" in cfg.encoders:  # Q_p = VideoFormer(F_p^static, F_p^wrist)
             if "F_p_static" in batch:
                 f_static, f_wrist = batch["F_p_static"], batch["F_p_wrist"]
             else:
-                src = self._source("video")
-                with tm.section("system3"), torch.no_grad():
-                    f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
-            with tm.section("video_former"):
-                q_p = self.video_former(f_static, f_wrist)
-                tokens.append(self._dropped(q_p, "video", batch, train))
-                masks.append(None)
-        if "vlm" in cfg.encoders:
+                with torch.no_grad():
+                    f_static, f_wrist = video_features(self._source("video"), static, wrist, list(batch["instruction"]))
+            q_p = self.video_former(f_static, f_wrist)
+            tokens.append(self._dropped(q_p, "video", batch, train))
+            masks.append(None)
+        if "vlm" in cfg.encoders:  # W Q_vl
             if "Q_vl" in batch:
                 q_vl, vl_mask = batch["Q_vl"], batch.get("Q_vl_mask")
             else:
-                src = self._source("vlm")
-                with tm.section("system2"), torch.no_grad():
-                    q_vl = src(static, wrist, list(batch["instruction"]))
+                with torch.no_grad():
+                    q_vl = self._source("vlm")(static, wrist, list(batch["instruction"]))
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
             tokens.append(self._dropped(self.vl_proj(q_vl.to(dev).float()), "vlm", batch, train))
             masks.append(None if vl_mask is None else vl_mask.to(dev))
         if cfg.action_history:
             tokens.append(self._history_token(batch, dev))
             masks.append(None)
-        with tm.section("state_encoder"):
-            q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
+        q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
         cond = torch.cat(tokens, dim=1)
         if not any(m is not None for m in masks):
             return q_s, cond, None
@@ -376,9 +335,8 @@ class TriVLAPolicy(nn.Module):
             raise ValueError(
                 f"past_actions holds {past.shape[1]} actions, the policy takes {self.config.action_history}"
             )
-        with self.timer.section("history"):
-            x = torch.cat([past * valid[..., None], valid[..., None]], dim=-1).flatten(1)
-            return self.history_encoder(x).unsqueeze(1)
+        x = torch.cat([past * valid[..., None], valid[..., None]], dim=-1).flatten(1)
+        return self.history_encoder(x).unsqueeze(1)
 
     def _source(self, name: str):
         if name not in self.sources:
@@ -451,10 +409,9 @@ class TriVLAPolicy(nn.Module):
         if self.config.action_history:
             batch.update({k: v.to(dev) for k, v in self._past().items()})
 
-        with self.timer.section("chunk"), autocast(dev, self.compute_dtype):
+        with autocast(dev, self.compute_dtype):
             q_s, cond, cond_mask = self.encode(batch)
-            with self.timer.section("head"):
-                a = self.sample_actions(q_s, cond, cond_mask)
+            a = self.sample_actions(q_s, cond, cond_mask)
         self.train(was_training)
         a = self.action_norm.unnormalize(a[0].float().cpu().numpy())  # to the CPU before NumPy
         return np.clip(a, -1.0, 1.0).astype(np.float32)
