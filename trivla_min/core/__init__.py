@@ -2,6 +2,7 @@
 
 images       the image convention (uint8 <-> [-1, 1]) and DrQ's random shift
 embeddings   the sinusoidal timestep embedding (action head and video model)
+attention    multi-head attention, the one block of the head, the Video Former and System 3
 text         MiniLM, the pretrained language model that ships in a wheel
 config       one way to configure: dataclasses with presets (Cls.preset), --set KEY=VALUE, checks
 training     the one training loop of the three trainers: schedule, resume, EMA, config check

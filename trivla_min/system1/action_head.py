@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.attention import Attention
 from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.system1 import flow
@@ -71,30 +72,6 @@ class DiTConfig(Presets):
             raise ValueError(f"DiTConfig.dropout must be in [0, 1), got {self.dropout}")
 
 
-class Attention(nn.Module):
-    """Multi-head attention with separate q and kv projections (kv can be precomputed)."""
-
-    def __init__(self, width: int, heads: int, kv_dim: int | None = None):
-        super().__init__()
-        self.heads = heads
-        self.q = nn.Linear(width, width)
-        self.kv = nn.Linear(kv_dim or width, 2 * width)
-        self.out = nn.Linear(width, width)
-
-    def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, D_kv) -> k, v each (B, heads, N, D / heads)."""
-        b, n, _ = ctx.shape
-        k, v = self.kv(ctx).view(b, n, 2, self.heads, -1).permute(2, 0, 3, 1, 4)
-        return k, v
-
-    def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor | None = None):
-        b, n, d = x.shape
-        q = self.q(x).view(b, n, self.heads, -1).transpose(1, 2)  # (B, h, N, d_h)
-        attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, N_kv) True = keep
-        y = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=attn_mask)
-        return self.out(y.transpose(1, 2).reshape(b, n, d))
-
-
 class DiTBlock(nn.Module):
     """AdaLN-Zero block: (cross- or self-) attention and feed-forward, both modulated by c."""
 
@@ -103,7 +80,7 @@ class DiTBlock(nn.Module):
         d = cfg.width
         self.cross = cross
         self.norm1 = nn.LayerNorm(d, elementwise_affine=False)
-        self.attn = Attention(d, cfg.heads, kv_dim=d)
+        self.attn = Attention(d, cfg.heads)
         self.norm2 = nn.LayerNorm(d, elementwise_affine=False)
         self.ff = nn.Sequential(nn.Linear(d, cfg.ff_mult * d), nn.GELU(), nn.Linear(cfg.ff_mult * d, d))
         self.drop = nn.Dropout(cfg.dropout)
@@ -112,10 +89,7 @@ class DiTBlock(nn.Module):
         """z (B, 1 + H, D); mod (B, 6, D): shift, scale, gate of attention and feed-forward."""
         s1, m1, g1, s2, m2, g2 = mod.unsqueeze(2).unbind(1)  # each (B, 1, D)
         h = self.norm1(z) * (1 + m1) + s1
-        if self.cross:
-            h = self.attn(h, kv, mask)
-        else:
-            h = self.attn(h, self.attn.project_kv(h))
+        h = self.attn(h, kv=kv, mask=mask) if self.cross else self.attn(h)  # cross: cond's K, V (condition())
         z = z + g1 * self.drop(h)
         h = self.norm2(z) * (1 + m2) + s2
         return z + g2 * self.drop(self.ff(h))

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.attention import Attention
 from trivla_min.core.config import Presets, check_positive
 
 
@@ -60,32 +60,15 @@ class VideoFormerConfig(Presets):
             raise ValueError(f"VideoFormerConfig.width {self.width} is not divisible by heads {self.heads}")
 
 
-class _MHA(nn.Module):
-    def __init__(self, width: int, heads: int):
-        super().__init__()
-        self.heads = heads
-        self.q = nn.Linear(width, width)
-        self.kv = nn.Linear(width, 2 * width)
-        self.out = nn.Linear(width, width)
-
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
-        b, n, d = x.shape
-        m = ctx.shape[1]
-        q = self.q(x).view(b, n, self.heads, -1).transpose(1, 2)
-        k, v = self.kv(ctx).view(b, m, 2, self.heads, -1).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v)
-        return self.out(y.transpose(1, 2).reshape(b, n, d))
-
-
 class VideoFormerLayer(nn.Module):
     def __init__(self, cfg: VideoFormerConfig):
         super().__init__()
         d = cfg.width
         self.norm_q = nn.LayerNorm(d)
         self.norm_x = nn.LayerNorm(d)
-        self.spatial = _MHA(d, cfg.heads)
+        self.spatial = Attention(d, cfg.heads)
         self.norm_t = nn.LayerNorm(d)
-        self.temporal = _MHA(d, cfg.heads)
+        self.temporal = Attention(d, cfg.heads)
         self.norm_f = nn.LayerNorm(d)
         self.ff = nn.Sequential(nn.Linear(d, cfg.ff_mult * d), nn.GELU(), nn.Linear(cfg.ff_mult * d, d))
 

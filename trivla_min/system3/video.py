@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trivla_min.core.attention import Attention
 from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.core.images import to_unit_range
@@ -236,16 +237,12 @@ class SpatioTemporalRes(nn.Module):
         return self.temporal(self.spatial(x, emb))
 
 
-class CrossAttention(nn.Module):
-    """x + W_o softmax(Q K^T / sqrt(d)) V with Q from the pixels of each frame and K, V from l_emb."""
+class CrossAttention(Attention):
+    """x + Attn(LN(x), l_emb) (trivla_min.core.attention): Q from the pixels of each frame, K, V from l_emb."""
 
     def __init__(self, c: int, ctx_dim: int, head_dim: int):
-        super().__init__()
-        self.heads = max(1, c // head_dim)
+        super().__init__(c, max(1, c // head_dim), ctx_dim=ctx_dim, bias=False)
         self.norm = nn.LayerNorm(c)
-        self.q = nn.Linear(c, c, bias=False)
-        self.kv = nn.Linear(ctx_dim, 2 * c, bias=False)
-        self.out = nn.Linear(c, c)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
@@ -253,22 +250,18 @@ class CrossAttention(nn.Module):
         # x (N, C, H, W) with N = B*T; ctx (N, L, D); mask (N, L) bool, True = real token
         n, c, h, w = x.shape
         tokens = x.flatten(2).transpose(1, 2)  # (N, HW, C)
-        q = self.q(self.norm(tokens)).view(n, h * w, self.heads, -1).transpose(1, 2)  # (N, heads, HW, d)
-        k, v = self.kv(ctx).view(n, ctx.shape[1], 2, self.heads, -1).permute(2, 0, 3, 1, 4)  # (N, heads, L, d)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
-        a = self.out(a.transpose(1, 2).reshape(n, h * w, c))
+        a = super().forward(self.norm(tokens), ctx, mask)  # (N, HW, C)
         return x + a.transpose(1, 2).view(n, c, h, w)
 
 
-class TemporalAttention(nn.Module):
-    """x + self-attention across the T frames at each pixel (SVD's temporal transformer, minimal)."""
+class TemporalAttention(Attention):
+    """x + self-attention Attn(LN(y + P), .) across the T frames at each pixel (SVD's temporal
+    transformer, minimal; trivla_min.core.attention)."""
 
     def __init__(self, c: int, frames: int, head_dim: int):
-        super().__init__()
-        self.frames, self.heads = frames, max(1, c // head_dim)
+        super().__init__(c, max(1, c // head_dim), bias=False, fused=True)
+        self.frames = frames
         self.norm = nn.LayerNorm(c)
-        self.qkv = nn.Linear(c, 3 * c, bias=False)
-        self.out = nn.Linear(c, c)
         self.pos = nn.Parameter(torch.zeros(frames, c))
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
@@ -277,9 +270,8 @@ class TemporalAttention(nn.Module):
         bt, c, h, w = x.shape
         t = self.frames
         y = x.view(bt // t, t, c, h * w).permute(0, 3, 1, 2).reshape(-1, t, c)  # (B*HW, T, C)
-        q, k, v = self.qkv(self.norm(y + self.pos)).view(-1, t, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(-1, t, c)
-        y = self.out(y).view(bt // t, h * w, t, c).permute(0, 2, 3, 1).reshape(bt, c, h, w)
+        y = super().forward(self.norm(y + self.pos))  # (B*HW, T, C)
+        y = y.view(bt // t, h * w, t, c).permute(0, 2, 3, 1).reshape(bt, c, h, w)
         return x + y
 
 
