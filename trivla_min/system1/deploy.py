@@ -21,6 +21,7 @@ the policy's code is untouched.
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 from trivla_min.core.tracing import TracedCall
 from trivla_min.system1.latency import Timer
@@ -46,15 +47,26 @@ class TracedVLM:
         return lm(e, mask).float(), mask
 
 
+class _OnePass(nn.Module):
+    """:meth:`VideoModel.features` with the frozen noise, on tensors only (images uint8 (B, 3, H, W),
+    l_emb tokens (B, L, D) and mask (B, L) -> F_p): the form a trace takes."""
+
+    def __init__(self, model: VideoModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self.model.features(images, (ctx, mask))
+
+
 class TracedVideoModel:
-    """``VideoModel.features_views`` for inference with the one UNet pass (:meth:`VideoModel.features_from`:
-    autoencoder, UNet to the last feature block, interpolation) run as a frozen trace (one graph
-    per instruction length); l_emb is looked up eagerly. Fresh noise draws (``noise`` given) run
-    the module itself."""
+    """``VideoModel.features_views`` for inference with the one UNet pass (autoencoder, UNet to the
+    last feature block, interpolation) run as a frozen trace (one graph per instruction length);
+    l_emb is looked up eagerly. Fresh noise draws (``noise`` given) run the module itself."""
 
     def __init__(self, model: VideoModel):
         self.model, self.cfg = model, model.cfg
-        self.graph = TracedCall(model, "system3", method="features_from")
+        self.graph = TracedCall(_OnePass(model), "system3")
 
     def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
         if noise is not None:

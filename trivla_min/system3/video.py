@@ -624,14 +624,9 @@ class VideoModel(nn.Module):
         return images, ctx.repeat(len(names), 1, 1), mask.repeat(len(names), 1)
 
     @torch.no_grad()
-    def features_from(self, images: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """:meth:`features` with the frozen noise on l_emb tokens already built: tensors only
-        (images uint8 (B, 3, H, W), ctx (B, L, D), mask (B, L) -> F_p)."""
-        return self.features(images, (ctx, mask))
-
-    @torch.no_grad()
     def features_views(self, views: dict[str, torch.Tensor], texts, noise=None) -> dict[str, torch.Tensor]:
-        """F_p^view for several views (e.g. static and wrist) in one batched pass: {view: F_p}."""
+        """F_p^view for several views (e.g. static and wrist) in one batched :meth:`features` pass:
+        {view: F_p}. The call System 1 makes (trivla_min.system1.policy.video_features)."""
         images, ctx, mask = self.views_inputs(views, texts)
         return per_view(views, self.features(images, (ctx, mask), noise=noise))
 
