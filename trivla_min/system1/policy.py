@@ -31,9 +31,7 @@ actions clipped to [-1, 1], :meth:`select_action` -> (4,) (executes chunks, re-p
 
 from __future__ import annotations
 
-import contextlib
-import time
-from collections import defaultdict, deque
+from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar
@@ -46,7 +44,6 @@ from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.distributed import autocast
 from trivla_min.core.images import random_shift, to_unit_range
 from trivla_min.core.text import TextEncoder
-from trivla_min.core.tracing import TracedCall
 from trivla_min.system1.action_head import DiTActionHead, DiTConfig
 from trivla_min.system1.state_encoder import StateEncoder
 from trivla_min.system1.video_former import VideoFormer, VideoFormerConfig
@@ -196,11 +193,6 @@ class InstructionEmbeddings:
         return torch.stack([self._cache[t] for t in texts])  # (B, 384)
 
 
-# ---------------------------------------------------------------------------------------------
-# Latency bookkeeping: each encoder and the head timed separately
-# ---------------------------------------------------------------------------------------------
-
-
 def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[str], noise=None):
     """(F_p^static, F_p^wrist) from a System 3 source: one batched UNet pass over both views
     when the source has ``features_views`` (trivla_min.system3.video.VideoModel), else one call per view.
@@ -211,33 +203,6 @@ def video_features(src, static: torch.Tensor, wrist: torch.Tensor, texts: list[s
         f = src.features_views({"static": static, "wrist": wrist}, texts, **kw)
         return f["static"], f["wrist"]
     return src.features(static, texts, **kw), src.features(wrist, texts, **kw)
-
-
-def _sync() -> None:
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        torch.cuda.synchronize()
-
-
-class Timer:
-    """Collects wall-clock durations (s) per named section while ``enabled``."""
-
-    def __init__(self):
-        self.enabled = False
-        self.samples: dict[str, list[float]] = defaultdict(list)
-
-    @contextlib.contextmanager
-    def section(self, name: str):
-        if not self.enabled:
-            yield
-            return
-        _sync()
-        t0 = time.perf_counter()
-        yield
-        _sync()  # CUDA runs asynchronously: wait for the section's kernels before reading the clock
-        self.samples[name].append(time.perf_counter() - t0)
-
-    def clear(self) -> None:
-        self.samples = defaultdict(list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,10 +239,8 @@ class TriVLAPolicy(nn.Module):
         self.sources: dict = {}  # frozen System 2 / 3, NOT registered (not in the state dict)
         self.state_norm = None  # dataset.Normalizer for q_t and actions, set by training / loading
         self.action_norm = None
-        self.timer = Timer()
         self.generator = torch.Generator().manual_seed(0)  # on the CPU by design: same noise on any device
         self.compute_dtype = "float32"  # inference precision; "bfloat16" = autocast (trivla_min.core.distributed)
-        self.graphs: dict | None = None  # traced inference (set_tracing); None = eager
         self._queue: deque = deque()
 
     # -- wiring ----------------------------------------------------------------------------
@@ -289,34 +252,7 @@ class TriVLAPolicy(nn.Module):
                 if isinstance(src, nn.Module):
                     src.eval()
                 self.sources[name] = src
-        if self.graphs is not None:
-            self.set_tracing(True)  # the new sources' graphs
         return self
-
-    def set_tracing(self, on: bool = True) -> TriVLAPolicy:
-        """Traced inference (trivla_min.core.tracing): ``predict_action_chunk`` runs the head's K
-        Euler steps, the Video Former and System 2/3 (when they offer ``traced()``) as frozen
-        TorchScript graphs, one per input shape, each checked against the eager module on its
-        first call; float32 only (bfloat16 runs eagerly). The same actions, less per-operator
-        overhead (docs/POLICY.md, "Traced inference"). Weights are frozen into the graphs: call
-        this again after changing them (``load_state_dict`` does)."""
-        if not on:
-            self.graphs = None
-            return self
-        cfg = self.config
-        names = ("q_s", "cond", "cond_mask", "noise")
-        self.graphs = {"head": TracedCall(self.head, "head", method="sample", names=names, embodiment=cfg.embodiment)}
-        if "video" in cfg.encoders:
-            self.graphs["video_former"] = TracedCall(self.video_former, "video former")
-        for name, src in self.sources.items():
-            self.graphs[name] = src.traced() if hasattr(src, "traced") else src
-        return self
-
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        if self.graphs is not None:
-            self.set_tracing(True)  # graphs hold the old weights
-        return out
 
     @property
     def device(self) -> torch.device:
@@ -328,56 +264,48 @@ class TriVLAPolicy(nn.Module):
 
     # -- conditioning ------------------------------------------------------------------------
 
-    def encode(self, batch: dict, train: bool = False, graphs: dict | None = None):
+    def encode(self, batch: dict, train: bool = False):
         """batch -> (Q_s (B, 1, D), cond (B, N, D), cond mask (B, N) bool or None). Keys: static,
         wrist uint8 (B, 3, H, W), state (B, 4) normalised, instruction list[str]; optional
-        precomputed F_p_static, F_p_wrist (B, T, C, H_p, W_p), Q_vl (B, N, D_vl), Q_vl_mask.
-        ``graphs``: traced inference's callables (:meth:`set_tracing`), None = the modules."""
-        cfg, tm = self.config, self.timer
-        graphs = graphs or {}
+        precomputed F_p_static, F_p_wrist (B, T, C, H_p, W_p), Q_vl (B, N, D_vl), Q_vl_mask."""
+        cfg = self.config
         tokens, masks = [], []  # masks[i]: None or (B, N_i) bool, for variable-length Q_vl
         static, wrist = batch["static"], batch["wrist"]
         dev = static.device
         if "images" in cfg.encoders:
-            with tm.section("image_encoder"):
-                s, w = to_unit_range(static), to_unit_range(wrist)
-                if train and cfg.shift_augment:
-                    shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
-                    s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])
-                    w = random_shift(w, cfg.shift_augment, self.generator, None if shift is None else shift[:, 1])
-                tokens.append(self.image_encoder(s, w))
-                masks.append(None)
+            s, w = to_unit_range(static), to_unit_range(wrist)
+            if train and cfg.shift_augment:
+                shift = batch.get("shift")  # (B, 2 views, 2) offsets drawn for the global batch
+                s = random_shift(s, cfg.shift_augment, self.generator, None if shift is None else shift[:, 0])
+                w = random_shift(w, cfg.shift_augment, self.generator, None if shift is None else shift[:, 1])
+            tokens.append(self.image_encoder(s, w))
+            masks.append(None)
         if "instruction" in cfg.encoders:
-            with tm.section("instruction"):
-                emb = self.instructions(list(batch["instruction"])).to(dev)  # MiniLM runs on the CPU
-                tokens.append(self.instruction_proj(emb).unsqueeze(1))
-                masks.append(None)
-        if "video" in cfg.encoders:
+            emb = self.instructions(list(batch["instruction"])).to(dev)  # W l_emb; MiniLM runs on the CPU
+            tokens.append(self.instruction_proj(emb).unsqueeze(1))
+            masks.append(None)
+        if "video" in cfg.encoders:  # Q_p = VideoFormer(F_p^static, F_p^wrist)
             if "F_p_static" in batch:
                 f_static, f_wrist = batch["F_p_static"], batch["F_p_wrist"]
             else:
-                src = graphs["video"] if "video" in graphs else self._source("video")
-                with tm.section("system3"), torch.no_grad():
-                    f_static, f_wrist = video_features(src, static, wrist, list(batch["instruction"]))
-            with tm.section("video_former"):
-                q_p = graphs.get("video_former", self.video_former)(f_static, f_wrist)
-                tokens.append(self._dropped(q_p, "video", batch, train))
-                masks.append(None)
-        if "vlm" in cfg.encoders:
+                with torch.no_grad():
+                    f_static, f_wrist = video_features(self._source("video"), static, wrist, list(batch["instruction"]))
+            q_p = self.video_former(f_static, f_wrist)
+            tokens.append(self._dropped(q_p, "video", batch, train))
+            masks.append(None)
+        if "vlm" in cfg.encoders:  # W Q_vl
             if "Q_vl" in batch:
                 q_vl, vl_mask = batch["Q_vl"], batch.get("Q_vl_mask")
             else:
-                src = graphs["vlm"] if "vlm" in graphs else self._source("vlm")
-                with tm.section("system2"), torch.no_grad():
-                    q_vl = src(static, wrist, list(batch["instruction"]))
+                with torch.no_grad():
+                    q_vl = self._source("vlm")(static, wrist, list(batch["instruction"]))
                 q_vl, vl_mask = q_vl if isinstance(q_vl, tuple) else (q_vl, None)  # VLM returns (Q_vl, mask)
             tokens.append(self._dropped(self.vl_proj(q_vl.to(dev).float()), "vlm", batch, train))
             masks.append(None if vl_mask is None else vl_mask.to(dev))
         if cfg.action_history:
             tokens.append(self._history_token(batch, dev))
             masks.append(None)
-        with tm.section("state_encoder"):
-            q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
+        q_s = self.state_encoder(batch["state"].float(), cfg.embodiment)
         cond = torch.cat(tokens, dim=1)
         if not any(m is not None for m in masks):
             return q_s, cond, None
@@ -407,9 +335,8 @@ class TriVLAPolicy(nn.Module):
             raise ValueError(
                 f"past_actions holds {past.shape[1]} actions, the policy takes {self.config.action_history}"
             )
-        with self.timer.section("history"):
-            x = torch.cat([past * valid[..., None], valid[..., None]], dim=-1).flatten(1)
-            return self.history_encoder(x).unsqueeze(1)
+        x = torch.cat([past * valid[..., None], valid[..., None]], dim=-1).flatten(1)
+        return self.history_encoder(x).unsqueeze(1)
 
     def _source(self, name: str):
         if name not in self.sources:
@@ -482,20 +409,19 @@ class TriVLAPolicy(nn.Module):
         if self.config.action_history:
             batch.update({k: v.to(dev) for k, v in self._past().items()})
 
-        traced = self.graphs is not None and not was_training and self.compute_dtype == "float32"
-        graphs = self.graphs if traced else None
-        emb = self.config.embodiment
-        with self.timer.section("chunk"), autocast(dev, self.compute_dtype):
-            q_s, cond, cond_mask = self.encode(batch, graphs=graphs)
-            with self.timer.section("head"):
-                noise = self.head.initial_noise(1, emb, self.generator, dev)
-                if graphs:
-                    a = graphs["head"](q_s, cond, cond_mask, noise)
-                else:
-                    a = self.head.sample(q_s, cond, cond_mask, emb, noise=noise)
+        with autocast(dev, self.compute_dtype):
+            q_s, cond, cond_mask = self.encode(batch)
+            a = self.sample_actions(q_s, cond, cond_mask)
         self.train(was_training)
         a = self.action_norm.unnormalize(a[0].float().cpu().numpy())  # to the CPU before NumPy
         return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    def sample_actions(self, q_s: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor | None) -> torch.Tensor:
+        """a_{t..t+H-1} (B, H, D_a), normalised: K Euler steps of the head from eps ~ N(0, I), drawn
+        from the policy's generator."""
+        emb = self.config.embodiment
+        noise = self.head.initial_noise(cond.shape[0], emb, self.generator, cond.device)
+        return self.head.sample(q_s, cond, cond_mask, emb, noise=noise)
 
     def _past(self) -> dict:
         """past_actions (1, k, D_a) and past_mask (1, k) of the actions executed since the episode
@@ -520,11 +446,15 @@ class TriVLAPolicy(nn.Module):
         return action
 
 
+MOVED = ("CHECKPOINT_KIND", "load_policy_with_sources", "load_source", "policy_from_checkpoint", "source_identity",
+         "source_overrides")  # fmt: skip
+
+
 def __getattr__(name: str):
     """Checkpoint loading moved to trivla_min.system1.checkpoint; the chapters still import its
     names from here (PEP 562: looked up on first use, so the two modules import in either order)."""
+    if name not in MOVED:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     from trivla_min.system1 import checkpoint
 
-    if name in checkpoint.__all__:
-        return getattr(checkpoint, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(checkpoint, name)
