@@ -39,7 +39,7 @@ from torch import nn
 
 from trivla_min.core.utils import chapter_setup, save_figure
 from trivla_min.system1 import flow
-from trivla_min.system1.action_head import DiTActionHead, DiTConfig
+from trivla_min.system1.action_head import EMBODIMENT_DIMS, DiTActionHead, DiTConfig
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 TOY_STEPS = 600 if QUICK else 2000
@@ -133,12 +133,15 @@ print("flow.interpolate, flow.flow_matching_loss, flow.euler_integrate == scratc
 
 # %% [markdown]
 # Now the head itself: `DiTActionHead` for a toy embodiment with 2-D actions and chunks of one
-# step (H = 1). Its conditioning is a single constant token (the toy has no observation). The
+# step (H = 1). The head knows robots by name (`EMBODIMENT_DIMS`: name -> (state_dim,
+# action_dim), one action encoder/decoder pair each), so the toy is one entry more: no state,
+# 2-D actions. Its conditioning is a single constant token (the toy has no observation). The
 # head computes the cross-attention keys and values of the conditioning once per chunk and the
 # AdaLN modulations of all K flow times in one matmul; a naive Euler loop that recomputes
 # everything at every step must land on the same chunk.
 
 # %%
+EMBODIMENT_DIMS["toy2d"] = (0, 2)  # this chapter's robot: no state, 2-D actions
 torch.manual_seed(0)
 head = DiTActionHead(DiTConfig.preset("tiny", embodiments=("toy2d",), chunk=1))
 for p in head.parameters():  # adaLN-Zero starts as the identity: perturb so the check is not trivial

@@ -32,9 +32,9 @@ from trivla_min.core.config import Presets, check_positive
 from trivla_min.core.embeddings import timestep_embedding
 from trivla_min.system1 import flow
 
-# embodiment name -> (state_dim, action_dim). trivla_min.sim.env.EMBODIMENTS["sawyer"] has 4 and 4;
-# "toy2d" is the 2-D toy problem of chapters/03_flow_matching_head.py.
-EMBODIMENT_DIMS: dict[str, tuple[int, int]] = {"sawyer": (4, 4), "toy2d": (0, 2)}
+# The registry of robots: embodiment name -> (state_dim, action_dim). trivla_min.sim.env.EMBODIMENTS["sawyer"]
+# has 4 and 4; another robot is one entry more (chapter 03 adds its 2-D toy: EMBODIMENT_DIMS["toy2d"] = (0, 2)).
+EMBODIMENT_DIMS: dict[str, tuple[int, int]] = {"sawyer": (4, 4)}
 
 
 @dataclass
