@@ -15,12 +15,15 @@
 #    (`torch.testing.assert_close`, same seed and weights).
 # 3. See a flow head keep two modes of a bimodal demonstration apart where a regression (MSE)
 #    head averages them into an action that no demonstrator took.
-# 4. Train the policy's head on real action chunks and look at what it samples.
+# 4. Sample the trained policy's head on real action chunks and compare them with a demonstration.
 #
 # **Prerequisites.** Chapter 00 (the data). `pip install -e .`; no GPU.
 #
-# **Runtime on a 2-core CPU.** About 1-2 minutes in quick mode (`TRIVLA_QUICK=1`), about
-# 7 minutes otherwise (longer toy training and a few hundred policy steps on real chunks).
+# **Runtime on a 2-core CPU.** Default: about RT_DEFAULT (the toy trainings, then
+# twelve chunks sampled from the policy that ships in `checkpoints/policy_only_mt10`).
+# `TRIVLA_RETRAIN=1` trains a policy here instead (the same cpu preset, 400 steps on the
+# chapter's four demonstrations): about RT_RETRAIN more. Quick mode (`TRIVLA_QUICK=1`, what CI
+# runs, RT_QUICK) is only a smoke test: shorter toy trainings, whose numbers are rougher.
 #
 # **What you should see.** Parity checks that pass; a figure in which most flow samples sit on
 # the two modes (with K = 4 Euler steps about one in ten still lies between them) and the MSE
@@ -30,6 +33,8 @@
 # training; and sampled action chunks next to the demonstrated one.
 
 # %%
+import copy
+import os
 import time
 
 import matplotlib.pyplot as plt
@@ -37,13 +42,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from data_tools.make_demos import chapter_dataset
+from trivla_min.core import checkpoints as ck
 from trivla_min.core.utils import chapter_setup, save_figure
+from trivla_min.data.dataset import DemoWindows, WindowConfig
 from trivla_min.system1 import flow
 from trivla_min.system1.action_head import EMBODIMENT_DIMS, DiTActionHead, DiTConfig
+from trivla_min.system1.policy import policy_from_checkpoint
+from trivla_min.system1.train import TrainConfig, train
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
-TOY_STEPS = 600 if QUICK else 2000
-print(f"quick mode: {QUICK}; toy training steps {TOY_STEPS}; figures in {FIG}/")
+TOY_STEPS = 300 if QUICK else 1500  # quick mode: a smoke test
 
 # %% [markdown]
 # ## 1. A bimodal toy problem
@@ -229,16 +238,14 @@ print("saved", FIG / "03_flow_vs_mse.png")
 # head after the training above and after three times as much, sampled with K = 1, 4 and 16; each
 # panel gives the share of samples farther than 0.25 from both modes (3 standard deviations of
 # a demonstration cluster) and the time of one chunk on one thread (a chunk costs K network
-# evaluations after the cached conditioning). In quick mode here (AMD EPYC, one thread): 100%,
-# about 10% and 3-4% off both modes at K = 1, 4 and 16, whether trained 600 or 1,800 steps. The
+# evaluations after the cached conditioning). The default run here (Intel Xeon) gave 100%, 10%
+# and 3% off both modes at K = 1, 4 and 16, after 1,500 steps and after 4,500 alike. The
 # samples between the modes are the price of few steps, not of a short training; TriVLA and
-# GR00T N1 take K = 4 because a chunk must come fast, and chapter 04's closed loop tells how much
+# GR00T N1 take K = 4 because a chunk must come fast, and chapter 05's closed loop tells how much
 # a few off-mode actions cost when a chunk is one of many.
 
+
 # %%
-import copy  # noqa: E402
-
-
 def off_mode_share(samples: torch.Tensor) -> float:
     return (near(samples) > 0.25).float().mean().item()
 
@@ -296,58 +303,33 @@ print("saved", FIG / "03_steps_and_training.png")
 # ## 5. Real action chunks
 #
 # The policy's head does the same on chunks of H = 10 MetaWorld actions (4 numbers each,
-# min-max normalised to [-1, 1]), conditioned on the views, the instruction and the state. We
-# train the "policy only" variant of `trivla_min.system1.policy` for a few hundred steps with
-# `trivla_min.system1.train` (train-or-load: a second run loads the checkpoint) and sample
-# several chunks for one demonstration window with different flow noise. The default run trains
-# the cpu preset for 400 steps and samples from it. Quick mode trains only the tiny preset for 60
-# steps, whose chunks are still mostly noise (what an untrained flow head samples), so there the
-# chunks come from the policy that ships with the repository, `checkpoints/policy_only_mt10`
-# (the cpu preset, 2,400 steps on MT10; hashes checked on load; `TRIVLA_RETRAIN=1` uses the
-# 60-step one instead), and the 60-step policy's error is printed beside it.
+# min-max normalised to [-1, 1]), conditioned on the views, the instruction and the state. The
+# policy that ships with the repository, `checkpoints/policy_only_mt10` (the "policy only" row:
+# cpu preset, 2,400 steps on MT10 with 30 demonstrations per task, 31 minutes of training;
+# hashes checked on load), has never seen the four fresh demonstrations made here. For one of
+# their windows it samples twelve chunks, each from its own flow noise.
 
 # %%
-from data_tools.make_demos import chapter_dataset  # noqa: E402
-from trivla_min.data.dataset import DemoWindows, WindowConfig  # noqa: E402
-from trivla_min.system1.train import TrainConfig, train  # noqa: E402
-
-DATA = chapter_dataset("reach,drawer-open", 2, OUT) if QUICK else chapter_dataset("mt10", 10, OUT)  # or $TRIVLA_DATA
-preset, steps = ("tiny", 60) if QUICK else ("cpu", 400)
-t0 = time.time()
-policy = train(DATA, OUT / f"ch03_policy_{preset}", TrainConfig.preset(preset, steps=steps, log_every=20), quiet=True)
-print(f"policy ({preset}, {steps} steps) ready in {time.time() - t0:.0f} s, data {DATA}")
+DATA = chapter_dataset("reach,drawer-open", 2, OUT)  # 2 fresh demonstrations per task (about 30 s)
+RUN = ck.default_dir() / "policy_only_mt10"
+if os.environ.get("TRIVLA_RETRAIN") == "1":  # train one here instead (see the header)
+    RUN = OUT / "ch03_policy"
+    train(DATA, RUN, TrainConfig.preset("cpu", steps=400, log_every=20), quiet=True)
+policy = policy_from_checkpoint(RUN)
+print(f"policy from {RUN}: {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M parameters")
 
 # %%
-import os  # noqa: E402
-
-from trivla_min.core import checkpoints as ck  # noqa: E402
-from trivla_min.system1.policy import policy_from_checkpoint  # noqa: E402
-
 windows = DemoWindows(DATA, WindowConfig(with_video=False, normalize=False))
 item = windows[len(windows) // 3]
 obs = {v: item[v].numpy().transpose(1, 2, 0).copy() for v in ("static", "wrist")}  # uint8 (H, W, 3)
 obs["state"] = item["state"].numpy().astype(np.float32)
-demo = item["actions"].numpy()
-
-
-def sample_chunks(model, n: int = 12) -> np.ndarray:
-    out = []
-    for seed in range(n):
-        model.reset(seed=seed)
-        out.append(model.predict_action_chunk(obs, item["instruction"]))
-    return np.stack(out)  # (n, H, 4)
-
-
-shipped = ck.default_dir() / "policy_only_mt10"
-sampler, who = policy, f"{preset}, {steps} steps"
-if QUICK and os.environ.get("TRIVLA_RETRAIN") != "1" and (shipped / "model.json").is_file():
-    own = sample_chunks(policy)
-    err = np.abs(own - demo).mean((0, 1)).round(3)
-    print(f"the {steps}-step {preset} policy: mean |sample - demo| per action dimension {err}")
-    ck.verify_if_shipped(shipped)
-    sampler, who = policy_from_checkpoint(shipped), "shipped policy_only_mt10, cpu, 2400 steps"
-chunks = sample_chunks(sampler)
-print(f"task {item['task']!r}, t = {item['t']}: {chunks.shape[0]} sampled chunks {chunks.shape[1:]} from {who}")
+demo = item["actions"].numpy()  # (H, 4), raw (the policy normalises inside)
+chunks = []
+for seed in range(12):
+    policy.reset(seed=seed)  # the seed of the flow noise
+    chunks.append(policy.predict_action_chunk(obs, item["instruction"]))
+chunks = np.stack(chunks)  # (12, H, 4)
+print(f"task {item['task']!r}, t = {item['t']}: {chunks.shape[0]} sampled chunks {chunks.shape[1:]}")
 print("mean |sample - demo| per action dimension:", np.abs(chunks - demo).mean((0, 1)).round(3))
 
 # %%
@@ -360,7 +342,7 @@ for d, name in enumerate(("dx", "dy", "dz", "grip")):
     axes[d].set_xlabel("chunk step")
 axes[0].legend(fontsize=8)
 axes[0].set_ylabel("action")
-fig.suptitle(f"{item['task']}: 12 sampled chunks (blue, {who}) vs the demonstrated chunk (black)")
+fig.suptitle(f"{item['task']}: 12 sampled chunks (blue, {RUN.name}) vs the demonstrated chunk (black)")
 fig.tight_layout()
 save_figure(fig, FIG / "03_chunks.png", dpi=120)
 print("saved", FIG / "03_chunks.png")

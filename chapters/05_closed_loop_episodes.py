@@ -9,7 +9,7 @@
 # views, every predicted chunk drawn as an end-effector path next to the path the arm really took.
 #
 # **Goals.**
-# 1. Load (or train) a policy and run it closed-loop with `trivla_min.experiments.evaluate`.
+# 1. Run the shipped policy closed-loop with `trivla_min.experiments.evaluate`.
 # 2. Read the result the way the evaluation reports it: success with a 95% interval, lengths,
 #    per-system latency.
 # 3. Record an episode for rerun (`.rrd`) and as a self-contained viser page (`.html`), and check
@@ -17,16 +17,19 @@
 # 4. Run a long-horizon chain (five instructions in one scene, the paper's CALVIN-style metric)
 #    and see the instruction change in both viewers.
 #
-# **Prerequisites.** Chapters 00 and 03. By default the chapter runs the policy that ships with
-# the repository, `checkpoints/policy_only_mt10` (trained on MT10, 30 demonstrations per task;
-# `TRIVLA_POLICY=checkpoints/policy_full_mt10` runs the paper's full system on the shipped
-# System 2/3 instead, about 4x slower per chunk). `TRIVLA_POLICY` takes any trained run
-# directory; `TRIVLA_RETRAIN=1` ignores the shipped policy, and then the chapter uses the full
-# system of `trivla-min ablation` (`runs/ablation_mt10_30n/s2s3/seed0`) if it exists, or trains a small
-# policy itself (quick mode: a few seconds, untrained in all but name).
+# **Prerequisites.** Chapters 00 and 03. The chapter runs the policy that ships with the
+# repository, `checkpoints/policy_only_mt10` (the cpu preset, 2,400 steps on MT10 with 30
+# demonstrations per task; hashes checked on load). Set `POLICY` in section 1 to
+# `checkpoints/policy_full_mt10` for the paper's full system on the shipped System 2/3 (about
+# 3-4x slower per chunk), or to any trained run directory.
 #
-# **Runtime on a 2-core CPU.** About 1 minute in quick mode; about 10 minutes otherwise (a
-# small policy is trained on three tasks unless `TRIVLA_POLICY` is set).
+# **Runtime on a 2-core CPU.** Default: about RT_DEFAULT (30 episodes on three tasks, the
+# viewers' files, a chain of five subtasks with the scripted expert). `TRIVLA_RETRAIN=1` trains
+# the policy here with the shipped one's recipe (MT10 x 30 demonstrations, 2,400 steps; no DART
+# noise) instead: about 6.5 minutes for the demonstrations (docs/EVALUATION.md) and 31 minutes of
+# training (`checkpoints/policy_only_mt10/metrics.jsonl`, Intel Xeon) before the rest. Quick mode
+# (`TRIVLA_QUICK=1`, what CI runs, RT_QUICK) is only a smoke test: one short episode per task
+# and a chain of two subtasks.
 #
 # **What you should see.** A success table, a figure of executed and predicted hand paths, an
 # `.rrd` file that `rerun rrd verify` accepts and an HTML page you can open in any browser; then
@@ -41,39 +44,34 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trivla_min.core.utils import chapter_setup, exercise_solution, save_figure
+from data_tools.make_demos import chapter_dataset
+from trivla_min.core import checkpoints as ck
+from trivla_min.core.utils import chapter_setup, exercise_solution, read_json, save_figure
+from trivla_min.experiments.chain_eval import ExpertAgent, chain_instructions, run_chain
+from trivla_min.experiments.evaluate import evaluate, markdown
+from trivla_min.sim.chain_scene import ChainEnv
+from trivla_min.sim.chain_tasks import sample_chains
+from trivla_min.system1.train import TrainConfig, train
+from trivla_min.viz.chain import ChainRecorder, chain_episode_log
+from trivla_min.viz.chain import record_rrd as record_chain_rrd
+from trivla_min.viz.rerun_log import read_rrd_summary, record_rrd
+from trivla_min.viz.viser_app import export_html
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython
 
 # %% [markdown]
-# ## 1. A policy: load one, or train a small one
+# ## 1. The policy
 #
-# `train` is train-or-load: if the run directory already holds a finished policy with the same
-# configuration, it is loaded and nothing is trained.
+# A trained policy is a run directory: weights (safetensors), its config and the normalisation
+# statistics of its data. Evaluation loads it in each worker process.
 
 # %%
-from data_tools.make_demos import chapter_dataset  # noqa: E402
-from trivla_min.core import checkpoints as ck  # noqa: E402
-from trivla_min.system1.train import TrainConfig, train  # noqa: E402
-
-TASKS = ["reach"] if QUICK else ["reach", "drawer-open", "button-press-topdown"]
-policy_dir = os.environ.get("TRIVLA_POLICY")
-shipped = ck.default_dir() / "policy_only_mt10"  # ships with the repository (hashes checked on load)
-full_system = OUT / "ablation_mt10_30n" / "s2s3" / "seed0"  # trivla-min ablation's s2s3 row, if it has been run
-if not policy_dir and os.environ.get("TRIVLA_RETRAIN") != "1" and (shipped / "model.json").is_file():
-    policy_dir = str(shipped)
-    TASKS = ["drawer-close", "window-close"] if QUICK else ["drawer-open", "button-press-topdown", "push"]
-elif not policy_dir and not QUICK and (full_system / "model.json").is_file():
-    policy_dir = str(full_system)
-    TASKS = ["drawer-open", "button-press-topdown", "push"]
-if policy_dir and (Path(policy_dir) / "model.json").is_file():
-    print("using the trained policy in", policy_dir)
-else:
-    data_dir = chapter_dataset(TASKS, 2 if QUICK else 15, OUT)  # or $TRIVLA_DATA
-    cfg = TrainConfig.preset("tiny", steps=30) if QUICK else TrainConfig.preset("cpu", steps=1500)
-    policy_dir = OUT / ("ch05_policy_quick" if QUICK else "ch05_policy")
-    train(data_dir, policy_dir, cfg)
-    print("policy in", policy_dir, "(quick mode: barely trained, expect failures)" if QUICK else "")
+POLICY = ck.default_dir() / "policy_only_mt10"  # or "policy_full_mt10", or any run directory
+if os.environ.get("TRIVLA_RETRAIN") == "1":  # train it here instead (see the header)
+    POLICY = OUT / "ch05_policy"
+    train(chapter_dataset("mt10", 30, OUT), POLICY, TrainConfig.preset("cpu", steps=2400, lr=5e-4))
+TASKS = ["drawer-open", "button-press-topdown", "push"]
+print("policy:", POLICY, "| tasks:", TASKS)
 
 # %% [markdown]
 # ## 2. Closed-loop evaluation on held-out variations
@@ -83,13 +81,10 @@ else:
 # first step MetaWorld reports it.
 
 # %%
-from trivla_min.experiments.evaluate import evaluate, markdown  # noqa: E402
-
-episodes = 2 if QUICK else 10
-max_steps = 150 if QUICK else 300  # the shipped policy needs 70-120 steps on these tasks
-summary, records, log = evaluate(policy_dir, TASKS, episodes, seed=0, max_steps=max_steps, workers=2,
+episodes, max_steps = (1, 150) if QUICK else (10, 300)  # the shipped policy needs 70-120 steps here
+summary, records, log = evaluate(POLICY, TASKS, episodes, seed=0, max_steps=max_steps, workers=2,
                                  record_first=True)  # fmt: skip
-meta = {"ckpt": str(policy_dir), "episodes_per_task": episodes, "seed": 0, "n_action_steps": "default",
+meta = {"ckpt": str(POLICY), "episodes_per_task": episodes, "seed": 0, "n_action_steps": "default",
         "max_steps": max_steps, "command": "evaluate(...) in chapter 05", "note": "chapter 05 run"}  # fmt: skip
 print(markdown(summary, meta))
 
@@ -102,6 +97,17 @@ print(markdown(summary, meta))
 for r in records[:5]:
     print(f"{r['task']:<22} variation {r['variation']}  {r['instruction']!r:<45} "
           f"success={r['success']}  steps={r['steps']}  chunks={r['chunks']}")  # fmt: skip
+
+# %% [markdown]
+# The shipped policy's own record (`results/eval25_policy_only_mt10.json`: 25 held-out scenes per
+# task, up to 500 steps) says how far ten scenes are from the truth:
+
+# %%
+record = read_json("results/eval25_policy_only_mt10.json")["figures"]["per_task"]
+for t in TASKS:
+    r, lo, hi = record[t]["success_rate"], *record[t]["ci95"]
+    print(f"{t:<22} here {summary['per_task'][t]['success_rate']:.2f} of {episodes} | "
+          f"record {r:.2f} of {record[t]['episodes']} (95% CI {lo:.2f}-{hi:.2f})")  # fmt: skip
 
 # %% [markdown]
 # ## 3. What the policy predicted, against what the arm did
@@ -126,7 +132,7 @@ fig.suptitle(f"{log.task}, held-out variation {log.variation}: '{log.instruction
              f"({'success' if log.succeeded else 'failure'} in {len(log)} steps)", fontsize=9)  # fmt: skip
 fig.tight_layout()
 save_figure(fig, FIG / "05_paths.png", dpi=110)
-print("wrote", FIG / "05_paths.png", "|", len(log.predicted_paths), "chunks predicted over", len(log), "steps")
+print(len(log.predicted_paths), "chunks predicted over", len(log), "steps")
 
 # %% [markdown]
 # ## 4. rerun: a recording to scrub through
@@ -136,8 +142,6 @@ print("wrote", FIG / "05_paths.png", "|", len(log.predicted_paths), "chunks pred
 # viewer. Open it later with `rerun FILE.rrd`.
 
 # %%
-from trivla_min.viz.rerun_log import read_rrd_summary, record_rrd  # noqa: E402
-
 rrd = record_rrd(log, OUT / "ch05_episode.rrd")
 ok = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)], capture_output=True)
 print(rrd, f"{rrd.stat().st_size / 1e6:.1f} MB", "| rerun rrd verify:", "ok" if ok.returncode == 0 else "FAILED")
@@ -150,23 +154,14 @@ print(len(entities), "entity paths, e.g.", sorted(entities)[:6])
 #
 # `export_html` rebuilds the MuJoCo scene (every geom as a mesh), poses it at every step from the
 # recorded simulator state, draws the paths and the camera frustums with their images, and writes
-# one self-contained page. For a live server instead (on 127.0.0.1 unless you say otherwise):
-# `from trivla_min.viz.viser_app import serve; serve(log, port=8080, block=True)`.
+# one self-contained page: open it in any browser. For a live server instead (on 127.0.0.1
+# unless you say otherwise): `from trivla_min.viz.viser_app import serve; serve(log, port=8080,
+# block=True)`. `trivla_min.viz.screenshot.screenshot_html(html, "page.png")` photographs the
+# page with headless Chromium (about 30 s), as `figures/viewer_screenshots.py` does for the docs.
 
 # %%
-from trivla_min.viz.viser_app import export_html  # noqa: E402
-
 html = export_html(log, OUT / "ch05_episode.html")
 print(html, f"{html.stat().st_size / 1e6:.1f} MB")
-
-# %%
-from trivla_min.viz.screenshot import find_chromium, screenshot_html  # noqa: E402
-
-if not QUICK and find_chromium():
-    png = screenshot_html(html, FIG / "05_viser.png", size=(900, 640), wait_s=25)
-    print("screenshot of the page:", png)
-else:
-    print("screenshot skipped", "(quick mode)" if QUICK else "(no chromium found)")
 
 # %% [markdown]
 # ## 6. A chain of instructions in one scene (CALVIN's protocol)
@@ -180,15 +175,8 @@ else:
 # loop: `trivla-min eval-chains --ckpt RUN --chains 100 --record-rrd F.rrd --record-html F.html`.
 
 # %%
-from trivla_min.experiments.chain_eval import ExpertAgent, chain_instructions, run_chain  # noqa: E402
-from trivla_min.sim.chain_scene import ChainEnv  # noqa: E402
-from trivla_min.sim.chain_tasks import sample_chains  # noqa: E402
-from trivla_min.viz.chain import ChainRecorder, chain_episode_log  # noqa: E402
-from trivla_min.viz.chain import record_rrd as record_chain_rrd  # noqa: E402
-
 chain = dict(sample_chains(1, seed=0, split="eval")[0])
-if QUICK:
-    chain["subtasks"] = chain["subtasks"][:2]
+chain["subtasks"] = chain["subtasks"][: 2 if QUICK else 5]  # quick mode: two subtasks
 steps = ChainRecorder()
 with ChainEnv(render=True, image_size=64) as chain_env:
     chain_record = run_chain(chain_env, ExpertAgent(), chain, instructions=chain_instructions(chain), on_step=steps)
