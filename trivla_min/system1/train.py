@@ -48,6 +48,7 @@ import torch
 from trivla_min.core import distributed, training
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
+from trivla_min.core.outputs import check_output_dir, json_with
 from trivla_min.core.utils import (
     DirLock,
     JsonlLogger,
@@ -63,22 +64,24 @@ from trivla_min.core.utils import (
 from trivla_min.data.dataset import DemoDataset, DemoWindows, WindowConfig, check_trainable
 from trivla_min.data.lerobot_format import resolve_dataset as resolve_lerobot
 from trivla_min.system1.action_head import EMBODIMENT_DIMS
-from trivla_min.system1.flow import sample_tau
-from trivla_min.system1.policy import (
+from trivla_min.system1.checkpoint import (
     CHECKPOINT_KIND,
-    DROPPABLE,
-    VARIANTS,
-    PolicyConfig,
-    TriVLAPolicy,
     load_source,
     policy_from_checkpoint,
     source_identity,
     source_overrides,
-    video_features,
 )
+from trivla_min.system1.flow import sample_tau
+from trivla_min.system1.policy import DROPPABLE, VARIANTS, PolicyConfig, TriVLAPolicy, video_features
 from trivla_min.system1.sources import sources_device
 
 STATE_KIND = "trivla-policy-train-state"
+# Stated maxima (the paper's recipe: 100k steps, batch 256): a larger number is a typo that would
+# run out of memory (a batch) or for weeks (steps) before any other check
+MAX_STEPS = 10_000_000
+MAX_BATCH = 4096
+MAX_CACHE_DRAWS = 64
+MAX_THREADS = 256
 
 
 @dataclass
@@ -109,7 +112,6 @@ class TrainConfig(Presets):
         "cpu": dict(),
         "paper": dict(policy_preset="paper", steps=100_000, batch_size=256, lr=1e-4, warmup=1000, save_every=5000),
     }
-    LEGACY: ClassVar[dict] = {"preset": "policy_preset"}  # the name before 2026-12-17
 
     def __post_init__(self):
         if self.policy_preset not in PolicyConfig.PRESETS:
@@ -118,6 +120,10 @@ class TrainConfig(Presets):
         if self.variant not in VARIANTS:
             raise ValueError(f"TrainConfig.variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
         check_positive(self, "steps", "batch_size", "save_every", "log_every")
+        for name, most in (("steps", MAX_STEPS), ("batch_size", MAX_BATCH), ("cache_draws", MAX_CACHE_DRAWS)):
+            v = getattr(self, name)
+            if isinstance(v, int) and v > most:  # a stated maximum, before it sizes memory or time
+                raise ValueError(f"TrainConfig.{name} must be at most {most}, got {v}")
         if not 0 < self.lr < 1:
             raise ValueError(f"TrainConfig.lr must be in (0, 1), got {self.lr}")
         if not 0 <= self.ema_decay < 1:
@@ -354,7 +360,7 @@ def train(
     ``stop_at``: stop after that step without finishing (as a kill would; returns None).
     ``source_info``: {kind: source_identity(...)} of the frozen System 2/3 runs, saved in the
     checkpoint's ``extra["sources"]`` (see :func:`train_with_sources`)."""
-    out = Path(out)
+    out = check_run_dir(out)
     pcfg = PolicyConfig.preset(cfg.policy_preset, variant=cfg.variant, **(policy_overrides or {}))
     dev = distributed.resolve_device(device)
     distributed.resolve_dtype(dtype)
@@ -393,6 +399,16 @@ def train(
     final = run.finish(len(dataset))
     say(f"saved {out / 'model.json'} after {run.elapsed:.0f} s of training")
     return _attach(final.eval(), sources)
+
+
+RUN_FILES = {"config.json": json_with("policy", "train"), "metrics.jsonl": lambda p: p.is_file()}
+
+
+def check_run_dir(out: str | Path) -> Path:
+    """Refuse a ``--out`` that is a file, a dataset, the checkpoints' folder, or another program's
+    run (its config.json): training writes config.json and metrics.jsonl there (the kind of a
+    model.json / train_state.json there is checked when it is loaded)."""
+    return check_output_dir(out, "a train-policy run", own=RUN_FILES, allow=("model.json", "train_state.json"))
 
 
 def _windows(dataset: DemoDataset, pcfg: PolicyConfig) -> DemoWindows:
@@ -550,12 +566,13 @@ def train_with_sources(
     directory of ours or a Hugging Face model directory (trivla_min.system1.sources; ``source_options``
     {kind: options} e.g. {"vlm": {"select_layer": 12}}). Under torchrun, rank 0 builds the cache.
 
-    1. load the frozen modules (:func:`trivla_min.system1.policy.load_source`);
+    1. load the frozen modules (:func:`trivla_min.system1.sources.load_source`);
     2. set the Video Former's T, C, H_p and vl_dim from them (:func:`source_overrides`);
     3. build ``out/condition_cache`` once (F_p^static, F_p^wrist, Q_vl per window), or reuse it
        if complete and made from the same sources (path + config hash), data and windows;
     4. :func:`train` on the cache, recording the sources in the checkpoint's ``extra["sources"]``
-       so that :func:`trivla_min.system1.policy.load_policy_with_sources` re-attaches them."""
+       so that :func:`trivla_min.system1.checkpoint.load_policy_with_sources` re-attaches them."""
+    check_run_dir(out)
     given = {"video": video, "vlm": vlm}
     need = _frozen_runs(cfg.variant, given)
     dev = distributed.resolve_device(device)
@@ -685,8 +702,8 @@ def main(argv: list[str] | None = None) -> int:
     distributed.add_runtime_args(p)
     args = p.parse_args(argv)
     args.data = resolve_lerobot(args.data)  # a LeRobot v3 directory is converted once (docs/LEROBOT.md)
-    if args.threads < 1:
-        print(f"error: --threads must be at least 1, got {args.threads}", file=sys.stderr)
+    if not 1 <= args.threads <= MAX_THREADS:
+        print(f"error: --threads must be at least 1 and at most {MAX_THREADS}, got {args.threads}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     given = dict(steps=args.steps, batch_size=args.batch_size, lr=args.lr, cache_draws=args.cache_draws)
