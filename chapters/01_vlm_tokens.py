@@ -72,7 +72,8 @@ static, wrist = held_f.static[i0 : i0 + 1], held_f.wrist[i0 : i0 + 1]  # uint8 (
 instruction = C.canonical_instruction(held_f.tasks[held_f.task[i0]])
 cfg = vlm.cfg
 print(f"{RUN}: {cfg.image_size} px, patch {cfg.patch_size}, ViT {cfg.vit_layers} x {cfg.vit_width}, "
-      f"LM width {cfg.lm_width} cut at layer {cfg.select_layer}; frame {i0} of {len(held_f)}: {instruction!r}")  # fmt: skip
+      f"LM width {cfg.lm_width} cut at layer {cfg.select_layer};")  # fmt: skip
+print(f"frame {i0} of {len(held_f)}: {instruction!r}")
 
 # %% [markdown]
 # ## 1. Patches
@@ -135,7 +136,7 @@ with torch.no_grad():
     I_static = F.linear(F.gelu(F.linear(F.layer_norm(S, S.shape[-1:], ln.weight, ln.bias, ln.eps),
                                         fc1.weight, fc1.bias)), fc2.weight, fc2.bias)  # fmt: skip
     torch.testing.assert_close(I_static, vlm.connector(S))
-    I_wrist = vlm.connector(pixel_shuffle(vlm.vit(wrist.float() / 127.5 - 1), cfg.shuffle))  # the same for the wrist view
+    I_wrist = vlm.connector(pixel_shuffle(vlm.vit(wrist.float() / 127.5 - 1), cfg.shuffle))  # the wrist view alike
     torch.testing.assert_close(torch.stack([I_static, I_wrist], 1), vlm.encode_images(static, wrist))
 print("connector tokens per view", tuple(I_static.shape), "(B, n_img, D) == vlm.encode_images")
 
@@ -204,7 +205,8 @@ with torch.no_grad():
     cut_ms = p50_ms(lambda: vlm.lm.encoder(vlm.lm.embeddings(inputs_embeds=e)))
     whole_ms = p50_ms(lambda: minilm(inputs_embeds=e))
 print(f"hidden_states[{cfg.select_layer}] of the uncut MiniLM == Q_vl; LM time p50 on "
-      f"{torch.get_num_threads()} thread(s): cut at {cfg.select_layer} {cut_ms:.1f} ms, all 6 layers {whole_ms:.1f} ms")  # fmt: skip
+      f"{torch.get_num_threads()} thread(s): cut at {cfg.select_layer} {cut_ms:.1f} ms, "
+      f"all 6 layers {whole_ms:.1f} ms")  # fmt: skip
 
 # %% [markdown]
 # ## 6. What the tokens look like

@@ -152,7 +152,8 @@ control_results = probe_layers(uncut(VLM(vlm.cfg).eval()), "untrained tower (con
 # %%
 fair = {}
 for layer in () if QUICK else (3, 6):
-    m, m_info = train_or_load_vlm(DATA, "cpu", OUT / f"vlm_s200_l{layer}", steps=200, vlm_overrides={"select_layer": layer})
+    cut = {"select_layer": layer}
+    m, m_info = train_or_load_vlm(DATA, "cpu", OUT / f"vlm_s200_l{layer}", steps=200, vlm_overrides=cut)
     fair[layer] = probe_layers(uncut(m), f"tower trained at layer {layer} (200 steps), "
                                          f"retrieval top-1 {m_info['heldout']['top1']:.3f}")  # fmt: skip
 

@@ -285,8 +285,8 @@ for name, scores in probe.items():
 rec = json.loads((repo_root() / "results" / "prior_probes_s3_t1.json").read_text())["figures"]["video"]["probe_mt10"]
 for who, rows_ in rec.items():
     got = {(r["features"], r["k"]): r["r2"] for r in rows_ if r["target"] == "hand"}
-    print(f"record, {who:>11}: " + "  ".join(f"k = {k}: F_p {got['one_step', k]:.3f} / clean {got['clean_latent', k]:.3f}"
-                                              for k in KS))  # fmt: skip
+    pairs = [f"k = {k}: F_p {got['one_step', k]:.3f} / clean {got['clean_latent', k]:.3f}" for k in KS]
+    print(f"record, {who:>11}: " + "  ".join(pairs))
 
 # %% [markdown]
 # **What it means.** For the shipped System 3 the answer is *no*: a linear readout of F_p

@@ -48,7 +48,7 @@ from trivla_min.core.utils import chapter_setup, save_figure
 from trivla_min.data.dataset import DemoWindows, WindowConfig
 from trivla_min.system1 import flow
 from trivla_min.system1.action_head import EMBODIMENT_DIMS, DiTActionHead, DiTConfig
-from trivla_min.system1.policy import policy_from_checkpoint
+from trivla_min.system1.checkpoint import policy_from_checkpoint
 from trivla_min.system1.train import TrainConfig, train
 
 QUICK, OUT, FIG = chapter_setup()  # TRIVLA_QUICK, TRIVLA_OUT, seeds, 1 torch thread, MUJOCO_GL=egl, Agg outside IPython

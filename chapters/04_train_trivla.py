@@ -44,8 +44,9 @@ from data_tools.make_demos import chapter_dataset
 from trivla_min.core import checkpoints as ck
 from trivla_min.core.utils import chapter_setup, read_json, read_jsonl, save_figure
 from trivla_min.data.dataset import DemoDataset, DemoWindows, WindowConfig
+from trivla_min.system1.checkpoint import load_policy_with_sources, policy_from_checkpoint
 from trivla_min.system1.latency import time_policy
-from trivla_min.system1.policy import load_policy_with_sources, load_source, policy_from_checkpoint, source_overrides
+from trivla_min.system1.sources import load_source, source_overrides
 from trivla_min.system1.train import CachedWindows, TrainConfig, _collate, train, train_with_sources
 from trivla_min.system2.train import train_or_load_vlm
 from trivla_min.system3.train import VideoTrainConfig, train_or_load_video
