@@ -23,6 +23,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from figures.style import COLORS, VARIANTS
 from trivla_min.core.utils import atomic_write_bytes, save_figure
 from trivla_min.experiments import stats
 
@@ -87,12 +88,12 @@ def draw(c: dict, out: Path) -> Path:
     fr = list(GROUPS)
     x = np.arange(len(fr))
     w = 0.8 / len(LABELS)
-    for i, (v, label) in enumerate(LABELS.items()):
+    for i, v in enumerate(LABELS):
         vals = [c[(v, f)]["success"] if (v, f) in c else np.nan for f in fr]
         lo = [c[(v, f)]["success"] - c[(v, f)]["ci95"][0] if (v, f) in c else 0 for f in fr]
         hi = [c[(v, f)]["ci95"][1] - c[(v, f)]["success"] if (v, f) in c else 0 for f in fr]
         xs = x + (i - (len(LABELS) - 1) / 2) * w
-        ax.bar(xs, vals, w, label=label, yerr=[lo, hi], capsize=3)
+        ax.bar(xs, vals, w, label=VARIANTS[v], color=COLORS[v], yerr=[lo, hi], capsize=3)
         for xi, f in zip(xs, fr):
             if (v, f) not in c:
                 ax.text(xi, 0.02, "not run", rotation=90, ha="center", va="bottom", fontsize=7, color="0.4")

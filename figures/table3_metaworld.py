@@ -20,6 +20,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from figures.style import COLORS, VARIANTS, variant_of, words
 from trivla_min.core.record import read_record
 from trivla_min.core.utils import atomic_write_bytes, save_figure
 from trivla_min.experiments.paper import TABLE3, VPP_MULTITASK
@@ -29,17 +30,25 @@ GROUPS = ("easy", "middle", "hard")
 N_TASKS = 50
 
 
+def inputs(results: Path) -> list[Path]:
+    """Every evaluation record in ``results`` of all 50 tasks (other kinds and MT10 are skipped)."""
+    out = []
+    for f in sorted(results.glob("*.json")):
+        rec = read_record(f)
+        if rec.get("kind") == "eval" and len(rec["figures"]["meta"]["tasks"]) == N_TASKS:
+            out.append(f)
+    return out
+
+
 def ours(results: Path) -> dict[str, dict]:
     """name -> {easy, middle, hard, mean: (value, (lo, hi))} of every 50-task evaluation record."""
     out = {}
-    for f in sorted(results.glob("*.json")):
-        rec = read_record(f)
-        if rec.get("kind") != "eval" or len(rec["figures"]["meta"]["tasks"]) != N_TASKS:
-            continue
-        fig = rec["figures"]
+    for f in inputs(results):
+        fig = read_record(f)["figures"]
         row = {g: (fig["per_difficulty"][g]["success_rate"], tuple(fig["per_difficulty"][g]["ci95"])) for g in GROUPS}
         row["mean"] = (fig["overall"]["mean_over_tasks"], tuple(fig["overall"]["ci95"]))
         row["episodes_per_task"] = fig["meta"]["episodes_per_task"]
+        row["train_seed"] = fig["meta"].get("train_seed")
         out[f.stem] = row
     return out
 
@@ -59,20 +68,29 @@ def table(mine: dict) -> str:
 
 
 def draw(mine: dict, out: Path) -> Path:
-    rows = [(f"{n} (paper)", {g: (v[g], None) for g in (*GROUPS, "mean")}) for n, v in TABLE3.items()]
-    rows.append(("VPP multi-task", {g: (VPP_MULTITASK[g], None) for g in GROUPS}))
-    rows += [(f"{n} (ours)", r) for n, r in mine.items()]
+    # the paper's other rows in greys, TriVLA's own in brown, ours hatched in their variants' colours
+    greys = iter(np.linspace(0.82, 0.45, len(TABLE3)))
+    rows = [(f"{n} (paper)", {g: (v[g], None) for g in (*GROUPS, "mean")}, "#8c564b" if n == "TriVLA" else
+             str(next(greys))) for n, v in TABLE3.items()]  # fmt: skip
+    rows.append(("VPP multi-task (VPP paper)", {g: (VPP_MULTITASK[g], None) for g in GROUPS}, "0.3"))
+    order = [*VARIANTS, "lerobot_act", None]  # ours in the paper's order (policy only first)
+    for n, r in sorted(mine.items(), key=lambda kv: order.index(variant_of(kv[0]))):
+        # ours in words (the variant its record name says), not the file name
+        seed = "" if r.get("train_seed") is None else f", seed {r['train_seed']}"
+        label = f"{words(n)} (ours, {r['episodes_per_task']} scenes / task{seed})"
+        rows.append((label, r, COLORS.get(variant_of(n) or "", "0.6")))
     cols = (*GROUPS, "mean")
     fig, ax = plt.subplots(figsize=(10, 3.6))
     x = np.arange(len(cols))
     w = 0.85 / len(rows)
-    for i, (label, r) in enumerate(rows):
+    for i, (label, r, color) in enumerate(rows):
         vals = [r[c][0] if c in r else np.nan for c in cols]
         err = None
         if all(c in r and r[c][1] for c in cols):
             err = [[r[c][0] - r[c][1][0] for c in cols], [r[c][1][1] - r[c][0] for c in cols]]
-        ax.bar(x + (i - (len(rows) - 1) / 2) * w, vals, w, label=label, yerr=err, capsize=2,
-               hatch=None if "(paper)" in label or "VPP" in label else "//")  # fmt: skip
+        ours = err is not None
+        ax.bar(x + (i - (len(rows) - 1) / 2) * w, vals, w, label=label, yerr=err, capsize=2, color=color,
+               hatch="//" if ours else None, edgecolor="white" if ours else None)  # fmt: skip
     ax.set_xticks(x, ["easy (28)", "middle (11)", "hard (11)", "mean"])
     ax.set_ylim(0, 1)
     ax.set_ylabel("success")

@@ -103,3 +103,14 @@ def test_table3_takes_only_50_task_records(tmp_path):
     easy = fake["figures"]["per_difficulty"]["easy"]["success_rate"]
     assert mine["mt50_fake"]["easy"][0] == easy and f"{easy:.3f}" in t3.table(mine)
     assert t3.draw(mine, tmp_path / "t3.png").stat().st_size > 1000
+
+
+def test_legends_name_variants_in_words():
+    from figures.style import variant_of, words
+
+    assert words("eval_policy_full_mt50_e10_s0") == "the full system"
+    assert words("eval_policy_only_mt50_e10_s0") == "policy only"
+    assert [variant_of(n) for n in ("eval25_f10_s4800_s2s3_mt10_s1", "eval25_s3_mt10_s0", "eval25_full_mt10_s1",
+                                    "eval25_lerobot_act_mt10", "eval25_policy_full_mt10")] == [
+        "s2s3", "s3", "full", "lerobot_act", "full"]  # fmt: skip
+    assert words("scenes_mt10") == "scenes_mt10"  # a record naming no variant keeps its name
