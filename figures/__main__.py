@@ -2,15 +2,18 @@
 
     python -m figures                   # results/ -> figures/out/ (tables as .md, figures as .png)
     python -m figures --docs            # also rewrite the generated tables in README.md and docs/
-    python -m figures --check           # exit 1 if a generated table in the docs is stale
+                                        # and redraw the images in docs/img/ whose inputs changed
+    python -m figures --check           # exit 1 if a generated table or an image in the docs is stale
     python -m figures --results DIR     # draw from other records (e.g. a fresh run's --record files)
 
 Nothing is trained or evaluated: every number comes from a record in ``results/`` written by the
-command that measured it (``--record``, trivla_min.core.record). Figures: success per task of every
-MT10 evaluation record, System 3's probe R^2 of every prior-probe record, the latency per chunk
-split by system of every bench record, Table 4 of every ablation record, the data-efficiency
-rows (figures/data_efficiency.py), Table 3 beside the paper's (figures/table3_metaworld.py), and
-the architecture figure (every tensor's shape, from the configs: figures/architecture.py).
+command that measured it (``--record``, trivla_min.core.record). Figures: Table 4 on MT10
+(figures/table4.py), its rows per task (figures/eval_mt10.py), the data-efficiency rows
+(figures/data_efficiency.py), Table 3 beside the paper's (figures/table3_metaworld.py), the
+architecture figure (every tensor's shape, from the configs: figures/architecture.py), System 3's
+probe R^2 of every prior-probe record, the latency per chunk split by system of every bench
+record, and Table 4 of every ablation record. The images the docs show are the first five, in
+docs/img/ with a hash of their inputs beside them (figures/doc_images.py).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from figures import results_tables as rt  # noqa: E402
+from figures.style import WORDS  # noqa: E402
 from trivla_min.core.record import read_record  # noqa: E402
 from trivla_min.core.utils import atomic_write_bytes  # noqa: E402
 
@@ -34,32 +38,6 @@ def records(results: Path) -> dict[str, dict]:
     out = {}
     for f in sorted(results.glob("*.json")):
         out[f.stem] = read_record(f)
-    return out
-
-
-def fig_eval(names: list[str], recs: dict, results: Path, out: Path) -> Path:
-    from trivla_min.experiments import stats
-
-    tasks = recs[names[0]]["figures"]["meta"]["tasks"]
-    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(tasks) + 2), 3.4))
-    w = 0.8 / len(names)
-    x = np.arange(len(tasks) + 1)
-    for i, n in enumerate(names):
-        f = recs[n]["figures"]
-        s = stats.success([stats.load_run(results / f"{n}.json")], n_boot=2000)
-        vals = [f["per_task"][t]["success_rate"] if t in f["per_task"] else np.nan for t in tasks] + [s["success"]]
-        scenes = min(s["scenes_per_task"].values())
-        xs = x + (i - (len(names) - 1) / 2) * w
-        ax.bar(xs, vals, w, label=f"{n} ({scenes} scenes/task)")
-        ax.errorbar(xs[-1], s["success"], yerr=[[s["success"] - s["ci95"][0]], [s["ci95"][1] - s["success"]]],
-                    fmt="none", ecolor="k", capsize=3)  # fmt: skip
-    ax.set_xticks(x, [*tasks, "mean (95% CI)"], rotation=30, ha="right", fontsize=8)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success, held-out scenes")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
     return out
 
 
@@ -90,7 +68,7 @@ def fig_probes(names: list[str], recs: dict, out: Path) -> Path:
 def fig_latency(name: str, rec: dict, out: Path) -> Path:
     rows = [r for r in rec["figures"]["results"] if r.get("available") and r["threads"] == 1]
     order = ["image_encoder", "instruction", "state_encoder", "system3", "video_former", "system2", "head"]
-    fig, ax = plt.subplots(figsize=(6, 3.4))
+    fig, ax = plt.subplots(figsize=(8, 3.6))
     bottom = np.zeros(len(rows))
     x = np.arange(len(rows))
     for part in order:
@@ -101,10 +79,12 @@ def fig_latency(name: str, rec: dict, out: Path) -> Path:
     for xi, r in zip(x, rows):
         ax.text(xi, bottom[xi] + 0.5, f"{r['chunk_p50_ms']:.1f} ms", ha="center", fontsize=8)
     ax.axhline(rec["figures"].get("target_ms", 28), ls="--", c="k", lw=1, label="target (full system)")
-    ax.set_xticks(x, [r["variant"] for r in rows])
+    names = [WORDS.get(r["variant"], r["variant"]).replace(" and 3", "\nand 3") for r in rows]
+    ticks = [n + (", traced" if r.get("traced") else "") for n, r in zip(names, rows)]
+    ax.set_xticks(x, ticks, fontsize=7, rotation=30, ha="right")
     ax.set_ylabel("ms per chunk, p50, one thread")
     ax.set_title(f"{name}: {rec['provenance']['machine'].get('cpu', '?')}", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: no bar hidden
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -134,23 +114,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", type=Path, default=rt.RESULTS, help="folder of result records (default results/)")
     p.add_argument("--out", type=Path, default=rt.ROOT / "figures" / "out")
     p.add_argument("--docs", action="store_true", help="rewrite the generated tables in README.md and docs/")
-    p.add_argument("--check", action="store_true", help="exit 1 if a generated table in the docs is stale")
+    p.add_argument("--check", action="store_true", help="exit 1 if a generated table or image in the docs is stale")
+    p.add_argument("--redraw", action="store_true", help="with --docs: redraw every image in docs/img/, stale or not")
     args = p.parse_args(argv)
     if args.check:
-        stale = rt.stale_blocks(args.results)
+        from figures.doc_images import problems
+
+        stale = rt.stale_blocks(args.results) + problems(args.results)
         for s in stale:
             print(f"stale: {s}")
         return 1 if stale else 0
     recs = records(args.results)
     args.out.mkdir(parents=True, exist_ok=True)
     written = []
-    evals = [n for n, r in recs.items() if r["kind"] == "eval"]
-    mt10 = [n for n in evals if len(recs[n]["figures"]["meta"]["tasks"]) == 10]
-    if mt10:
-        written.append(fig_eval(mt10, recs, args.results, args.out / "eval_mt10.png"))
-        md = rt.eval_table(*mt10, results=args.results)
-        atomic_write_bytes(args.out / "eval_mt10.md", md.encode())
+    from figures import eval_mt10, table4
+
+    d = eval_mt10.data(args.results)
+    if d["cells"]:
+        written.append(eval_mt10.draw(d, args.out / "eval_mt10.png"))
+        atomic_write_bytes(args.out / "eval_mt10.md", eval_mt10.table(d).encode())
         written.append(args.out / "eval_mt10.md")
+    d = table4.data(args.results)
+    if d["success"]:
+        written.append(table4.draw(d, args.out / "table4.png"))
+        atomic_write_bytes(args.out / "table4.md", table4.table(d).encode())
+        written.append(args.out / "table4.md")
+    evals = [n for n, r in recs.items() if r["kind"] == "eval"]
     mt50 = [n for n in evals if len(recs[n]["figures"]["meta"]["tasks"]) == 50]
     for n in mt50:
         atomic_write_bytes(args.out / f"table3_{n}.md", rt.eval_table(n, results=args.results).encode())
@@ -170,6 +159,10 @@ def main(argv: list[str] | None = None) -> int:
 
     written += draw_architecture(args.out)
     if args.docs:
+        from figures.doc_images import draw_docs
+
+        for png in draw_docs(args.results, force=args.redraw):
+            print(f"redrew {png.relative_to(rt.ROOT)}")
         for f in rt.doc_files():
             text = f.read_text(encoding="utf-8")
             new = rt.regenerate(text, args.results)

@@ -105,6 +105,20 @@ def test_table3_takes_only_50_task_records(tmp_path):
     assert t3.draw(mine, tmp_path / "t3.png").stat().st_size > 1000
 
 
+def test_table4_pairs_the_records_its_bars_show():
+    """Each paired difference of the Table 4 figure comes from a compare record of exactly the
+    evaluation records its success bars pool (the row's seeds against policy only's)."""
+    from figures import table4
+
+    d = table4.data(table4.ROOT / "results")
+    assert d["paired"], "no Table 4 compare record in results/"
+    for (v, f), p in d["paired"].items():
+        assert p["a"] == d["success"][(v, f)]["records"], (v, f)
+        assert p["b"] == d["success"][("policy_only", f)]["records"], (v, f)
+    md = table4.table(d)
+    assert "| + System 2 and 3 |" in md and "reference" in md
+
+
 def test_legends_name_variants_in_words():
     from figures.style import variant_of, words
 
