@@ -2,10 +2,13 @@
 
     python figures/viewer_screenshots.py [--data data/mt10_dev] [--task pick-place] [--episode 0]
     python figures/viewer_screenshots.py --chain 0     # docs/img/chain_rerun.png, chain_viser.png
+    python figures/viewer_screenshots.py --strip 0     # docs/img/chains.png (no browser needed)
 
 With ``--chain I`` the picture is evaluation chain I (trivla_min.sim.chain_tasks) run by the
 scripted expert in the composed scene, as ``trivla-min eval-chains --record-rrd / --record-html``
-records it: the instruction changes on rerun's timeline and the 3-D chain scene in viser.
+records it: the instruction changes on rerun's timeline and the 3-D chain scene in viser. With
+``--strip I`` it is the static camera's view at the start of each of chain I's subtasks and at its
+end, side by side (MuJoCo's own renderer, about a minute).
 
 One demonstration episode is recorded with trivla_min.viz.rerun_log and exported with
 trivla_min.viz.viser_app. There is no trained policy in these pictures: the orange "predicted" paths
@@ -59,9 +62,13 @@ def main(argv=None) -> int:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("docs/img"))
     p.add_argument("--chain", type=int, metavar="I", help="instead: evaluation chain I, by the expert")
+    p.add_argument("--strip", type=int, metavar="I", help="instead: chain I's static view at each subtask start")
     args = p.parse_args(argv)
     if args.chain is not None:
         return chain_pictures(args.chain, args.out)
+    if args.strip is not None:
+        chain_strip(args.strip, args.out / "chains.png")
+        return 0
 
     log = EpisodeLog.from_dataset(DemoDataset(args.data, tasks=[args.task]), args.episode)
     actions = np.stack(log.action)
@@ -129,6 +136,39 @@ def chain_pictures(index: int, out: Path) -> int:
         screenshot_html(html, tmp / "viser.png", size=(1000, 700), wait_s=22)
         save_small(tmp / "viser.png", out / "chain_viser.png", 900)
     return 0
+
+
+def chain_strip(index: int, out: Path, size: int = 128, width: int = 160) -> Path:
+    """Evaluation chain ``index`` by the expert: the static view at the start of each subtask and
+    at the end, captioned with the subtask, in one row (``out``, a PNG)."""
+    from PIL import ImageDraw
+
+    from trivla_min.experiments.chain_eval import ExpertAgent, chain_instructions, run_chain
+    from trivla_min.sim.chain_scene import ChainEnv
+    from trivla_min.sim.chain_tasks import sample_chains
+
+    chain = sample_chains(index + 1, 0, "eval")[index]
+    frames: list[tuple[str, np.ndarray]] = []
+
+    def on_step(k, t, obs, action, env):
+        if t == 0:
+            frames.append((f"{k + 1}. {chain['subtasks'][k].replace('-', ' ')}", np.asarray(obs["static"]).copy()))
+
+    with ChainEnv(render=True, image_size=size) as env:
+        record = run_chain(env, ExpertAgent(), chain, instructions=chain_instructions(chain), on_step=on_step)
+        end = env.render_view(env.config.static_camera)
+        frames.append((f"end: {record['completed']}/{len(chain['subtasks'])}", end))
+    print(f"chain {index}: {record['subtasks']}, completed {record['completed']}")
+    cap = 18
+    sheet = Image.new("RGB", (width * len(frames), width + cap), "white")
+    draw = ImageDraw.Draw(sheet)
+    for i, (text, img) in enumerate(frames):
+        sheet.paste(Image.fromarray(img).resize((width, width), Image.LANCZOS), (i * width, cap))
+        draw.text((i * width + 3, 3), text, fill="black")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sheet.quantize(colors=256, method=Image.MEDIANCUT).save(out, optimize=True)
+    print(f"{out}: {sheet.size[0]}x{sheet.size[1]}, {out.stat().st_size / 1000:.0f} KB")
+    return out
 
 
 if __name__ == "__main__":

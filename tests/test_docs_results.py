@@ -25,6 +25,97 @@ def test_generated_blocks_in_the_docs_match_the_records():
     assert not stale, f"stale generated tables (run python -m figures --docs): {stale}"
 
 
+def test_images_in_the_docs_are_current():
+    """Every image README.md and docs/ show is in docs/img/, drawn by python -m figures from the
+    records it was drawn from (the input hash in docs/img/manifest.json), or a screenshot whose
+    command and date stand beside it."""
+    from figures.doc_images import problems
+
+    stale = problems(rt.RESULTS)
+    assert not stale, "images in the docs are stale or unaccounted for:\n" + "\n".join(stale)
+
+
+def test_a_stale_image_is_caught(tmp_path):
+    """The input hash changes when a record the figure reads changes, appears or goes, and names the
+    command that redraws it; it does not change for records the figure does not read (another
+    experiment's), nor for a record rewritten with other whitespace."""
+    import shutil
+
+    from figures import doc_images as di
+
+    fig = next(f for f in di.FIGURES if f.name == "table4.png")
+    results, img = tmp_path / "results", tmp_path / "img"
+    results.mkdir(), img.mkdir()
+    for f in fig.inputs(rt.RESULTS):
+        shutil.copy(f, results)
+    first = di.fingerprint(fig, results)
+    assert first == di.fingerprint(fig, rt.RESULTS)  # keyed by the name under results/, not the folder
+    assert first["inputs"]["figures/table4.py"] and any(k.startswith("results/compare25_") for k in first["inputs"])
+    prov = {"command": "trivla-min oracle ...", "machine": {"cpu": "c"}, "date": "d"}
+    (results / "oracle_mt10.json").write_text(json.dumps({"schema": SCHEMA, "kind": "oracle", "provenance": prov,
+                                                         "figures": {"success": 1.0}}))  # fmt: skip
+    assert di.fingerprint(fig, results) == first
+    name = sorted(results.glob("eval25_*.json"))[0]
+    rec = json.loads(name.read_text())
+    name.write_text(json.dumps(rec, indent=4))
+    assert di.fingerprint(fig, results) == first
+
+    shutil.copy(rt.ROOT / "docs" / "img" / fig.name, img / fig.name)
+    di.write_manifest({fig.name: {"command": di.REDRAW, "drawn": "2026-12-20", **first}}, img / di.MANIFEST.name)
+    assert not [p for p in di.problems(results, docs=[], img=img) if p.startswith(f"docs/img/{fig.name}")]
+    rec["figures"]["episodes"][0]["success"] = not rec["figures"]["episodes"][0]["success"]
+    name.write_text(json.dumps(rec))
+    msg = [p for p in di.problems(results, docs=[], img=img) if p.startswith(f"docs/img/{fig.name}")]
+    assert len(msg) == 1 and f"results/{name.name} (changed)" in msg[0] and "python -m figures --docs" in msg[0]
+    name.unlink()  # a record the figure reads gone (a seed not run) also changes what it shows
+    msg = [p for p in di.problems(results, docs=[], img=img) if p.startswith(f"docs/img/{fig.name}")]
+    assert len(msg) == 1 and f"results/{name.name} (gone)" in msg[0]
+
+
+def test_a_changed_script_makes_its_image_stale_and_redrawing_clears_it(tmp_path, monkeypatch):
+    """Tamper a copy of the script that draws docs/img/table4.png: the image it drew no longer
+    matches its recorded input hash, the check names the script; ``draw_docs`` (what
+    ``python -m figures --docs`` runs) redraws it and the check passes again."""
+    import shutil
+
+    from figures import doc_images as di
+
+    fig = next(f for f in di.FIGURES if f.name == "table4.png")
+    root, img = tmp_path / "root", tmp_path / "img"
+    for rel in fig.scripts:
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(di.ROOT / rel, root / rel)
+    img.mkdir()
+    shutil.copy(di.IMG / fig.name, img / fig.name)
+    shutil.copy(di.MANIFEST, img / di.MANIFEST.name)  # the manifest as committed: table4.png current
+    monkeypatch.setattr(di, "ROOT", root)  # the scripts are hashed from the copies
+    monkeypatch.setattr(di, "FIGURES", [fig])
+    monkeypatch.setattr(di, "SCREENSHOTS", [])
+    mine = lambda: [p for p in di.problems(rt.RESULTS, docs=[], img=img) if p.startswith("docs/img/table4.png")]  # noqa: E731
+    assert not mine(), mine()
+    with open(root / "figures" / "table4.py", "a", encoding="utf-8") as f:
+        f.write("\n# a changed title, legend or colour\n")
+    msg = mine()
+    assert len(msg) == 1 and "is stale" in msg[0] and "figures/table4.py (changed)" in msg[0], msg
+    assert "results/" not in msg[0].split("drawn on")[1].split(";")[0]  # only the script is named
+    before = (img / fig.name).stat().st_mtime_ns
+    assert di.draw_docs(rt.RESULTS, img=img) == [img / fig.name]
+    assert (img / fig.name).stat().st_mtime_ns != before
+    assert not mine(), mine()
+    assert di.draw_docs(rt.RESULTS, img=img) == []  # current: not drawn again
+
+
+def test_an_image_the_checks_do_not_know_is_reported(tmp_path):
+    """A doc showing an image outside docs/img/, or a screenshot without its command and date."""
+    from figures import doc_images as di
+
+    doc = tmp_path / "X.md"
+    doc.write_text("![a](figures/out/eval_mt10.png)\n\n![v](" + str(di.IMG / "viser.png") + ")\n")
+    got = [p for p in di.problems(rt.RESULTS, docs=[doc]) if "X.md" in p]
+    assert len(got) == 2 and "not in docs/img/" in got[0]
+    assert "without its command (python figures/viewer_screenshots.py) and date" in got[1]
+
+
 def test_a_changed_number_is_caught(tmp_path):
     """Regenerating replaces an edited number, so the staleness check cannot pass by accident."""
     row = {"available": True, "variant": "full", "threads": 1, "chunk_p50_ms": 30.0, "chunk_p90_ms": 33.0,
