@@ -307,6 +307,64 @@ def _foreign_results(tmp: Path) -> None:
     (tmp / "other" / "results.json").write_text(json.dumps({"accuracy": 0.9, "note": "another tool's results"}))
 
 
+# checkpoint metadata: covered by its own hash (meta_sha256) and validated
+
+
+def _scaled_action_norm(meta, _):
+    meta["extra"]["normalization"]["action"]["max"] = [2 * x for x in meta["extra"]["normalization"]["action"]["max"]]
+    return meta
+
+
+def _variant(meta, _):
+    meta["config"]["variant"] = "s3"
+    return meta
+
+
+def _euler(n: int):
+    def fn(meta, _):
+        meta["config"]["head"]["euler_steps"] = n
+        return meta
+
+    return fn
+
+
+def _pre_hash(fn):
+    """``fn``'s edit of a checkpoint written before metadata checksums (no meta_sha256)."""
+
+    def edit(meta, root):
+        meta.pop("meta_sha256", None)
+        return fn(meta, root)
+
+    return edit
+
+
+def _nan_action_min(meta, _):
+    meta["extra"]["normalization"]["action"]["min"][0] = math.nan
+    return meta
+
+
+def _wider(meta, _):
+    meta["config"]["width"] = 2 * meta["config"]["width"]
+    return meta
+
+
+def _shipped_tiny(tmp: Path, drop: bool = True) -> None:
+    """TMP/ckpts: the tiny run shipped as ``policy`` (a checkpoints/ folder of its own), then, with
+    ``drop``, its entry removed from the manifest as an editor would."""
+    from trivla_min.core import checkpoints as ck
+
+    run = tmp / "run"
+    ck.ship(run, "policy", [f for f in ck.POLICY_FILES if (run / f).is_file()], "test", root=tmp / "ckpts")
+    if drop:
+        m = json.loads((tmp / "ckpts" / "MANIFEST.json").read_text())
+        del m["checkpoints"]["policy"]
+        (tmp / "ckpts" / "MANIFEST.json").write_text(json.dumps(m, indent=2))
+
+
+def verify_shipped(d, r, t):
+    return ["checkpoints", "verify", "--root", f"{t}/ckpts"]
+
+
 @dataclass
 class Case:
     id: str
@@ -466,6 +524,29 @@ CASES = [
          "holds a trivla-min dataset (dataset.json)"),
     Case("eval-instructions-str", "`eval --instructions` file with a string instead of a list", "run", None,
          instructions_file({"reach": "reach the goal"}), 2, "must be a non-empty list of non-empty strings"),
+    # everything a checkpoint is loaded with is covered by a hash and validated
+    Case("meta-norm-scaled", "`model.json` action normalisation maximum doubled", "run",
+         edit_json("model.json", _scaled_action_norm), evaluate, 2, "was changed after it was saved"),
+    Case("meta-variant", "`model.json` `config.variant` edited (policy_only to s3)", "run",
+         edit_json("model.json", _variant), evaluate, 2, "was changed after it was saved"),
+    Case("meta-euler", "`model.json` `config.head.euler_steps` edited to 3", "run",
+         edit_json("model.json", _euler(3)), evaluate, 2, "was changed after it was saved"),
+    Case("meta-norm-load", "same as the doubled maximum, then train-or-load (`train-policy` on the run)", "run",
+         edit_json("model.json", _scaled_action_norm), train, 2, "was changed after it was saved"),
+    Case("meta-old-nan", "a `model.json` without `meta_sha256` (written before it) with NaN in the action "
+         "normalisation", "run", edit_json("model.json", _pre_hash(_nan_action_min)), evaluate, 2,
+         "extra.normalization.action.min[0] is nan, not a finite number"),
+    Case("meta-old-scaled", "same, the action maximum doubled (outside [-1, 1])", "run",
+         edit_json("model.json", _pre_hash(_scaled_action_norm)), evaluate, 2, "extra.normalization.action.max"),
+    Case("meta-old-width", "same, `config.width` doubled (no longer the weights' shapes)", "run",
+         edit_json("model.json", _pre_hash(_wider)), evaluate, 2, "does not match the weights"),
+    Case("meta-old-euler", "same, `config.head.euler_steps` 10**6", "run",
+         edit_json("model.json", _pre_hash(_euler(10**6))), evaluate, 2, "euler_steps is 1000000, more than 1000"),
+    Case("manifest-entry-removed", "a checkpoint's entry deleted from `MANIFEST.json` (its folder kept)", "run",
+         None, verify_shipped, 2, "does not list: ['policy']", extra={"setup": _shipped_tiny}),
+    Case("manifest-entry-removed-eval", "same, then `eval --ckpt` of that folder", "run", None,
+         lambda d, r, t: [*evaluate(d, r, t)[:2], f"{t}/ckpts/policy", *evaluate(d, r, t)[3:]], 2,
+         "does not list: ['policy']", extra={"setup": _shipped_tiny}),
 ]  # fmt: skip
 
 _RESULTS: dict[str, tuple[int, str, str]] = {}  # case id -> (exit code, line printed, command)

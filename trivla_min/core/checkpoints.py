@@ -80,20 +80,35 @@ def verify(folder: str | os.PathLike, manifest: dict | None = None) -> dict:
 
 
 def verify_if_shipped(folder: str | os.PathLike) -> dict | None:
-    """:func:`verify` when ``folder``'s parent holds a manifest that lists it; else None (a run dir)."""
+    """:func:`verify` when ``folder``'s parent holds a manifest; None when it holds none (a run
+    dir). A folder beside a manifest that does not list it is refused (its entry was removed)."""
     folder = Path(folder)
     if not (folder.parent / MANIFEST).is_file():
         return None
     manifest = read_manifest(folder.parent)
     if folder.name not in manifest["checkpoints"]:
-        return None
+        raise CheckpointError(_unlisted(folder.parent, [folder.name]))
     return verify(folder, manifest)
 
 
+def _unlisted(root: Path, names: list[str]) -> str:
+    return (f"{root} holds checkpoint folders that {MANIFEST} does not list: {names} (was an entry removed?); "
+            f"restore the manifest with `git checkout -- {root.name}/{MANIFEST}`, or move the folders out")  # fmt: skip
+
+
+def present_folders(root: Path) -> list[str]:
+    """The checkpoint folders in ``root``: every directory but hidden ones (a ``ship`` in progress)."""
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
 def verify_all(root: str | os.PathLike | None = None) -> dict:
-    """Verify every listed checkpoint and the folder's size; returns {name: bytes}."""
+    """Verify every listed checkpoint, that every folder present is listed, and the folder's
+    size; returns {name: bytes}."""
     root = Path(root or default_dir())
     manifest = read_manifest(root)
+    unlisted = [n for n in present_folders(root) if n not in manifest["checkpoints"]]
+    if unlisted:
+        raise CheckpointError(_unlisted(root, unlisted))
     sizes = {}
     for name in manifest["checkpoints"]:
         verify(root / name, manifest)
@@ -102,6 +117,161 @@ def verify_all(root: str | os.PathLike | None = None) -> dict:
     if total > LIMIT_BYTES:
         raise CheckpointError(f"{root} holds {total / 2**20:.1f} MiB, over the {LIMIT_BYTES / 2**20:.0f} MiB limit")
     return sizes
+
+
+# ---------------------------------------------------------------------------------------------
+# What a checkpoint is loaded with: its metadata (config, normalisation, variant, sources) under
+# a hash of its own, and validated (utils.load_checkpoint calls check_metadata)
+# ---------------------------------------------------------------------------------------------
+
+META_HASH = "meta_sha256"
+POLICY_KINDS = {"trivla-policy": "", "trivla-policy-train-state": "raw."}  # kind -> prefix of the policy tensors
+MAX_EULER_STEPS = 1000
+STATE_BOUND = 100.0  # |state| of the Sawyer (metres, gripper opening) is below 2; a larger bound is a damaged file
+_WARNED: set[str] = set()
+
+
+def metadata_digest(meta: dict) -> str:
+    """sha256 of a checkpoint JSON's content as it reads back (every key but META_HASH itself,
+    canonical JSON): save_checkpoint records it, load_checkpoint checks it."""
+    import hashlib
+    import json
+
+    from trivla_min.core.utils import json_safe
+
+    body = {k: v for k, v in json_safe(meta).items() if k != META_HASH}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _shipped_json_verified(directory: Path, jpath: Path) -> bool:
+    """True if ``jpath`` is a file of a shipped checkpoint whose manifest sha256 it matches."""
+    manifest_path = directory.parent / MANIFEST
+    if not manifest_path.is_file():
+        return False
+    entry = read_manifest(directory.parent)["checkpoints"].get(directory.name) or {}
+    digest = (entry.get("files") or {}).get(jpath.name)
+    return digest is not None and sha256_file(jpath) == digest
+
+
+def check_metadata(directory: Path, jpath: Path, meta: dict, kind: str, state: dict) -> None:
+    """Everything a checkpoint is loaded with, checked: its metadata against the META_HASH it
+    records (a checkpoint written before that hash: against its manifest when shipped, else a
+    warning), then validated (:func:`validate_metadata`; the weights' shapes against the config
+    where no hash vouches that they were saved together). Raises CheckpointError naming the field."""
+    import sys
+
+    if META_HASH in meta:
+        if meta[META_HASH] != metadata_digest(meta):
+            raise CheckpointError(
+                f"checkpoint config {jpath}: its config or metadata was changed after it was saved (it does not "
+                f"match the {META_HASH} it records); restore {jpath.name} or retrain"
+            )
+        verified = True
+    else:
+        verified = _shipped_json_verified(directory, jpath)
+        if not verified and str(jpath) not in _WARNED:
+            _WARNED.add(str(jpath))
+            print(f"warning: {jpath} records no {META_HASH} (written before metadata checksums): its config and "
+                  "normalisation are validated but cannot be verified", file=sys.stderr)  # fmt: skip
+    validate_metadata(jpath, kind, meta, state, shapes=not verified)
+
+
+def _finite_list(where: str, v, n: int, low: float | None = None, high: float | None = None) -> list[float]:
+    import math
+
+    if not isinstance(v, list) or len(v) != n:
+        raise CheckpointError(f"{where} must be a list of {n} numbers, got {v!r}")
+    for i, x in enumerate(v):
+        if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x):
+            raise CheckpointError(f"{where}[{i}] is {x!r}, not a finite number")
+        if (low is not None and x < low) or (high is not None and x > high):
+            raise CheckpointError(f"{where}[{i}] is {x}, outside [{low}, {high}]")
+    return v
+
+
+def validate_metadata(jpath: Path, kind: str, meta: dict, state: dict, shapes: bool = True) -> None:
+    """A policy checkpoint's config (a valid PolicyConfig, Euler steps in range), normalisation
+    (finite, min <= max, actions inside [-1, 1]), recorded sources (their form) and, with
+    ``shapes``, the weights' tensor names and shapes against the config. Other kinds: nothing
+    more than the hash (their configs are checked by their loaders)."""
+    if kind not in POLICY_KINDS:
+        return
+    from trivla_min.system1.action_head import EMBODIMENT_DIMS
+    from trivla_min.system1.policy import PolicyConfig
+
+    where = f"checkpoint config {jpath}"
+    try:
+        cfg = PolicyConfig.from_dict(meta["config"])
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{where}: 'config' is not a valid policy config ({e})") from None
+    if cfg.head["euler_steps"] > MAX_EULER_STEPS:
+        raise CheckpointError(f"{where}: config.head.euler_steps is {cfg.head['euler_steps']}, more than "
+                              f"{MAX_EULER_STEPS}")  # fmt: skip
+    extra = meta.get("extra") or {}
+    if kind == "trivla-policy":
+        norm = extra.get("normalization")
+        if not isinstance(norm, dict):
+            raise CheckpointError(f"{where}: extra.normalization is missing")
+        dims = dict(zip(("state", "action"), EMBODIMENT_DIMS[cfg.embodiment], strict=True))
+        for part, n in dims.items():
+            st = norm.get(part)
+            if not isinstance(st, dict):
+                raise CheckpointError(f"{where}: extra.normalization.{part} is missing")
+            bound = (-1.0 - 1e-6, 1.0 + 1e-6) if part == "action" else (-STATE_BOUND, STATE_BOUND)
+            lo = _finite_list(f"{where}: extra.normalization.{part}.min", st.get("min"), n, *bound)
+            hi = _finite_list(f"{where}: extra.normalization.{part}.max", st.get("max"), n, *bound)
+            bad = [i for i in range(n) if lo[i] > hi[i]]
+            if bad:
+                raise CheckpointError(f"{where}: extra.normalization.{part}: min > max in dimension {bad[0]} "
+                                      f"({lo[bad[0]]} > {hi[bad[0]]})")  # fmt: skip
+    sources = extra.get("sources") or {}
+    if not isinstance(sources, dict) or not set(sources) <= {"video", "vlm"}:
+        raise CheckpointError(f"{where}: extra.sources must map video / vlm to a recorded run, got {sources!r}")
+    for k, src in sources.items():
+        ok = isinstance(src, dict) and isinstance(src.get("path"), str) and src["path"]
+        digest = src.get("config_sha256") if isinstance(src, dict) else None
+        if not ok or not (isinstance(digest, str) and len(digest) == 64):
+            raise CheckpointError(f"{where}: extra.sources.{k} must hold a path and a config_sha256, got {src!r}")
+    if shapes:
+        _check_shapes(where, cfg, state, POLICY_KINDS[kind])
+
+
+# which config field a tensor's size comes from (the first matching prefix), for the message
+_FIELD_OF = (
+    ("head.", "config.head / config.width"),
+    ("image_encoder.", "config.cnn_channels / config.width"),
+    ("instruction_proj.", "config.instruction_dim"),
+    ("video_former.", "config.video_former"),
+    ("vl_proj.", "config.vl_dim"),
+    ("history_encoder.", "config.action_history"),
+    ("null_tokens.", "config.condition_dropout"),
+    ("state_encoder.", "config.embodiment / config.width"),
+)
+
+
+def _check_shapes(where: str, cfg, state: dict, prefix: str) -> None:
+    """The weights' policy tensors (names and shapes) against those the config builds."""
+    import torch
+
+    from trivla_min.system1.policy import TriVLAPolicy
+
+    with torch.random.fork_rng(devices=[]):
+        want = {k: tuple(v.shape) for k, v in TriVLAPolicy(cfg).state_dict().items()}
+    got = {k[len(prefix) :]: tuple(v.shape) for k, v in state.items() if k.startswith(prefix)}
+    missing, unexpected = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{where}: config (variant {cfg.variant!r}, encoders {list(cfg.encoders)}) does not match the weights: "
+            f"tensors missing {missing[:3]}, not in the config {unexpected[:3]}; restore the file or retrain"
+        )
+    for k in want:
+        if want[k] != got[k]:
+            field = next((f for p, f in _FIELD_OF if k.startswith(p)), "config")
+            raise CheckpointError(
+                f"{where}: {field} does not match the weights ({k}: the weights hold {list(got[k])}, the config "
+                f"makes {list(want[k])}); restore the file or retrain"
+            )
 
 
 def git_commit() -> str:
@@ -199,6 +369,8 @@ def relative_sources(root: Path, name: str):
             p = Path(src["path"])
             if p.is_absolute():
                 src["path"] = os.path.relpath(p, final)
+        if META_HASH in meta:  # the edit is ours: the metadata's hash follows it
+            meta[META_HASH] = metadata_digest(meta)
         atomic_write_json(folder / "model.json", meta)
 
     return rewrite

@@ -216,6 +216,9 @@ def save_checkpoint(
         "config": config_to_dict(config),
         "extra": extra or {},
     }
+    from trivla_min.core.checkpoints import META_HASH, metadata_digest
+
+    meta[META_HASH] = metadata_digest(meta)  # the config and extra are checked too (load_checkpoint)
     atomic_write_json(directory / f"{name}.json", meta)
     return directory / f"{name}.json"
 
@@ -224,7 +227,9 @@ def load_checkpoint(directory: str | os.PathLike, kind: str, name: str = "model"
     """Load a checkpoint written by :func:`save_checkpoint`; returns (state_dict, config, extra).
 
     Raises a ValueError naming the problem on a missing, foreign, truncated or corrupt checkpoint:
-    the weights must match the sha256 recorded in the JSON and lie inside ``directory``.
+    the weights must match the sha256 recorded in the JSON and lie inside ``directory``; the
+    JSON's own content must match the ``meta_sha256`` it records, and is validated
+    (trivla_min.core.checkpoints.check_metadata).
     """
     import sys
 
@@ -262,6 +267,9 @@ def load_checkpoint(directory: str | os.PathLike, kind: str, name: str = "model"
         state = st_load(blob)
     except Exception as e:  # safetensors raises its own error types
         raise ValueError(f"checkpoint weights {wpath} are corrupt or truncated ({e})") from e
+    from trivla_min.core.checkpoints import check_metadata
+
+    check_metadata(directory, jpath, meta, kind, state)  # its hash, then config, normalisation, sources, shapes
     return state, meta["config"], meta.get("extra", {})
 
 
