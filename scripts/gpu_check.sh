@@ -65,7 +65,7 @@ if [ "$NGPU" -ge 2 ]; then
     $PY -m torch.distributed.run --standalone --nproc_per_node 2 -m trivla_min.system1.train \
         --data "$OUT/data" --preset tiny --out "$OUT/policy_ddp2" --device cuda
     $PY - <<EOF
-from trivla_min.system1.policy import policy_from_checkpoint
+from trivla_min.system1.checkpoint import policy_from_checkpoint
 a, b = (policy_from_checkpoint("$OUT/" + r).state_dict() for r in ("policy_fp32", "policy_ddp2"))
 print("max |w_1gpu - w_2gpu| =", max(float((a[k] - b[k]).abs().max()) for k in a if a[k].is_floating_point()))
 EOF

@@ -40,3 +40,19 @@ def test_the_chapter_table_names_every_chapter():
         assert any(f"(chapters/{c})" in line for line in table), f"the README's chapter table lacks {c}"
     for line in table:
         assert line.count("|") == 5 and re.search(r"\d", line.split("|")[3]), f"a chapter row needs its runtime: {line}"
+
+
+def test_the_teaching_core_line_counts_are_current():
+    """The README's "teaching core" sentence names six model files and their total line count;
+    a move in or out of them must update it (and docs/MODEL_CODE.md's table)."""
+    m = re.search(r"\*\*The teaching core\*\* is six files, ([\d,]+) lines", README)
+    assert m, "README.md lacks the teaching-core sentence"
+    files = ["system2/vlm.py", "system3/video.py", "system1/video_former.py", "system1/flow.py",
+             "system1/action_head.py", "system1/policy.py"]  # fmt: skip
+    lines = sum(len((ROOT / "trivla_min" / f).read_text().splitlines()) for f in files)
+    assert int(m.group(1).replace(",", "")) == lines, f"the six teaching-core files now hold {lines} lines"
+    table = (ROOT / "docs" / "MODEL_CODE.md").read_text()
+    assert f"**{lines:,}**" in table, f"docs/MODEL_CODE.md's total should read {lines:,}"
+    for f in files:  # no deployment machinery back in the model files
+        text = (ROOT / "trivla_min" / f).read_text()
+        assert not re.search(r"torch\.jit|Timer|section\(", text), f"{f} holds tracing or timing code again"

@@ -445,16 +445,3 @@ class TriVLAPolicy(nn.Module):
             self._history.append(self.action_norm.normalize(action).astype(np.float32))
         return action
 
-
-MOVED = ("CHECKPOINT_KIND", "load_policy_with_sources", "load_source", "policy_from_checkpoint", "source_identity",
-         "source_overrides")  # fmt: skip
-
-
-def __getattr__(name: str):
-    """Checkpoint loading moved to trivla_min.system1.checkpoint; the chapters still import its
-    names from here (PEP 562: looked up on first use, so the two modules import in either order)."""
-    if name not in MOVED:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    from trivla_min.system1 import checkpoint
-
-    return getattr(checkpoint, name)
