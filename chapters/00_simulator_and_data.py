@@ -15,8 +15,10 @@
 #
 # **Prerequisites.** `pip install -e .` (see the README); no GPU.
 #
-# **Runtime on a 2-core CPU.** About 1 minute in quick mode (`TRIVLA_QUICK=1`, what CI runs),
-# about 3 minutes otherwise (a bigger dataset).
+# **Runtime on a 2-core CPU.** Default: about 1.5 minutes (77 s of CPU; 89 s of wall time beside
+# other jobs at a load average of 6; measured from an empty `TRIVLA_OUT`, one torch thread, AMD
+# EPYC, 2026-12-20, `results/chapter_runtimes_amd.json`). Quick mode (`TRIVLA_QUICK=1`, what CI
+# runs, 19 s of CPU) is a smoke test with a smaller dataset.
 #
 # **What you should see.** Seven camera images, an expert picking and placing a puck in about
 # 60 steps,

@@ -23,15 +23,14 @@
 # docs/PRETRAINING.md). The chapter makes a probe set of 40 MT10 expert episodes on held-out scene
 # variations (`OUT/demos_mt10_e4_probe`, the same as chapter 02's; 1-2 minutes the first time).
 #
-# **Runtime on a 2-core CPU.** Default: about 2-3 minutes the first time (most of it making the
-# probe set), under a minute after. Quick mode (`TRIVLA_QUICK=1`, for CI): the same model on 2
-# tasks x 2 episodes, **a smoke test only** (its retrieval numbers, on a few frames, mean
-# nothing). `TRIVLA_RETRAIN=1` pretrains the tower yourself instead (the `cpu` preset, 600 steps
-# on 100 MT10 demonstrations, plus about 4 minutes to make them): about 10 minutes on an idle
-# machine, 47 minutes measured at a load average of 11-14 (docs/SYSTEM2.md); a second run loads it.
-#
-# Measured on the shared 2-core machine (Intel Xeon, one torch thread, 2026-12-20, beside other
-# jobs): default RUNTIME_DEFAULT, quick RUNTIME_QUICK.
+# **Runtime on a 2-core CPU.** Default: about 1.5 minutes the first time, most of it making the
+# probe set (80 s of CPU; 94 s of wall time at a load average of 7; measured from an empty
+# `TRIVLA_OUT`, one torch thread, AMD EPYC, 2026-12-20, `results/chapter_runtimes_amd.json`), less
+# after. Quick mode (`TRIVLA_QUICK=1`, for CI, 18 s of CPU): the same model on 2 tasks x 2 episodes,
+# **a smoke test only** (its retrieval numbers, on a few frames, mean nothing). `TRIVLA_RETRAIN=1`
+# pretrains the tower yourself instead (the `cpu` preset, 600 steps on 100 MT10 demonstrations, plus
+# about 4 minutes to make them): about 10 minutes on an idle machine, 47 minutes measured at a load
+# average of 11-14 (docs/SYSTEM2.md); a second run loads it.
 #
 # **What you should see.** Five parity checks that pass; a token layout of 1 + 2 x 17 + text + 1
 # positions; the cut model's Q_vl equal to layer k of the uncut language model at a fraction of

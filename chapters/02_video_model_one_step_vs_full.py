@@ -22,17 +22,14 @@
 # corpus, docs/PRETRAINING.md); the chapter makes a probe set of 40 MT10 expert episodes on the
 # held-out scene variations 40-49 (`OUT/demos_mt10_e4_probe`, about 1-2 minutes the first time).
 #
-# **Runtime on a 2-core CPU.** Default: about 3 minutes the first time (most of it making the
-# probe set), under 2 minutes after (measured: see the end of this header). Quick mode
-# (`TRIVLA_QUICK=1`, for CI): the same shipped model on 2 tasks x 2 episodes, under a minute;
-# **a smoke test only**: its probe numbers, fitted on 2 episodes, mean nothing.
-# `TRIVLA_RETRAIN=1` trains System 3 yourself instead (the `cpu` preset on 100 MT10
-# demonstrations, 600 autoencoder + 1000 UNet steps, plus about 4 minutes to make the data):
-# 3,256 s of training at a load average of 8-13, an estimated 22 minutes at load 6
-# (docs/SYSTEM3.md, "Training"); a second run loads it.
-#
-# Measured on the shared 2-core machine (Intel Xeon, one torch thread, 2026-12-20, beside other
-# jobs): default RUNTIME_DEFAULT, quick RUNTIME_QUICK.
+# **Runtime on a 2-core CPU.** Default: about 2 minutes the first time, most of it making the probe
+# set (102 s of CPU; 140 s of wall time at a load average of 7; measured from an empty `TRIVLA_OUT`,
+# one torch thread, AMD EPYC, 2026-12-20, `results/chapter_runtimes_amd.json`). Quick mode
+# (`TRIVLA_QUICK=1`, for CI): the same shipped model on 2 tasks x 2 episodes, 23 s of CPU; **a smoke
+# test only**: its probe numbers, fitted on 2 episodes, mean nothing. `TRIVLA_RETRAIN=1` trains
+# System 3 yourself instead (the `cpu` preset on 100 MT10 demonstrations, 600 autoencoder + 1000
+# UNet steps, plus about 4 minutes to make the data): 3,256 s of training at a load average of 8-13,
+# an estimated 22 minutes at load 6 (docs/SYSTEM3.md, "Training"); a second run loads it.
 #
 # **What you should see.** Both parity checks pass. In the figure, the one-step and full
 # predictions are blurry and put the arm roughly where the truth has it; the one-step mean is

@@ -19,11 +19,14 @@
 #
 # **Prerequisites.** Chapter 00 (the data). `pip install -e .`; no GPU.
 #
-# **Runtime on a 2-core CPU.** Default: about RT_DEFAULT (the toy trainings, then
-# twelve chunks sampled from the policy that ships in `checkpoints/policy_only_mt10`).
-# `TRIVLA_RETRAIN=1` trains a policy here instead (the same cpu preset, 400 steps on the
-# chapter's four demonstrations): about RT_RETRAIN more. Quick mode (`TRIVLA_QUICK=1`, what CI
-# runs, RT_QUICK) is only a smoke test: shorter toy trainings, whose numbers are rougher.
+# **Runtime on a 2-core CPU.** Default: about 1.5 minutes (the toy trainings, then twelve chunks
+# sampled from the policy that ships in `checkpoints/policy_only_mt10`): 81 s of CPU, 124 s of wall
+# time at a load average of 5 (measured from an empty `TRIVLA_OUT`, one torch thread, AMD EPYC,
+# 2026-12-20, `results/chapter_runtimes_amd.json`). `TRIVLA_RETRAIN=1` trains a policy here instead
+# (the same cpu preset, 400 steps on the chapter's four demonstrations): about 5 minutes more (400
+# of the 2,400 steps that `checkpoints/policy_only_mt10/metrics.jsonl` times at 1,873 s, Intel
+# Xeon). Quick mode (`TRIVLA_QUICK=1`, what CI runs, 32 s of CPU) is only a smoke test: shorter toy
+# trainings, whose numbers are rougher.
 #
 # **What you should see.** Parity checks that pass; a figure in which most flow samples sit on
 # the two modes (with K = 4 Euler steps about one in ten still lies between them) and the MSE

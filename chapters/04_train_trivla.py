@@ -22,11 +22,14 @@
 # `checkpoints/policy_full_mt10` (2,400 steps on MT10 with 30 demonstrations per task; hashes
 # checked on load).
 #
-# **Runtime on a 2-core CPU.** Default: about RT_DEFAULT (nine fresh demonstrations, the
-# three rows 100 steps each on them, the latency of four policies). `TRIVLA_RETRAIN=1` trains
-# System 2 and 3 here on those demonstrations instead of loading the shipped ones: about
-# RT_RETRAIN more. Quick mode (`TRIVLA_QUICK=1`, what CI runs, RT_QUICK) is only a smoke test:
-# fewer demonstrations and 20 steps a row.
+# **Runtime on a 2-core CPU.** Default: about 2.5 minutes (nine fresh demonstrations, the three rows
+# 100 steps each on them, the latency of four policies): 142 s of CPU, 201 s of wall time at a load
+# average of 6 (measured from an empty `TRIVLA_OUT`, one torch thread, AMD EPYC, 2026-12-20,
+# `results/chapter_runtimes_amd.json`). `TRIVLA_RETRAIN=1` trains System 2 and 3 here on those
+# demonstrations instead of loading the shipped ones: about 12 minutes more (the per-step times of
+# docs/SYSTEM3.md and docs/SYSTEM2.md: 300 x 0.4 s + 400 x 1.1 s, 150 x 0.7 s). Quick mode
+# (`TRIVLA_QUICK=1`, what CI runs, 53 s of CPU) is only a smoke test: fewer demonstrations and 20
+# steps a row.
 #
 # **What you should see.** Cache errors at float16 precision; loss curves of the rows trained
 # here and of the shipped ones (figures/out/04_losses.png); equal weights after a resume; a

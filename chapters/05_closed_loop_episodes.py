@@ -23,13 +23,15 @@
 # `checkpoints/policy_full_mt10` for the paper's full system on the shipped System 2/3 (about
 # 3-4x slower per chunk), or to any trained run directory.
 #
-# **Runtime on a 2-core CPU.** Default: about RT_DEFAULT (30 episodes on three tasks, the
-# viewers' files, a chain of five subtasks with the scripted expert). `TRIVLA_RETRAIN=1` trains
-# the policy here with the shipped one's recipe (MT10 x 30 demonstrations, 2,400 steps; no DART
-# noise) instead: about 6.5 minutes for the demonstrations (docs/EVALUATION.md) and 31 minutes of
-# training (`checkpoints/policy_only_mt10/metrics.jsonl`, Intel Xeon) before the rest. Quick mode
-# (`TRIVLA_QUICK=1`, what CI runs, RT_QUICK) is only a smoke test: one short episode per task
-# and a chain of two subtasks.
+# **Runtime on a 2-core CPU.** Default: about 2 minutes (30 episodes on three tasks, the viewers'
+# files, a chain of five subtasks with the scripted expert): 126 s of CPU, 160 s of wall time at a
+# load average of 6 (measured from an empty `TRIVLA_OUT`, one torch thread, AMD EPYC, 2026-12-20,
+# `results/chapter_runtimes_amd.json`). `TRIVLA_RETRAIN=1` trains the policy here with the shipped
+# one's recipe (MT10 x 30 demonstrations, 2,400 steps; no DART noise) instead: about 6.5 minutes for
+# the demonstrations (docs/EVALUATION.md) and 31 minutes of training
+# (`checkpoints/policy_only_mt10/metrics.jsonl`, Intel Xeon) before the rest. Quick mode
+# (`TRIVLA_QUICK=1`, what CI runs, 36 s of CPU) is only a smoke test: one short episode per task and
+# a chain of two subtasks.
 #
 # **What you should see.** A success table, a figure of executed and predicted hand paths, an
 # `.rrd` file that `rerun rrd verify` accepts and an HTML page you can open in any browser; then

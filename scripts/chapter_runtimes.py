@@ -85,7 +85,7 @@ def main(argv=None):
     record["how"] = (
         "wall and CPU time (user + system, the chapter and every process it started) of "
         "`python chapters/NN_*.py` with TRIVLA_OUT an empty directory (as from a fresh clone; the "
-        "shipped checkpoints/ read), by scripts/chapter_runtimes.py at nice 10; the machine was shared "
+        "shipped checkpoints/ read), by scripts/chapter_runtimes.py; the machine was shared "
         "with other jobs (load averages per entry), so wall times are upper bounds and CPU time is the "
         "work an idle 2-core machine does in about that wall time (less where two workers run)"
     )
@@ -98,7 +98,9 @@ def main(argv=None):
             load = f"{entry['loadavg_before'][0]:.1f}->{entry['loadavg_after'][0]:.1f}"
             print(f"{chapter.stem:<36} {mode:<8} wall {entry['wall_s']:7.1f} s  cpu {entry['cpu_s']:7.1f} s  "
                   f"rc {entry['rc']}  load {load}", flush=True)  # fmt: skip
-            a.out.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+            tmp = a.out.with_name(a.out.name + ".tmp")  # a kill mid-write leaves the old record whole
+            tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+            os.replace(tmp, a.out)
 
 
 if __name__ == "__main__":

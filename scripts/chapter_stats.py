@@ -23,6 +23,7 @@ Imports are counted as code, not plumbing (``--imports-as-plumbing`` counts them
 
 import argparse
 import io
+import json
 import re
 import sys
 import tokenize
@@ -99,18 +100,31 @@ def main(argv=None):
     p.add_argument("chapters", nargs="*", help="chapter prefixes (default: all)")
     p.add_argument("--show", action="store_true", help="print every plumbing line")
     p.add_argument("--imports-as-plumbing", action="store_true")
+    p.add_argument("--record", type=Path, help="merge the counts into this JSON file under 'plumbing'")
     a = p.parse_args(argv)
+    rows = {}
     paths = sorted((ROOT / "chapters").glob("[0-9][0-9]*_*.py"))
     if a.chapters:
         paths = [q for q in paths if any(q.name.startswith(c + "_") for c in a.chapters)]
     print(f"{'chapter':<36} {'code':>5} {'plumbing':>8} {'share':>6}  by kind")
     for path in paths:
         s = chapter_stats(path, a.imports_as_plumbing)
+        rows[path.stem] = {k: s[k] for k in ("code_lines", "plumbing_lines", "share", "by_kind")}
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(s["by_kind"].items()))
         print(f"{path.stem:<36} {s['code_lines']:>5} {s['plumbing_lines']:>8} {s['share']:>6.1%}  {kinds}")
         if a.show:
             for kind, text in s["lines"]:
                 print(f"    [{kind}] {text.strip().splitlines()[0][:100]}")
+    if a.record:
+        record = json.loads(a.record.read_text()) if a.record.exists() else {}
+        record["plumbing"] = {
+            "rules": "scripts/chapter_stats.py (its docstring)",
+            "command": f"python scripts/chapter_stats.py --record {a.record}",
+            **rows,
+        }
+        tmp = a.record.with_name(a.record.name + ".tmp")  # whole or not at all
+        tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+        tmp.replace(a.record)
 
 
 if __name__ == "__main__":

@@ -56,3 +56,23 @@ def test_the_teaching_core_line_counts_are_current():
     for f in files:  # no deployment machinery back in the model files
         text = (ROOT / "trivla_min" / f).read_text()
         assert not re.search(r"torch\.jit|Timer|section\(", text), f"{f} holds tracing or timing code again"
+
+
+def test_chapter_runtimes_come_from_their_record():
+    """Each chapter's header states the CPU time of its default and quick modes as
+    results/chapter_runtimes_amd.json measured them (scripts/chapter_runtimes.py), every measured
+    run finished, and no default is over the 5 minutes the README's table promises."""
+    import json
+
+    record = json.loads((ROOT / "results" / "chapter_runtimes_amd.json").read_text())
+    runs = record["chapters"]
+    chapters = sorted(p.stem for p in (ROOT / "chapters").glob("[0-9][0-9]_*.py"))
+    assert sorted(runs) == chapters, f"chapters without a measured runtime: {set(chapters) - set(runs)}"
+    for stem, modes in runs.items():
+        header = (ROOT / "chapters" / f"{stem}.py").read_text().split("\n# %%", 1)[0]  # the first cell
+        header = " ".join(line.lstrip("# ") for line in header.splitlines())
+        for mode in ("default", "quick"):
+            entry = modes[mode]
+            assert entry["rc"] == 0, f"{stem} ({mode}) failed when timed: {entry['tail'][-200:]}"
+            assert f"{round(entry['cpu_s'])} s of CPU" in header, f"{stem}'s header lacks its {mode} CPU time"
+        assert modes["default"]["cpu_s"] <= 300, f"{stem}'s default takes {modes['default']['cpu_s']} s of CPU"
