@@ -179,25 +179,29 @@ show = (truth - cur[:, None].float()).pow(2).mean((1, 2, 3, 4)).argsort(descendi
 T = truth.shape[1]
 rows = (("truth", future, "tab:green"), ("one step", to_uint8(one_step), "tab:red"),
         (f"full ({N} steps)", to_uint8(full), "tab:blue"))  # fmt: skip
-fig, axes = plt.subplots(3 * len(show), T + 1, figsize=(1.3 * (T + 1), 1.3 * 3 * len(show)))
+fig, axes = plt.subplots(3 * len(show), T + 1, figsize=(1.25 * (T + 1), 1.2 * 3 * len(show) + 0.4))
 for j, b in enumerate(show):
     for r, (name, clips, color) in enumerate(rows):
         row = axes[3 * j + r]
-        row[0].imshow(cur[b].permute(1, 2, 0))  # s_0
-        row[0].set_visible(r == 0)
+        if r == 0:
+            row[0].imshow(cur[b].permute(1, 2, 0))  # s_0, with its instruction under it
+        else:
+            row[0].axis("off")
         for k in range(T):
             row[k + 1].imshow(clips[b, k].permute(1, 2, 0))
             for side in row[k + 1].spines.values():
                 side.set(color=color, linewidth=3)
         row[1].set_ylabel(name, color=color, fontsize=8)
-    axes[3 * j, 0].set_xlabel(textwrap.fill(texts[b], 18), fontsize=7)
+    axes[3 * j + 1, 0].text(0.5, 0.6, textwrap.fill(texts[b], 16), ha="center", va="center", fontsize=7,
+                            transform=axes[3 * j + 1, 0].transAxes)  # fmt: skip
 for ax in axes.flat:
     ax.set(xticks=[], yticks=[])
 for k in range(T):
     axes[0, k + 1].set_title(f"s(t+{data.stride * (k + 1)})", fontsize=8)
-fig.suptitle("one step (red) vs full sampling (blue) vs truth (green); left: s_0, unseen scenes", fontsize=9)
-fig.tight_layout()
-save_figure(fig, FIG / "02_vp_one_step_vs_full.png", dpi=110)
+axes[0, 0].set_title("s_0", fontsize=8)
+fig.suptitle("one step (red) vs full sampling (blue) vs truth (green), unseen scenes", fontsize=9)
+fig.subplots_adjust(left=0.02, right=0.99, top=0.95, bottom=0.01, wspace=0.3, hspace=0.08)
+save_figure(fig, FIG / "02_vp_one_step_vs_full.png", dpi=90)
 print("saved", FIG / "02_vp_one_step_vs_full.png")
 
 # %% [markdown]

@@ -147,6 +147,7 @@ SCREENSHOTS = [
     Screenshot("chain_rerun.png", "python figures/viewer_screenshots.py --chain 0"),
     Screenshot("chain_viser.png", "python figures/viewer_screenshots.py --chain 0"),
     Screenshot("chains.png", "python figures/viewer_screenshots.py --strip 0"),
+    Screenshot("02_vp_one_step_vs_full.png", "python chapters/02_video_model_one_step_vs_full.py"),
 ]
 
 

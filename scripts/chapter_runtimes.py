@@ -15,7 +15,6 @@ existing file, so chapters can be timed one at a time.
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import resource
@@ -79,7 +78,9 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=ROOT / "results" / "chapter_runtimes_amd.json")
     p.add_argument("--timeout", type=int, default=1800)
     a = p.parse_args(argv)
-    record = json.loads(a.out.read_text()) if a.out.exists() else {}
+    from trivla_min.core.record import read_record, write_record
+
+    record = read_record(a.out, "chapter_runtimes")["figures"] if a.out.exists() else {}
     record["machine"] = {"cpu": cpu_name(), "cores": os.cpu_count(), "python": platform.python_version()}
     record["threads"] = "one torch thread (chapter_setup), OMP_NUM_THREADS=1"
     record["how"] = (
@@ -90,6 +91,7 @@ def main(argv=None):
         "work an idle 2-core machine does in about that wall time (less where two workers run)"
     )
     runs = record.setdefault("chapters", {})
+    command = "python scripts/chapter_runtimes.py " + " ".join(argv if argv is not None else sys.argv[1:])
     for prefix in a.chapters:
         (chapter,) = sorted((ROOT / "chapters").glob(f"{prefix}_*.py"))
         for mode in a.mode or ["default"]:
@@ -98,9 +100,7 @@ def main(argv=None):
             load = f"{entry['loadavg_before'][0]:.1f}->{entry['loadavg_after'][0]:.1f}"
             print(f"{chapter.stem:<36} {mode:<8} wall {entry['wall_s']:7.1f} s  cpu {entry['cpu_s']:7.1f} s  "
                   f"rc {entry['rc']}  load {load}", flush=True)  # fmt: skip
-            tmp = a.out.with_name(a.out.name + ".tmp")  # a kill mid-write leaves the old record whole
-            tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
-            os.replace(tmp, a.out)
+            write_record(a.out, "chapter_runtimes", record, command=command, threads=1)  # atomic, after each
 
 
 if __name__ == "__main__":

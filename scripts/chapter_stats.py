@@ -23,7 +23,6 @@ Imports are counted as code, not plumbing (``--imports-as-plumbing`` counts them
 
 import argparse
 import io
-import json
 import re
 import sys
 import tokenize
@@ -116,15 +115,10 @@ def main(argv=None):
             for kind, text in s["lines"]:
                 print(f"    [{kind}] {text.strip().splitlines()[0][:100]}")
     if a.record:
-        record = json.loads(a.record.read_text()) if a.record.exists() else {}
-        record["plumbing"] = {
-            "rules": "scripts/chapter_stats.py (its docstring)",
-            "command": f"python scripts/chapter_stats.py --record {a.record}",
-            **rows,
-        }
-        tmp = a.record.with_name(a.record.name + ".tmp")  # whole or not at all
-        tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
-        tmp.replace(a.record)
+        from trivla_min.core.record import write_record
+
+        rows["rules"] = "scripts/chapter_stats.py (its docstring)"
+        write_record(a.record, "chapter_plumbing", rows, command=f"python scripts/chapter_stats.py --record {a.record}")
 
 
 if __name__ == "__main__":

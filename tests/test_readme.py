@@ -65,7 +65,8 @@ def test_chapter_runtimes_come_from_their_record():
     import json
 
     record = json.loads((ROOT / "results" / "chapter_runtimes_amd.json").read_text())
-    runs = record["chapters"]
+    assert record["kind"] == "chapter_runtimes", "results/chapter_runtimes_amd.json is not its record"
+    runs = record["figures"]["chapters"]
     chapters = sorted(p.stem for p in (ROOT / "chapters").glob("[0-9][0-9]_*.py"))
     assert sorted(runs) == chapters, f"chapters without a measured runtime: {set(chapters) - set(runs)}"
     for stem, modes in runs.items():
