@@ -113,6 +113,29 @@ def test_eval_is_deterministic_in_process(tiny_ckpt):
     assert strip == [{k: v for k, v in e.items() if k != "seconds"} for e in eps_b]
 
 
+def test_views_are_rendered_only_where_the_policy_replans(tiny_ckpt):
+    """run_episode renders the two views only for the steps after which the policy re-plans (the
+    others' are never looked at); the actions are those of an episode with every frame rendered."""
+    from pathlib import Path
+
+    from trivla_min.sim.env import MetaWorldEnv
+
+    policy = ev._load_policy(str(Path(tiny_ckpt).resolve()), 3)
+    plan = ev.plan_episodes("reach", 1, seed=2)[0]
+    env = MetaWorldEnv("reach", image_size=policy.config.image_size, max_steps=13)
+    real, asked = env.step, []
+    try:
+        env.step = lambda a, render=True: asked.append(render) or real(a, render)
+        lazy = ev.run_episode(env, policy, plan, 13)
+        env.step = lambda a, render=True: real(a, True)
+        full = ev.run_episode(env, policy, plan, 13)
+    finally:
+        env.close()
+    assert asked == [t % 3 == 2 for t in range(13)]  # a chunk of 3 actions, then the views for the next
+    assert lazy["steps"] == full["steps"] == 13 and lazy["chunks"] == full["chunks"] == 5
+    assert lazy["actions_sha256"] == full["actions_sha256"]
+
+
 def test_a_killed_evaluation_resumes_the_tasks_it_had_not_finished(tiny_ckpt, tmp_path, capsys, monkeypatch):
     tasks, resume = ["reach", "button-press-topdown"], tmp_path / "tasks"
     full, eps_full, _ = ev.evaluate(tiny_ckpt, tasks, 2, seed=3, max_steps=8, workers=1, resume=resume)

@@ -36,6 +36,7 @@ worker processes (spawn) by default.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import os
 import sys
@@ -141,13 +142,16 @@ def run_episode(env, policy, plan: dict, max_steps: int, log=None) -> dict:
     obs, _ = env.reset(variation=plan["variation"], seed=plan["seed"], instruction=plan["instruction"])
     policy.reset(seed=plan["seed"])
     success, steps, chunks = False, 0, 0
+    digest = hashlib.sha256()  # of every executed action: two runs of an episode agree exactly or not
     t0 = time.perf_counter()
     for t in range(max_steps):
         new_chunk = not policy._queue
         action = policy.select_action(obs, plan["instruction"])
         chunks += new_chunk
+        digest.update(np.asarray(action, dtype=np.float32).tobytes())
         sim = env.sim_state() if log is not None else None
-        next_obs, _, _, truncated, info = env.step(action)
+        # the views only where the policy re-plans next (or a log keeps every frame): the same actions
+        next_obs, _, _, truncated, info = env.step(action, render=log is not None or not policy._queue)
         if log is not None:
             chunk = None
             if new_chunk:  # the chunk just predicted: executed part + the rest, for the viewers
@@ -159,7 +163,8 @@ def run_episode(env, policy, plan: dict, max_steps: int, log=None) -> dict:
             break
         if truncated:
             break
-    return dict(plan, success=success, steps=steps, chunks=chunks, seconds=time.perf_counter() - t0)
+    return dict(plan, success=success, steps=steps, chunks=chunks, actions_sha256=digest.hexdigest()[:16],
+                seconds=time.perf_counter() - t0)  # fmt: skip
 
 
 def validation_scenes(data: str | Path, tasks: list[str]) -> dict[str, list[int]]:

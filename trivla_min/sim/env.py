@@ -104,9 +104,9 @@ class TwoViewObservations:
             raise RuntimeError("this env was made with render=False")
         return render_camera(self._renderer, self.data, camera)
 
-    def _obs(self) -> dict:
+    def _obs(self, render: bool = True) -> dict:
         obs = {"state": self.robot_state(), "instruction": self.instruction}
-        if self._renderer is not None:
+        if self._renderer is not None and render:
             obs["static"] = self.render_view(self.config.static_camera)
             obs["wrist"] = self.render_view(self.config.wrist_camera)
         return obs
@@ -223,9 +223,11 @@ class MetaWorldEnv(TwoViewObservations):
         info = {"success": False, "variation": self.variation, "task": self.task}
         return self._obs(), info
 
-    def step(self, action):
+    def step(self, action, render: bool = True):
         """Apply one action (4 floats in [-1, 1], clipped). Returns gymnasium's 5-tuple;
-        ``terminated`` is True on the first step the task succeeds."""
+        ``terminated`` is True on the first step the task succeeds. ``render=False`` leaves the two
+        views out of the observation (rendering is most of a step's time, and a policy that does not
+        re-plan at this step does not look at them; rendering never changes the simulation)."""
         self._check_open()
         if self._raw_obs is None:
             raise RuntimeError("call reset() before step()")
@@ -242,7 +244,7 @@ class MetaWorldEnv(TwoViewObservations):
         self.steps += 1
         success = bool(info["success"] > 0.5)
         out_info = {"success": success, "reward": float(reward)}
-        return self._obs(), float(reward), success, bool(truncated), out_info
+        return self._obs(render), float(reward), success, bool(truncated), out_info
 
     # -- observations ----------------------------------------------------------------------
 
