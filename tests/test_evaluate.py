@@ -61,7 +61,9 @@ def tiny_ckpt(tiny_dataset, tmp_path_factory):
     return out
 
 
-def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
+def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capfd):
+    """Two workers run one job per episode (each printing a line when it ends): the episodes are
+    those of one process, action for action, in task and episode order."""
     phr = tmp_path / "phr.json"
     phr.write_text(json.dumps({"reach": ["move the gripper to the goal", "reach the target"]}))
     out = tmp_path / "eval"
@@ -80,7 +82,13 @@ def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
     for part in ("image_encoder", "instruction", "head", "chunk"):
         assert res["latency_ms"][part]["p50_ms"] > 0
     assert "success" in (out / "results.md").read_text()
-    assert "mean over tasks" in capsys.readouterr().out
+    printed = capfd.readouterr().out
+    assert "mean over tasks" in printed
+    assert all(f"{t} episode {i}/2: " in printed for t in ("reach", "button-press-topdown") for i in (1, 2))
+    _, one, _ = ev.evaluate(tiny_ckpt, ["reach", "button-press-topdown"], 2, seed=0, max_steps=12, workers=1,
+                            n_action_steps=5, instructions=json.loads(phr.read_text()))  # fmt: skip
+    assert [{k: v for k, v in e.items() if k != "seconds"} for e in eps] == \
+        [{k: v for k, v in json.loads(json.dumps(e)).items() if k != "seconds"} for e in one]  # fmt: skip
 
 
 def test_validation_scenes_are_the_training_variations_no_demonstration_used(tiny_dataset, tiny_ckpt, tmp_path):

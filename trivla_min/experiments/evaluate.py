@@ -29,8 +29,8 @@ Protocol (a pure function of the command line):
 Reported (printed, and written to OUT/results.json, OUT/results.md, OUT/episodes.jsonl):
 success per task and per difficulty group (trivla_min.sim.tasks.DIFFICULTY) with 95% Wilson
 intervals, the mean over tasks, episode lengths, and latency p50/p90 of each encoder, the
-head and the whole chunk, measured inside the workers (one torch thread each). Tasks run in 2
-worker processes (spawn) by default.
+head and the whole chunk, measured inside the workers (one torch thread each). Episodes run in 2
+worker processes (spawn) by default, one job per episode, each printing a line when it ends.
 """
 
 from __future__ import annotations
@@ -193,7 +193,9 @@ def _worker(job: dict) -> dict:
     policy.timer.clear()
     policy.timer.enabled = True
     records, log = [], None
-    env = MetaWorldEnv(job["task"], image_size=policy.config.image_size, max_steps=job["max_steps"])
+    keep = job.get("keep_env", False)  # a pool worker keeps its env for the next episode job of the task
+    env = _kept_env(job, policy.config.image_size) if keep else MetaWorldEnv(
+        job["task"], image_size=policy.config.image_size, max_steps=job["max_steps"])  # fmt: skip
     try:
         for plan in job["plans"]:
             if job["record"] and plan["episode"] == 0:
@@ -204,12 +206,35 @@ def _worker(job: dict) -> dict:
                 records.append(run_episode(env, policy, plan, job["max_steps"], log))
             else:
                 records.append(run_episode(env, policy, plan, job["max_steps"]))
+            _progress(job, records[-1])
     finally:
-        env.close()
+        if not keep:
+            env.close()
     timings = {k: list(v) for k, v in policy.timer.samples.items()}
     policy.timer.enabled = False
     return {"task": job["task"], "episodes": records, "timings": timings, "log": log,
             "seconds": sum(r["seconds"] for r in records)}  # fmt: skip
+
+
+_ENV = {}
+
+
+def _kept_env(job: dict, image_size: int) -> MetaWorldEnv:
+    """This worker's env of the job's task (made once: making one costs seconds, a reset does not)."""
+    key = (job["task"], image_size, job["max_steps"])
+    if key not in _ENV:
+        for env in _ENV.values():
+            env.close()
+        _ENV.clear()
+        _ENV[key] = MetaWorldEnv(job["task"], image_size=image_size, max_steps=job["max_steps"])
+    return _ENV[key]
+
+
+def _progress(job: dict, e: dict) -> None:
+    """One line per finished episode, printed by the process that ran it."""
+    n, outcome = job.get("n_episodes", len(job["plans"])), "success" if e["success"] else "failure"
+    print(f"  {job.get('label', '')}{e['task']} episode {e['episode'] + 1}/{n}: {outcome} after {e['steps']} steps, "
+          f"{e['seconds']:.1f} s", flush=True)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -346,6 +371,19 @@ def evaluate(
     mixes latencies measured in both runs. ``trace``: traced inference (the same actions, so not
     part of ``task_key``; the latencies are lower). ``scenes``: {task: variations} instead of the
     held-out scenes (:func:`validation_scenes`)."""
+    jobs = plan_jobs(ckpt, tasks, episodes_per_task, seed, instructions, max_steps, n_action_steps, record_first,
+                     video, vlm, device, dtype, trace, scenes)  # fmt: skip
+    return _run_jobs(jobs, workers, None if resume is None else Path(resume)).results()
+
+
+def plan_jobs(
+    ckpt: str | Path, tasks: list[str], episodes_per_task: int, seed: int = 0, instructions: dict | None = None,
+    max_steps: int = 500, n_action_steps: int | None = None, record_first: bool = False,
+    video: str | Path | None = None, vlm: str | Path | None = None, device: str = "cpu", dtype: str = "float32",
+    trace: bool = False, scenes: dict[str, list[int]] | None = None, check: bool = True, label: str = "",
+) -> list[dict]:  # fmt: skip
+    """The jobs of :func:`evaluate`, one per task (its arguments); ``check``: load the policy here
+    first, so that a missing System 2/3 run fails now, clearly. ``label`` prefixes progress lines."""
     if episodes_per_task < 1:
         raise ValueError(f"episodes per task must be >= 1, got {episodes_per_task}")
     if not 1 <= max_steps <= 500:
@@ -355,53 +393,95 @@ def evaluate(
         raise FileNotFoundError(f"no finished policy in {ckpt} (model.json missing): train it with train-policy "
                                 "(or give a LeRobot pretrained_model directory)")  # fmt: skip
     video, vlm = (str(Path(v).resolve()) if v is not None else None for v in (video, vlm))
-    _POLICY.clear()  # load afresh: fail here, clearly, if a recorded System 2/3 run is missing now
-    _load_policy(ckpt, n_action_steps, video, vlm, device, dtype, trace)
+    if check:
+        _POLICY.clear()  # load afresh: fail here, clearly, if a recorded System 2/3 run is missing now
+        _load_policy(ckpt, n_action_steps, video, vlm, device, dtype, trace)
     jobs = []
     for j, task in enumerate(tasks):
         phr = (instructions or {}).get(task)
         plans = plan_episodes(task, episodes_per_task, seed, phr, None if scenes is None else scenes[task])
         jobs.append({"ckpt": ckpt, "task": task, "max_steps": max_steps, "n_action_steps": n_action_steps,
                      "plans": plans, "record": record_first and j == 0, "video": video, "vlm": vlm,
-                     "device": device, "dtype": dtype, "trace": trace})  # fmt: skip
-    finished = _run_jobs(jobs, workers, None if resume is None else Path(resume))
-    results = [finished[j["task"]] for j in jobs]
-    episodes = [e for r in results for e in r["episodes"]]
-    timings: dict[str, list[float]] = {}
-    for r in results:
-        for k, v in r["timings"].items():
-            timings.setdefault(k, []).extend(v)
-    log = next((r["log"] for r in results if r["log"] is not None), None)
-    return summarize(episodes, timings), episodes, log
+                     "device": device, "dtype": dtype, "trace": trace, "label": label})  # fmt: skip
+    return jobs
 
 
-def _run_jobs(jobs: list[dict], workers: int, resume: Path | None) -> dict[str, dict]:
-    """{task: result} of every job: those finished in ``resume`` taken from there, the others
-    run (in ``workers`` processes) and, with ``resume``, saved there one task at a time."""
-    t0 = time.perf_counter()
-    done = {}
-    if resume is not None:
-        done = {j["task"]: r for j in jobs if not j["record"] and (r := _load_done(resume, j)) is not None}
-        if done:
-            print(f"  resuming: {len(done)} of {len(jobs)} tasks already evaluated in {resume}", flush=True)
-    todo = [j for j in jobs if j["task"] not in done]
-    by_task = {j["task"]: j for j in jobs}
+class Evaluation:
+    """The task jobs of one evaluation, run whole (one process) or as one job per episode (a pool:
+    the episodes of all tasks, or of several evaluations, balance over the workers), and their
+    results gathered per task; with ``resume``, the tasks finished there are taken from there and
+    each task is saved there when its last episode is in."""
 
-    def report(r: dict) -> dict:
+    def __init__(self, jobs: list[dict], resume: Path | None = None):
+        self.jobs, self.resume, self.t0 = jobs, resume, time.perf_counter()
+        self.by_task = {j["task"]: j for j in jobs}
+        self.done = {}
         if resume is not None:
-            _save_done(resume, by_task[r["task"]], r)
-        k = sum(e["success"] for e in r["episodes"])
-        print(f"  {r['task']:<24} {k}/{len(r['episodes'])} successes  ({time.perf_counter() - t0:.0f} s)", flush=True)
-        return r
+            self.done = {j["task"]: r for j in jobs if not j["record"] and (r := _load_done(resume, j)) is not None}
+            if self.done:
+                print(f"  resuming: {len(self.done)} of {len(jobs)} tasks already evaluated in {resume}", flush=True)
+        self.parts = {j["task"]: [] for j in jobs if j["task"] not in self.done}
 
-    if workers <= 1 or len(todo) <= 1:
-        ran = [report(_worker(job)) for job in todo]
-    else:
-        with spawn_pool(min(workers, len(todo))) as pool:  # also safe when called from a chapter script
-            ran = [report(r) for r in pool.imap(_worker, todo)]
-            pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
-            pool.join()
-    return {**done, **{r["task"]: r for r in ran}}
+    def task_jobs(self) -> list[dict]:
+        return [j for j in self.jobs if j["task"] in self.parts]
+
+    def episode_jobs(self) -> list[dict]:
+        """One job per episode still to run (they share the task's key: ``task_key`` of its job)."""
+        return [dict(j, plans=[p], n_episodes=len(j["plans"]), keep_env=True) for j in self.task_jobs()
+                for p in j["plans"]]  # fmt: skip
+
+    def add(self, r: dict) -> None:
+        """A :func:`_worker` result (a whole task, or some of its episodes)."""
+        task, job = r["task"], self.by_task[r["task"]]
+        self.parts[task].append(r)
+        if sum(len(p["episodes"]) for p in self.parts[task]) < len(job["plans"]):
+            return
+        parts = sorted(self.parts.pop(task), key=lambda p: p["episodes"][0]["episode"])
+        timings = {}
+        for p in parts:
+            for k, v in p["timings"].items():
+                timings.setdefault(k, []).extend(v)
+        merged = {"task": task, "episodes": [e for p in parts for e in p["episodes"]], "timings": timings,
+                  "log": next((p["log"] for p in parts if p["log"] is not None), None),
+                  "seconds": sum(p["seconds"] for p in parts)}  # fmt: skip
+        if self.resume is not None:
+            _save_done(self.resume, job, merged)
+        k = sum(e["success"] for e in merged["episodes"])
+        print(f"  {job.get('label', '')}{task:<24} {k}/{len(merged['episodes'])} successes  "
+              f"({time.perf_counter() - self.t0:.0f} s)", flush=True)  # fmt: skip
+        self.done[task] = merged
+
+    @property
+    def complete(self) -> bool:
+        return not self.parts
+
+    def results(self) -> tuple[dict, list[dict], object]:
+        """(summary, episode records in task and episode order, EpisodeLog of the first or None)."""
+        results = [self.done[j["task"]] for j in self.jobs]
+        episodes = [e for r in results for e in r["episodes"]]
+        timings: dict[str, list[float]] = {}
+        for r in results:
+            for k, v in r["timings"].items():
+                timings.setdefault(k, []).extend(v)
+        log = next((r["log"] for r in results if r["log"] is not None), None)
+        return summarize(episodes, timings), episodes, log
+
+
+def _run_jobs(jobs: list[dict], workers: int, resume: Path | None) -> Evaluation:
+    """Every job run: in this process, a task at a time, with ``workers`` <= 1; else one job per
+    episode in ``workers`` processes (the same episodes, seeds and results: tests/test_ablation_parallel.py)."""
+    ev = Evaluation(jobs, resume)
+    todo = ev.episode_jobs() if workers > 1 else []
+    if len(todo) <= 1:
+        for job in ev.task_jobs():
+            ev.add(_worker(job))
+        return ev
+    with spawn_pool(min(workers, len(todo))) as pool:  # also safe when called from a chapter script
+        for r in pool.imap_unordered(_worker, todo):
+            ev.add(r)
+        pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
+        pool.join()
+    return ev
 
 
 def write_results(out: str | Path, summary: dict, episodes: list[dict], meta: dict) -> str:
