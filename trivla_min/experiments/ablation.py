@@ -33,6 +33,11 @@ torch thread on the first seed's checkpoint with its System 2/3 attached, after 
 the load average at that moment is stored next to it, because a busy 2-core machine inflates it.
 A second budget per row is a second ablation directory (``--steps``; docs/POLICY.md says how it
 was chosen); ``table`` lays several directories side by side.
+
+``--workers N`` > 1: the trainings (longest first) and then every evaluation episode are jobs of
+one pool of N processes, one torch thread each, so no core waits for a whole row or task to end;
+each episode prints a line when it ends. ``--workers 1`` runs them one after another in this
+process. Both give the same weights and the same episodes (tests/test_ablation_parallel.py).
 """
 
 from __future__ import annotations
@@ -46,9 +51,23 @@ from pathlib import Path
 import torch
 
 from trivla_min.core.record import write_record
-from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, load_checkpoint, read_json, read_jsonl
+from trivla_min.core.utils import (
+    atomic_write_bytes,
+    atomic_write_json,
+    load_checkpoint,
+    read_json,
+    read_jsonl,
+    spawn_pool,
+)
 from trivla_min.experiments import stats
-from trivla_min.experiments.evaluate import eval_record, evaluate, repeats_note, validation_scenes, write_results
+from trivla_min.experiments.evaluate import (
+    Evaluation,
+    eval_record,
+    evaluate,
+    repeats_note,
+    validation_scenes,
+    write_results,
+)
 from trivla_min.experiments.paper import TABLE4, TABLE4_OVERHEAD
 from trivla_min.sim.scenes import PROTOCOL as SCENE_PROTOCOL
 from trivla_min.sim.tasks import DIFFICULTY, resolve_tasks
@@ -86,26 +105,46 @@ def eval_or_load(run: Path, out: Path, tasks: list[str], episodes: int, seed: in
     """results.json of ``out`` if it holds this protocol's evaluation of ``run``, else run it.
     ``scenes``: validation scenes {task: variations} (evaluate.validation_scenes), None = held out."""
 
-    want = {"tasks": tasks, "episodes_per_task": episodes, "seed": seed, "max_steps": max_steps,
-            "n_action_steps": n_action_steps, "instructions": "canonical"}  # fmt: skip
-    scene_set = "heldout" if scenes is None else "validation"
-    f = out / "results.json"
-    if f.is_file():
-        res = read_json(f, what="evaluation results")
-        same_scenes = str(res["meta"].get("scenes", "heldout")).startswith(scene_set)
-        if {k: res["meta"].get(k) for k in PROTOCOL_KEYS} == want and same_scenes:
-            print(f"  {out} holds this evaluation: reusing it", flush=True)
-            return res
-        raise ValueError(f"{out} holds an evaluation with another protocol; move it away or choose a new --out")
+    want = eval_protocol(tasks, episodes, seed, max_steps, n_action_steps)
+    res = existing_eval(out, want, scenes)
+    if res is not None:
+        return res
     t0 = time.perf_counter()
     summary, episodes_, _ = evaluate(
         run, tasks, episodes, seed, None, max_steps, workers, n_action_steps, resume=out / "tasks", scenes=scenes
     )  # a killed evaluation continues where it stopped
-    meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(episodes, scenes), "scenes": scene_set,
-            "wall_seconds": time.perf_counter() - t0, "workers": workers, "train_seed": train_seed,
-            "episode_seconds": sum(e["seconds"] for e in episodes_),
+    return write_eval(run, out, want, summary, episodes_, command, scenes, time.perf_counter() - t0, workers,
+                      train_seed)  # fmt: skip
+
+
+def eval_protocol(tasks: list[str], episodes: int, seed: int, max_steps: int, n_action_steps: int) -> dict:
+    return {"tasks": tasks, "episodes_per_task": episodes, "seed": seed, "max_steps": max_steps,
+            "n_action_steps": n_action_steps, "instructions": "canonical"}  # fmt: skip
+
+
+def existing_eval(out: Path, want: dict, scenes: dict | None) -> dict | None:
+    """The results of ``out`` if it holds an evaluation with protocol ``want``; None if it holds
+    none; ValueError if it holds another one."""
+    scene_set = "heldout" if scenes is None else "validation"
+    f = out / "results.json"
+    if not f.is_file():
+        return None
+    res = read_json(f, what="evaluation results")
+    same_scenes = str(res["meta"].get("scenes", "heldout")).startswith(scene_set)
+    if {k: res["meta"].get(k) for k in PROTOCOL_KEYS} == want and same_scenes:
+        print(f"  {out} holds this evaluation: reusing it", flush=True)
+        return res
+    raise ValueError(f"{out} holds an evaluation with another protocol; move it away or choose a new --out")
+
+
+def write_eval(run: Path, out: Path, want: dict, summary: dict, episodes: list[dict], command: str,
+               scenes: dict | None, wall: float, workers: int, train_seed: int | None) -> dict:  # fmt: skip
+    """Write ``out``'s results.{json,md} and episodes.jsonl; returns the results."""
+    meta = {**want, "ckpt": str(run), "command": command, "note": repeats_note(want["episodes_per_task"], scenes),
+            "scenes": "heldout" if scenes is None else "validation", "wall_seconds": wall, "workers": workers,
+            "train_seed": train_seed, "episode_seconds": sum(e["seconds"] for e in episodes),
             "scene_protocol": SCENE_PROTOCOL}  # fmt: skip
-    write_results(out, summary, episodes_, meta)
+    write_results(out, summary, episodes, meta)
     return {"meta": meta, **summary}
 
 
@@ -371,7 +410,9 @@ def run(
     spec, seeds = _merge_spec(out, spec, seeds)
     link_reused(reuse, out, trained, variants, seeds)
     t_all = time.perf_counter()
-    for v in variants:
+    if workers > 1:  # trainings and evaluation episodes in one pool (same results: tests/test_ablation_parallel.py)
+        _run_parallel(spec, out, variants, seeds, tasks, workers, retime, overrides, scene_map, record_evals)
+    for v in variants if workers <= 1 else ():  # one after another, in this process
         for k in seeds:
             record = record_path(record_evals, v, k) if record_evals else None
             _train_eval_time(spec, out, v, k, first=k == seeds[0], tasks_flag=tasks, workers=workers,
@@ -481,30 +522,152 @@ def _train_eval_time(spec: dict, out: Path, v: str, k: int, first: bool, tasks_f
     """One (variant, seed): train (or load), evaluate (or load; on ``scenes``, the validation scenes,
     when given; its result record at ``record``), and on the first seed time it."""
     run = run_dir(out, v, k)
-    cfg = TrainConfig.preset(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
     print(f"\n== {v} seed {k}: train (or load) {run}", flush=True)
+    _train(spec, out, v, k, overrides)
+    suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
+    print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task", flush=True)
+    ev = eval_dir(run, suite, n, seed, t_a, spec.get("scenes", "heldout"))
+    fresh = not (ev / "results.json").is_file()
+    res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers,
+                       _eval_command(spec, run, ev, tasks_flag, scenes), train_seed=k, scenes=scenes)  # fmt: skip
+    _evaluated(spec, v, k, ev, res, record, fresh)
+    if first:
+        _latency(run, v, t_a, retime)
+
+
+def _train(spec: dict, out: Path, v: str, k: int, overrides: dict) -> None:
+    """Train (or load) the policy of (variant ``v``, seed ``k``) in ``run_dir(out, v, k)``."""
+    run = run_dir(out, v, k)
+    cfg = TrainConfig.preset(spec["preset"], variant=v, fraction=spec["fraction"], seed=k, **overrides)
     if v == "policy_only":
         train(spec["data"], run, cfg)
     else:
         vlm = spec["vlm"] if v in ("s2s3", "full") else None
         train_with_sources(spec["data"], run, cfg, video=spec["video"], vlm=vlm,
                            policy_overrides=spec.get("policy_overrides"))  # fmt: skip
+
+
+def _eval_command(spec: dict, run: Path, ev: Path, tasks_flag: str | None, scenes: dict | None) -> str:
+    """The ``trivla-min eval`` command that makes the same evaluation (recorded in its meta)."""
     suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
-    print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task", flush=True)
-    val = scenes is not None
-    ev = eval_dir(run, suite, n, seed, t_a, spec.get("scenes", "heldout"))
-    command = (f"trivla-min eval --ckpt {run} --{'tasks' if tasks_flag else 'suite'} {tasks_flag or suite} "
-               f"--episodes-per-task {n} --seed {seed} --n-action-steps {t_a} --max-steps {spec['max_steps']} "
-               f"--out {ev}" + (f" --scenes validation --data {spec['data']}" if val else ""))  # fmt: skip
-    fresh = not (ev / "results.json").is_file()
-    res = eval_or_load(run, ev, spec["tasks"], n, seed, t_a, spec["max_steps"], workers, command, train_seed=k,
-                       scenes=scenes)  # fmt: skip
+    return (f"trivla-min eval --ckpt {run} --{'tasks' if tasks_flag else 'suite'} {tasks_flag or suite} "
+            f"--episodes-per-task {n} --seed {seed} --n-action-steps {t_a} --max-steps {spec['max_steps']} "
+            f"--out {ev}" + (f" --scenes validation --data {spec['data']}" if scenes is not None else ""))  # fmt: skip
+
+
+def _evaluated(spec: dict, v: str, k: int, ev: Path, res: dict, record: Path | None, fresh: bool) -> None:
     print(f"   {v} seed {k}: success {res['overall']['mean_over_tasks']:.3f}", flush=True)
     if record is not None:
         _record_eval(record, ev, res, spec["command"], fresh)
-    if first:
-        lat = latency_or_load(run, t_a, retime=retime)
-        print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
+
+
+def _latency(run: Path, v: str, n_action_steps: int, retime: bool) -> None:
+    lat = latency_or_load(run, n_action_steps, retime=retime)
+    print(f"   {v}: chunk latency p50/p90 {_fmt_ms(lat)} ms on one thread", flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parallel: the trainings and every evaluation episode as jobs of one pool of ``workers``
+# processes (one torch thread each), so that no core waits for a whole task or row to end
+# ---------------------------------------------------------------------------------------------
+
+TRAIN_COST = {"policy_only": 0, "s3": 1, "s2s3": 2, "full": 2}  # longest training first (System 2 caches the most)
+
+
+class _Prefixed:
+    """A worker's stdout/stderr with every line prefixed (two trainings print at once); no live bars."""
+
+    def __init__(self, stream, prefix: str):
+        self.stream, self.prefix, self.at_start = stream, prefix, True
+
+    def write(self, text: str) -> int:
+        for part in text.splitlines(keepends=True):
+            self.stream.write(self.prefix + part if self.at_start else part)
+            self.at_start = part.endswith(("\n", "\r"))
+        return len(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+def _train_job(spec: dict, out: Path, v: str, k: int, overrides: dict) -> float:
+    """:func:`_train` in a pool worker, on one torch thread as in one process (the weights depend on
+    the thread count: train-policy records it). Returns its seconds."""
+    import contextlib
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(_Prefixed(sys.stdout, f"  [{v} seed {k}] ")), \
+            contextlib.redirect_stderr(_Prefixed(sys.stderr, f"  [{v} seed {k}] ")):  # fmt: skip
+        _train(spec, out, v, k, overrides)
+    return time.perf_counter() - t0
+
+
+def _run_parallel(spec: dict, out: Path, variants: list[str], seeds: list[int], tasks_flag: str | None, workers: int,
+                  retime: bool, overrides: dict, scenes: dict | None, record_evals: str | None) -> None:  # fmt: skip
+    """Every (variant, seed) trained, evaluated and (first seed) timed, as :func:`_train_eval_time`
+    does one after another: the trainings are jobs of one pool, longest first; when one ends, its
+    evaluation's episodes (trivla_min.experiments.evaluate.Evaluation) join the same queue, and each
+    evaluation is written when its last episode is in. Latency is timed after the pool is done."""
+    from trivla_min.experiments.evaluate import _worker, plan_jobs
+
+    suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
+    units = sorted(((v, k) for k in seeds for v in variants), key=lambda u: -TRAIN_COST[u[0]])
+    evals, pending = {}, {}
+
+    def finish(u: tuple[str, int]) -> None:
+        ev_dir, e, t0, fresh = evals.pop(u)
+        summary, episodes, _ = e.results()
+        run = run_dir(out, *u)
+        res = write_eval(run, ev_dir, eval_protocol(spec["tasks"], n, seed, spec["max_steps"], t_a), summary,
+                         episodes, _eval_command(spec, run, ev_dir, tasks_flag, scenes), scenes,
+                         time.perf_counter() - t0, workers, u[1])  # fmt: skip
+        _evaluated(spec, *u, ev_dir, res, record_path(record_evals, *u) if record_evals else None, fresh)
+
+    def trained(u: tuple[str, int], seconds: float, pool) -> None:
+        v, k = u
+        run = run_dir(out, v, k)
+        print(f"== {v} seed {k}: trained (or loaded) {run} in {seconds:.0f} s", flush=True)
+        ev_dir = eval_dir(run, suite, n, seed, t_a, spec.get("scenes", "heldout"))
+        fresh = not (ev_dir / "results.json").is_file()
+        res = existing_eval(ev_dir, eval_protocol(spec["tasks"], n, seed, spec["max_steps"], t_a), scenes)
+        if res is not None:
+            _evaluated(spec, v, k, ev_dir, res, record_path(record_evals, v, k) if record_evals else None, fresh)
+            return
+        print(f"== {v} seed {k}: evaluate on {suite}, {n} episodes per task (its episodes join the queue)", flush=True)
+        jobs = plan_jobs(run, spec["tasks"], n, seed, max_steps=spec["max_steps"], n_action_steps=t_a,
+                         scenes=scenes, check=False, label=f"{v} seed {k}: ")  # fmt: skip
+        e = Evaluation(jobs, ev_dir / "tasks")  # a killed evaluation continues where it stopped
+        evals[u] = (ev_dir, e, time.perf_counter(), fresh)
+        for job in e.episode_jobs():
+            pending[pool.apply_async(_worker, (job,))] = ("episode", u)
+        if e.complete:
+            finish(u)
+
+    with spawn_pool(workers) as pool:  # also safe when called from a chapter script
+        for u in units:
+            pending[pool.apply_async(_train_job, (spec, out, *u, overrides))] = ("train", u)
+        while pending:
+            ready = [a for a in pending if a.ready()]
+            if not ready:
+                time.sleep(0.1)
+                continue
+            for a in ready:
+                kind, u = pending.pop(a)
+                r = a.get()  # a worker's exception is raised here
+                if kind == "train":
+                    trained(u, r, pool)
+                else:
+                    evals[u][1].add(r)
+                    if evals[u][1].complete:
+                        finish(u)
+        pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
+        pool.join()
+    for v in variants:
+        _latency(run_dir(out, v, seeds[0]), v, t_a, retime)
 
 
 def _record_eval(path: Path, ev: Path, res: dict, command: str, fresh: bool) -> None:
