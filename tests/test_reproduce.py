@@ -45,6 +45,22 @@ def test_reproduce_runs_every_stage(tiny_repro):
 
 
 @pytest.mark.slow
+def test_report_states_the_runs_own_counts(tiny_repro, tmp_path):
+    """RESULTS.md's note on the quick preset takes its episode counts from the run, not from text."""
+    import shutil
+
+    from trivla_min.experiments import reproduce
+
+    run = tmp_path / "copy"
+    shutil.copytree(tiny_repro, run, symlinks=True)
+    summary = json.loads((run / "summary.json").read_text())
+    reproduce.stage_report(reproduce.ReproPreset.preset("quick"), run, 1, summary)
+    text = " ".join((run / "RESULTS.md").read_text().split())
+    assert "trains every system for a few minutes on 2 tasks" in text
+    assert "(1 held-out episodes and 3 demonstrations per task: wide intervals)" in text
+
+
+@pytest.mark.slow
 def test_ablation_rejects_other_settings_and_bad_variants(tiny_repro, capsys):
     from trivla_min.experiments.ablation import main
 

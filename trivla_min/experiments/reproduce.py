@@ -1,6 +1,6 @@
 """``trivla-min reproduce``: the README's main job, a small end-to-end reproduction.
 
-    trivla-min reproduce --preset quick      # 3 MetaWorld tasks; under 20 minutes on a 2-core CPU
+    trivla-min reproduce --preset quick      # 3 MetaWorld tasks; aims at <= 10 min on a 2-core CPU
     trivla-min reproduce --preset cpu        # the MT10 protocol (30 demos/task, 20 episodes/task)
 
 Stages, in order (each one train-or-load / resume, so an interrupted run continues where it
@@ -14,7 +14,9 @@ stopped, and a finished one only redraws the report):
     video_figure   the paper's Figure "vp" (one step vs full denoising) -> RUN/figures/video_one_step.png
     ablation       System 1 three times (policy only, + System 3, + Systems 2 and 3), same data,
                    seed and budget; closed-loop evaluation on held-out variations; latency on one
-                   thread -> RUN/ablation/table4.md (``trivla-min ablation``)
+                   thread -> RUN/ablation/table4.md (``trivla-min ablation``); with --workers 2
+                   the trainings and every evaluation episode share one pool of 2 processes
+                   (the same numbers as --workers 1, one after another)
     report         RUN/RESULTS.md: every number above with its stage time, and the figures
 
 ``RUN/summary.json`` records each stage's result and wall time, and the machine.
@@ -39,7 +41,7 @@ from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, default
 from trivla_min.experiments.ablation import eval_dir, run_dir, spec_seeds
 from trivla_min.experiments.ablation import run as run_ablation
 from trivla_min.sim.tasks import SUITES, resolve_tasks
-from trivla_min.system2.train import load_vlm, train_or_load_vlm
+from trivla_min.system2.train import train_or_load_vlm
 from trivla_min.system3.train import (
     VideoData,
     VideoTrainConfig,
@@ -132,9 +134,8 @@ def _shipped(path: Path) -> bool:
 
 def stage_vlm(p: ReproPreset, run: Path, workers: int) -> dict:
     src = system_dir(p, run, "vlm")
-    if _shipped(src):  # hashes checked; nothing to train
-        _, _, extra = load_vlm(src)
-        m = extra.get("heldout") or {}
+    if _shipped(src):  # hashes checked; nothing to train, nothing to build here (the policies load it)
+        m = read_json(src / "model.json", what="System 2 checkpoint").get("extra", {}).get("heldout") or {}
         print(f"System 2: the shipped corpus-pretrained {src} (TRIVLA_RETRAIN_SYSTEMS=1 trains one here)")
         return {"run": str(src), "pretrained": True, "retrieval_top1": m.get("top1"),
                 "chance_top1": m.get("chance_top1"), "candidates": m.get("candidates")}  # fmt: skip
@@ -153,8 +154,7 @@ def _video_config(p: ReproPreset):
 
 def stage_video(p: ReproPreset, run: Path, workers: int) -> dict:
     src = system_dir(p, run, "video")
-    if _shipped(src):
-        load_video_model(src)  # its files checked against the manifest
+    if _shipped(src):  # its files checked against the manifest (the policies and the figure load it)
         t = training_config(src)
         print(f"System 3: the shipped corpus-pretrained {src} (TRIVLA_RETRAIN_SYSTEMS=1 trains one here)")
         return {"run": str(src), "pretrained": True, "ae_steps": t.ae_steps, "unet_steps": t.unet_steps}
@@ -247,9 +247,14 @@ def stage_report(p: ReproPreset, run: Path, workers: int, summary: dict | None =
               "## Figures", "", "- `figures/contact_sheet.png`: the demonstrations",
               "- `figures/video_one_step.png`: System 3, one step vs full denoising (the paper's Figure \"vp\")",
               "- `figures/policy_eval.png`: success per task of each variant trained", ""]  # fmt: skip
-    if p.name == "quick":
-        lines += ["The quick preset trains every system for a few minutes on three tasks: it shows the whole",
-                  "pipeline working and gives real but small-sample numbers (5 episodes per task: wide intervals).",
+    if p.name == "quick":  # the settings of this run, not typed: the preset's numbers change
+        shipped = st.get("video", {}).get("pretrained") and st.get("vlm", {}).get("pretrained")
+        what = "System 1 (System 2 and 3 are the shipped ones)" if shipped else "every system"
+        n_tasks = len(spec["tasks"])
+        demos = st["inspect"]["episodes"] // n_tasks if "inspect" in st else p.episodes_per_task
+        lines += [f"The quick preset trains {what} for a few minutes on {n_tasks} tasks: it shows the whole "
+                  f"pipeline working and gives real but small-sample numbers ({spec['episodes_per_task']} held-out "
+                  f"episodes and {demos} demonstrations per task: wide intervals).",
                   "docs/RESULTS.md holds the MT10 protocol's numbers.", ""]  # fmt: skip
     atomic_write_bytes(run / "RESULTS.md", "\n".join(lines).encode())
     print(f"wrote {run / 'RESULTS.md'}")
