@@ -144,6 +144,24 @@ def test_views_are_rendered_only_where_the_policy_replans(tiny_ckpt):
     assert lazy["actions_sha256"] == full["actions_sha256"]
 
 
+def test_an_episode_does_not_depend_on_what_its_env_ran_before(tiny_ckpt):
+    """Pool workers keep one env per task and get its episodes in any order: an episode run after
+    others, in reverse order, is the episode run in a fresh env (the same actions)."""
+    from pathlib import Path
+
+    from trivla_min.sim.env import MetaWorldEnv
+
+    policy = ev._load_policy(str(Path(tiny_ckpt).resolve()), 3)
+    plans = ev.plan_episodes("drawer-open", 3, seed=1)
+    fresh = []
+    for plan in plans:
+        with MetaWorldEnv("drawer-open", image_size=policy.config.image_size, max_steps=12) as env:
+            fresh.append(ev.run_episode(env, policy, plan, 12)["actions_sha256"])
+    with MetaWorldEnv("drawer-open", image_size=policy.config.image_size, max_steps=12) as env:
+        kept = [ev.run_episode(env, policy, plan, 12)["actions_sha256"] for plan in reversed(plans)]
+    assert kept[::-1] == fresh and len(set(fresh)) == 3
+
+
 def test_a_killed_evaluation_resumes_the_tasks_it_had_not_finished(tiny_ckpt, tmp_path, capsys, monkeypatch):
     tasks, resume = ["reach", "button-press-topdown"], tmp_path / "tasks"
     full, eps_full, _ = ev.evaluate(tiny_ckpt, tasks, 2, seed=3, max_steps=8, workers=1, resume=resume)

@@ -216,18 +216,22 @@ def _worker(job: dict) -> dict:
             "seconds": sum(r["seconds"] for r in records)}  # fmt: skip
 
 
-_ENV = {}
+_ENV = {}  # this worker's envs, most recently used last
+KEPT_ENVS = 10  # an MT10 evaluation's tasks; each env holds its model, data and a small renderer
 
 
 def _kept_env(job: dict, image_size: int) -> MetaWorldEnv:
-    """This worker's env of the job's task (made once: making one costs seconds, a reset does not)."""
+    """This worker's env of the job's task, made once and kept (making one costs about a second, a
+    reset does not, and an episode's simulation does not depend on what the env ran before: every
+    reset restores the scene): several evaluations whose episodes share a pool switch tasks often."""
     key = (job["task"], image_size, job["max_steps"])
-    if key not in _ENV:
-        for env in _ENV.values():
-            env.close()
-        _ENV.clear()
-        _ENV[key] = MetaWorldEnv(job["task"], image_size=image_size, max_steps=job["max_steps"])
-    return _ENV[key]
+    env = _ENV.pop(key, None)
+    if env is None:
+        while len(_ENV) >= KEPT_ENVS:  # the least recently used goes
+            _ENV.pop(next(iter(_ENV))).close()
+        env = MetaWorldEnv(job["task"], image_size=image_size, max_steps=job["max_steps"])
+    _ENV[key] = env
+    return env
 
 
 def _progress(job: dict, e: dict) -> None:
