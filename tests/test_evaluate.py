@@ -61,7 +61,9 @@ def tiny_ckpt(tiny_dataset, tmp_path_factory):
     return out
 
 
-def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
+def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capfd):
+    """Two workers run one job per episode (each printing a line when it ends): the episodes are
+    those of one process, action for action, in task and episode order."""
     phr = tmp_path / "phr.json"
     phr.write_text(json.dumps({"reach": ["move the gripper to the goal", "reach the target"]}))
     out = tmp_path / "eval"
@@ -80,7 +82,13 @@ def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
     for part in ("image_encoder", "instruction", "head", "chunk"):
         assert res["latency_ms"][part]["p50_ms"] > 0
     assert "success" in (out / "results.md").read_text()
-    assert "mean over tasks" in capsys.readouterr().out
+    printed = capfd.readouterr().out
+    assert "mean over tasks" in printed
+    assert all(f"{t} episode {i}/2: " in printed for t in ("reach", "button-press-topdown") for i in (1, 2))
+    _, one, _ = ev.evaluate(tiny_ckpt, ["reach", "button-press-topdown"], 2, seed=0, max_steps=12, workers=1,
+                            n_action_steps=5, instructions=json.loads(phr.read_text()))  # fmt: skip
+    assert [{k: v for k, v in e.items() if k != "seconds"} for e in eps] == \
+        [{k: v for k, v in json.loads(json.dumps(e)).items() if k != "seconds"} for e in one]  # fmt: skip
 
 
 def test_validation_scenes_are_the_training_variations_no_demonstration_used(tiny_dataset, tiny_ckpt, tmp_path):
@@ -111,6 +119,47 @@ def test_eval_is_deterministic_in_process(tiny_ckpt):
     b, eps_b, _ = ev.evaluate(tiny_ckpt, ["reach"], 1, seed=4, max_steps=8, workers=1)
     strip = [{k: v for k, v in e.items() if k != "seconds"} for e in eps_a]
     assert strip == [{k: v for k, v in e.items() if k != "seconds"} for e in eps_b]
+
+
+def test_views_are_rendered_only_where_the_policy_replans(tiny_ckpt):
+    """run_episode renders the two views only for the steps after which the policy re-plans (the
+    others' are never looked at); the actions are those of an episode with every frame rendered."""
+    from pathlib import Path
+
+    from trivla_min.sim.env import MetaWorldEnv
+
+    policy = ev._load_policy(str(Path(tiny_ckpt).resolve()), 3)
+    plan = ev.plan_episodes("reach", 1, seed=2)[0]
+    env = MetaWorldEnv("reach", image_size=policy.config.image_size, max_steps=13)
+    real, asked = env.step, []
+    try:
+        env.step = lambda a, render=True: asked.append(render) or real(a, render)
+        lazy = ev.run_episode(env, policy, plan, 13)
+        env.step = lambda a, render=True: real(a, True)
+        full = ev.run_episode(env, policy, plan, 13)
+    finally:
+        env.close()
+    assert asked == [t % 3 == 2 for t in range(13)]  # a chunk of 3 actions, then the views for the next
+    assert lazy["steps"] == full["steps"] == 13 and lazy["chunks"] == full["chunks"] == 5
+    assert lazy["actions_sha256"] == full["actions_sha256"]
+
+
+def test_an_episode_does_not_depend_on_what_its_env_ran_before(tiny_ckpt):
+    """Pool workers keep one env per task and get its episodes in any order: an episode run after
+    others, in reverse order, is the episode run in a fresh env (the same actions)."""
+    from pathlib import Path
+
+    from trivla_min.sim.env import MetaWorldEnv
+
+    policy = ev._load_policy(str(Path(tiny_ckpt).resolve()), 3)
+    plans = ev.plan_episodes("drawer-open", 3, seed=1)
+    fresh = []
+    for plan in plans:
+        with MetaWorldEnv("drawer-open", image_size=policy.config.image_size, max_steps=12) as env:
+            fresh.append(ev.run_episode(env, policy, plan, 12)["actions_sha256"])
+    with MetaWorldEnv("drawer-open", image_size=policy.config.image_size, max_steps=12) as env:
+        kept = [ev.run_episode(env, policy, plan, 12)["actions_sha256"] for plan in reversed(plans)]
+    assert kept[::-1] == fresh and len(set(fresh)) == 3
 
 
 def test_a_killed_evaluation_resumes_the_tasks_it_had_not_finished(tiny_ckpt, tmp_path, capsys, monkeypatch):
