@@ -444,4 +444,3 @@ class TriVLAPolicy(nn.Module):
         if self.config.action_history:
             self._history.append(self.action_norm.normalize(action).astype(np.float32))
         return action
-
