@@ -173,17 +173,20 @@ def test_train_vlm_resume_is_exact_in_one_process(tiny_dataset, tmp_path):
     """A partial checkpoint keeps the batch and shift streams: a stopped one-process run resumes
     to the weights of an uninterrupted one. A partial written before that (no streams) cannot
     resume exactly, so it is refused with a clear error rather than reseeded."""
-    from trivla_min.core.utils import read_json
+    from trivla_min.core.utils import read_json, read_jsonl
     from trivla_min.system2.train import _state, train
 
-    full = _state(*train(tiny_dataset, _vlm_cfg(), tmp_path / "full")[:2])
-    assert train(tiny_dataset, _vlm_cfg(), tmp_path / "resumed", stop_at=4) is None
+    full = _state(*train(tiny_dataset, _vlm_cfg(), tmp_path / "full", log_every=1)[:2])
+    assert train(tiny_dataset, _vlm_cfg(), tmp_path / "resumed", stop_at=4, log_every=1) is None
     assert read_json(tmp_path / "resumed" / "partial.json")["extra"]["step"] == 3
-    resumed = _state(*train(tiny_dataset, _vlm_cfg(), tmp_path / "resumed")[:2])
+    resumed = _state(*train(tiny_dataset, _vlm_cfg(), tmp_path / "resumed", log_every=1)[:2])
     assert all(torch.equal(v, resumed[k]) for k, v in full.items())
+    logged = lambda run: [(r["step"], r.get("split")) for r in read_jsonl(tmp_path / run / "metrics.jsonl")]  # noqa: E731
+    assert logged("resumed") == logged("full")  # killed after step 4 (partial at 3): each step logged once
     assert train(tiny_dataset, _vlm_cfg(), tmp_path / "old", stop_at=4) is None
     meta = read_json(tmp_path / "old" / "partial.json")
-    del meta["extra"]["rng"]  # as written before the streams were saved
+    del meta["extra"]["rng"]  # as written before the streams were saved (and before the metadata's hash)
+    meta.pop("meta_sha256", None)
     (tmp_path / "old" / "partial.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="without its random streams"):
         train(tiny_dataset, _vlm_cfg(), tmp_path / "old")

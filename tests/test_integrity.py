@@ -25,7 +25,15 @@ import numpy as np
 import pytest
 
 from trivla_min import cli
-from trivla_min.core.utils import LOCK_NAME, DirLock, LockedError, atomic_write_json, check_finite, read_json
+from trivla_min.core.utils import (
+    LOCK_NAME,
+    DirLock,
+    LockedError,
+    atomic_write_json,
+    check_finite,
+    read_json,
+    read_jsonl,
+)
 from trivla_min.data import dataset as ds
 
 TASKS = "reach,button-press-topdown"
@@ -365,6 +373,81 @@ def verify_shipped(d, r, t):
     return ["checkpoints", "verify", "--root", f"{t}/ckpts"]
 
 
+# resumes and train-or-load prove the work on disk belongs to the command
+
+_OTHER: dict[str, Path] = {}
+
+
+def _other_seed_dataset() -> Path:
+    """The tiny dataset made again with --seed 1 (once per session): same path, other data."""
+    if "data" not in _OTHER:
+        import tempfile
+
+        from data_tools.make_demos import main
+
+        out = Path(tempfile.mkdtemp(prefix="other_seed_")) / "tiny"
+        assert (
+            main(["--tasks", TASKS, "--episodes-per-task", "2", "--out", str(out), "--workers", "1", "--seed", "1"])
+            == 0
+        )
+        _OTHER["data"] = out
+    return _OTHER["data"]
+
+
+def regenerated(partial: bool):
+    """TMP/data replaced by the dataset made with another seed (the run beside it trained on the
+    first); ``partial``: the run killed after its step-10 checkpoint (no model.*)."""
+
+    def damage(run: Path) -> None:
+        data = run.parent / "data"
+        shutil.rmtree(data)
+        shutil.copytree(_other_seed_dataset(), data, ignore=shutil.ignore_patterns(LOCK_NAME))
+        if partial:
+            for f in ("model.json", "model.safetensors"):
+                (run / f).unlink()
+
+    return damage
+
+
+def _each_step_once(data: Path, run: Path, original: Path) -> None:
+    steps = [r["step"] for r in read_jsonl(run / "metrics.jsonl")]
+    assert steps == sorted(set(steps)) and steps[-1] == 20, steps
+
+
+def export_cmd(d, r, t):
+    return ["export_lerobot", d, "--out", f"{t}/export", "--episodes-per-file", "3"]
+
+
+def exported_then(fn):
+    """A finished export of DATA at TMP/export (2 files), kept as TMP/export.orig, then ``fn``'s damage."""
+
+    def damage(data: Path) -> None:
+        from trivla_min.data import lerobot_format as lf
+
+        out = data.parent / "export"
+        lf.export(data, out, episodes_per_file=3, log=lambda *a: None)
+        shutil.copytree(out, data.parent / "export.orig")
+        fn(out)
+
+    return damage
+
+
+def _truncate_parquet(out: Path) -> None:
+    p = out / "data/chunk-000/file-001.parquet"
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+
+
+def _flip_video(out: Path) -> None:
+    p = out / "videos/observation.images.wrist/chunk-000/file-000.mp4"
+    at = p.stat().st_size // 2
+    _poke(p, at, bytes(x ^ 0xFF for x in p.read_bytes()[at : at + 16]))
+
+
+def _export_repaired(data: Path, run: Path, original: Path) -> None:
+    out, orig = data.parent / "export", data.parent / "export.orig"
+    assert _snapshot(out) == _snapshot(orig), "the repaired export differs from the undamaged one"
+
+
 @dataclass
 class Case:
     id: str
@@ -547,6 +630,20 @@ CASES = [
     Case("manifest-entry-removed-eval", "same, then `eval --ckpt` of that folder", "run", None,
          lambda d, r, t: [*evaluate(d, r, t)[:2], f"{t}/ckpts/policy", *evaluate(d, r, t)[3:]], 2,
          "does not list: ['policy']", extra={"setup": _shipped_tiny}),
+    # resumes and train-or-load prove the work on disk belongs to the command
+    Case("resume-other-data", "`train-policy` killed after its step-10 checkpoint, the dataset at the same path "
+         "regenerated with `--seed 1`, then the command rerun", "both", regenerated(partial=True), train, 2,
+         "holds a partial run trained on other data than --data"),
+    Case("load-other-data", "`train-policy --data OTHER --out FINISHED_RUN` (train-or-load, OTHER made with "
+         "`--seed 1`)", "both", regenerated(partial=False), train, 2,
+         "holds a finished policy trained on other data than --data"),
+    Case("resume-log-once", "`train-policy` killed after its step-10 checkpoint with `metrics.jsonl` logged to "
+         "step 20, then resumed", "partial", None, train, 0, "resuming", check=_each_step_once, kept=False),
+    Case("export-truncated", "a finished LeRobot export's second parquet truncated to half, then the command rerun",
+         "data", exported_then(_truncate_parquet), export_cmd, 0, "does not match its sha256", check=_export_repaired,
+         kept=False),
+    Case("export-video-bytes", "same, 16 bytes of a finished export's video flipped", "data",
+         exported_then(_flip_video), export_cmd, 0, "does not match its sha256", check=_export_repaired, kept=False),
 ]  # fmt: skip
 
 _RESULTS: dict[str, tuple[int, str, str]] = {}  # case id -> (exit code, line printed, command)
@@ -590,7 +687,10 @@ def _hold_lock(directory: Path, what: str) -> subprocess.Popen:
     return proc
 
 
-MODULES = {"view": "data_tools.view"}  # commands without a trivla-min subcommand: python -m MODULE
+MODULES = {
+    "view": "data_tools.view",
+    "export_lerobot": "data_tools.export_lerobot",
+}  # commands without a trivla-min subcommand: python -m MODULE
 
 
 def _run(argv: list[str]) -> int:

@@ -288,15 +288,19 @@ def test_resume_matches_uninterrupted(tiny_dataset, tmp_path):
     from trivla_min.system3.train import train_video
 
     cfg = _tiny_cfg()
-    ref = train_video(tiny_dataset, cfg, tmp_path / "a", verbose=False)
+    ref = train_video(tiny_dataset, cfg, tmp_path / "a", verbose=False, log_every=1)
     # killed after autoencoder step 4 (partial at 3), then after UNet step 5 (partial at UNet step 3)
-    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_at=4) is None
+    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_at=4, log_every=1) is None
     assert not (tmp_path / "b" / "model.json").exists()
-    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_at=11) is None
-    resumed = train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False)
+    assert train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, stop_at=11, log_every=1) is None
+    resumed = train_video(tiny_dataset, cfg, tmp_path / "b", verbose=False, log_every=1)
     for (k, v), (k2, v2) in zip(ref.state_dict().items(), resumed.state_dict().items()):
         assert k == k2
         torch.testing.assert_close(v, v2, msg=k)
+    from trivla_min.core.utils import read_jsonl
+
+    logged = lambda run: [(r["stage"], r.get("step")) for r in read_jsonl(run / "metrics.jsonl")]  # noqa: E731
+    assert logged(tmp_path / "b") == logged(tmp_path / "a")  # twice killed, each step logged once
 
 
 # --- the diffusers adapter ------------------------------------------------------------------------------------

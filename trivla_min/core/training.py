@@ -73,6 +73,48 @@ def config_differences(saved, current, prefix: str = "") -> list[str]:
     return [] if saved == current else [f"{prefix or 'config'}: {saved!r} there, {current!r} now"]
 
 
+def trim_log(path, keep: Callable[[dict], bool]) -> int:
+    """Rewrite the JSONL log ``path`` (atomically) with the rows ``keep`` accepts, before a resumed
+    run appends to it: a run killed after its last checkpoint logged steps that the resumed run
+    logs again, so each step is in the log once. A torn last line is dropped; returns the rows
+    removed. Call it before the log is opened for appending."""
+    from pathlib import Path
+
+    from trivla_min.core.utils import atomic_write_bytes, json_dumps, read_jsonl
+
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    rows = read_jsonl(path)
+    kept = [r for r in rows if isinstance(r, dict) and keep(r)]
+    text = "".join(json_dumps(r, sort_keys=True) + "\n" for r in kept)
+    if text.encode() != path.read_bytes():
+        atomic_write_bytes(path, text.encode())
+    return len(rows) - len(kept)
+
+
+class ResumedLog:
+    """The JSONL log a (possibly resumed) run appends to: before its first row it drops the rows
+    ``keep`` refuses (:func:`trim_log`), so a run that stops before logging leaves the file as it was."""
+
+    def __init__(self, path, keep: Callable[[dict], bool]):
+        from pathlib import Path
+
+        self.path, self.keep, self._log = Path(path), keep, None
+
+    def log(self, **row) -> None:
+        from trivla_min.core.utils import JsonlLogger
+
+        if self._log is None:
+            trim_log(self.path, self.keep)
+            self._log = JsonlLogger(self.path)
+        self._log.log(**row)
+
+    def close(self) -> None:
+        if self._log is not None:
+            self._log.close()
+
+
 def check_same_config(saved: dict, current: dict, where, what: str) -> None:
     """Raise ValueError naming the differences if ``where`` holds ``what`` made with another config."""
     diff = config_differences(saved, current)

@@ -46,7 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, read_json
+from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, read_json, sha256_file
 from trivla_min.data import dataset as ds
 from trivla_min.sim.embodiment import SUPPORTED_IMAGE_SIZES
 
@@ -425,7 +425,31 @@ def _write_unit(
         in_file += n
     _write_data_file(out / DATA_PATH.format(chunk_index=chunk, file_index=file), cols)
     video_info = _close_videos(writers, paths)
-    return {"unit": unit, "episodes": rows, "frames": start - first_frame, "video_info": video_info}
+    files = {rel: sha256_file(out / rel) for rel in _unit_files(unit)}  # checked whenever the export is rerun
+    return {"unit": unit, "episodes": rows, "frames": start - first_frame, "video_info": video_info, "files": files}
+
+
+def _unit_files(unit: int) -> list[str]:
+    """The files of data file ``unit``, relative to the export: its parquet and its two videos."""
+    chunk, file = _chunk_file(unit)
+    return [
+        DATA_PATH.format(chunk_index=chunk, file_index=file),
+        *(VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file) for key in CAMERA_KEYS.values()),
+    ]
+
+
+def _unit_damage(out: Path, unit: int, rec) -> str | None:
+    """Why the finished unit ``unit`` (its record ``rec``) cannot be trusted, or None: every file
+    must exist and match the sha256 its record holds (a record without them is redone)."""
+    files = rec.get("files") if isinstance(rec, dict) else None
+    if not isinstance(files, dict) or sorted(files) != sorted(_unit_files(unit)):
+        return "its record holds no checksums (written before they were recorded)"
+    for rel, digest in files.items():
+        if not (out / rel).is_file():
+            return f"{rel} is missing"
+        if sha256_file(out / rel) != digest:
+            return f"{rel} does not match its sha256 (truncated, damaged or replaced)"
+    return None
 
 
 def _start_export(out: Path, job: dict) -> None:
@@ -454,9 +478,14 @@ def _write_units(
     records = []
     for u, eps in enumerate(units):
         rec_path = out / EXPORT_DIR / f"unit-{u:05d}.json"
-        if rec_path.is_file():
-            records.append(read_json(rec_path, what="export unit record"))
-            continue
+        if rec_path.is_file():  # a finished unit is trusted only if every file still has its recorded sha256
+            rec = read_json(rec_path, what="export unit record")
+            why = _unit_damage(out, u, rec)
+            if why is None:
+                records.append(rec)
+                continue
+            log(f"  file {u + 1}/{len(units)}: {why}; writing it again")
+            rec_path.unlink()
         log(f"  file {u + 1}/{len(units)}: episodes {eps[0]}-{eps[-1]}")
         rec = _write_unit(out, u, data, eps, int(sum(lengths[: eps[0]])), task_index, codec, sim_dim)
         atomic_write_json(rec_path, rec)

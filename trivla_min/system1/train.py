@@ -46,12 +46,12 @@ import numpy as np
 import torch
 
 from trivla_min.core import distributed, training
+from trivla_min.core.checkpoints import dataset_fingerprint
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
 from trivla_min.core.outputs import check_output_dir, json_with
 from trivla_min.core.utils import (
     DirLock,
-    JsonlLogger,
     atomic_write_json,
     check_finite,
     config_to_dict,
@@ -371,7 +371,7 @@ def train(
     configs["threads"] = torch.get_num_threads()  # intra-op threads change the trained weights' last bits
     recorded = as_saved(source_info or {})
     if (out / "model.json").is_file():
-        _check_saved(out, "a finished policy", CHECKPOINT_KIND, "model", configs, recorded, source_info)
+        _check_saved(out, "a finished policy", CHECKPOINT_KIND, "model", configs, recorded, source_info, data)
         say(f"{out} holds a finished policy with this config: loading it, no training")
         policy = policy_from_checkpoint(out).to(dev)
         policy.config.n_action_steps = pcfg.n_action_steps  # inference-only: the caller's value
@@ -416,12 +416,33 @@ def _windows(dataset: DemoDataset, pcfg: PolicyConfig) -> DemoWindows:
     return DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False, history=pcfg.action_history))
 
 
-def _check_saved(out: Path, what: str, kind: str, name: str, configs: dict, recorded: dict, source_info) -> tuple:
-    """Refuse a run directory whose ``name`` checkpoint was made with another config or other
-    System 2/3 runs (naming what differs); returns the checkpoint's tensors."""
+def data_fingerprint(data: str | Path) -> str:
+    """The dataset's fingerprint (sha256 of its index.json, which lists every episode with its
+    arrays' sha256): recorded in every checkpoint of a run, checked on resume and train-or-load."""
+    index = Path(data) / "index.json"
+    if not index.is_file():
+        raise FileNotFoundError(f"--data {data}: no index.json there (not a complete dataset)")
+    return dataset_fingerprint(data)
+
+
+def _check_saved(out: Path, what: str, kind: str, name: str, configs: dict, recorded: dict, source_info,
+                 data) -> tuple:  # fmt: skip
+    """Refuse a run directory whose ``name`` checkpoint was made with another config, on other
+    data (the dataset's fingerprint) or with other System 2/3 runs (naming what differs); returns
+    the checkpoint's tensors."""
     tensors, saved_cfg, extra = load_checkpoint(out, kind, name=name)
     saved = _trained_fields({"policy": saved_cfg, "train": extra.get("train_config")})
     training.check_same_config(saved, _trained_fields(configs), out, what)
+    fingerprint, now = extra.get("data_fingerprint"), data_fingerprint(data)
+    if fingerprint is None:
+        print(f"warning: {out / (name + '.json')} records no dataset fingerprint (written before they were "
+              f"recorded): it cannot be checked that it was trained on {data}", file=sys.stderr)  # fmt: skip
+    elif fingerprint != now:
+        raise ValueError(
+            f"{out} holds {what} trained on other data than --data {data} (its index.json sha256 is {now[:12]}, "
+            f"the run's {fingerprint[:12]}, from {extra.get('data')}): the dataset was regenerated or is another "
+            "one; choose a new --out, or give the dataset it was trained on"
+        )
     if source_info is not None and extra.get("sources", {}) != recorded:
         raise ValueError(f"{out} holds {what} trained on other System 2/3 runs ({extra.get('sources')}); "
                          "choose a new --out")  # fmt: skip
@@ -448,13 +469,14 @@ class _PolicyRun:
         self.n_params = sum(p.numel() for p in self.params)
         self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.start, self.elapsed = 0, 0.0
+        self.fingerprint = data_fingerprint(configs["data"])  # what this run is trained on, in every checkpoint
 
     def resume(self, source_info) -> None:
         """Continue from a partial checkpoint (raw and EMA weights, AdamW moments, step, time)."""
         if not (self.out / "train_state.json").is_file():
             return
         tensors, extra = _check_saved(self.out, "a partial run", STATE_KIND, "train_state", self.configs,
-                                      self.recorded, source_info)  # fmt: skip
+                                      self.recorded, source_info, self.configs["data"])  # fmt: skip
         self.policy.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("raw.")})
         self.start, self.elapsed = int(extra["step"]), float(extra["seconds"])
         self.ema.load_state_dict({k[4:]: v.to(self.dev) for k, v in tensors.items() if k.startswith("ema.")},
@@ -469,7 +491,8 @@ class _PolicyRun:
             tensors.update(training.optimizer_tensors(self.opt))
             save_checkpoint(self.out, tensors, self.pcfg, STATE_KIND, name="train_state",
                             extra={"train_config": self.configs["train"], "step": step, "seconds": self.elapsed,
-                                   "sources": self.recorded, "processes": self.world.size})  # fmt: skip
+                                   "sources": self.recorded, "processes": self.world.size,
+                                   "data": self.configs["data"], "data_fingerprint": self.fingerprint})  # fmt: skip
         self.world.barrier()
 
     def batch(self, step: int) -> dict:
@@ -511,7 +534,9 @@ class _PolicyRun:
         """Train from the start (or resume) step; False if ``stop_at`` stopped it first."""
         self.policy.train()
         self.model = distributed.wrap_ddp(self.policy, self.dev, self.world)
-        log = JsonlLogger(self.out / "metrics.jsonl") if self.world.is_main else None
+        start = self.start  # rows past the checkpoint resumed from are logged again: each step once
+        keep = lambda r: int(r.get("step") or 0) <= start  # noqa: E731
+        log = training.ResumedLog(self.out / "metrics.jsonl", keep) if self.world.is_main else None
         live = training.live_bar(self.world.is_main and not quiet)
 
         def on_log(done: int, rows_: list[dict], rate: float) -> None:
@@ -542,7 +567,7 @@ class _PolicyRun:
         extra = {"normalization": norm, "train_config": c["train"], "data": c["data"], "steps": self.cfg.steps,
                  "train_seconds": self.elapsed, "weights": "ema", "windows": len(self.windows), "episodes": episodes,
                  "params": self.n_params, "sources": self.recorded, "processes": self.world.size,
-                 "threads": c["threads"]}  # fmt: skip
+                 "threads": c["threads"], "data_fingerprint": self.fingerprint}  # fmt: skip
         if self.world.is_main:
             save_checkpoint(self.out, final.state_dict(), self.pcfg, CHECKPOINT_KIND, extra=extra)
         self.world.barrier()

@@ -45,7 +45,6 @@ from trivla_min.core.distributed import add_runtime_args, autocast, init, resolv
 from trivla_min.core.images import random_shift
 from trivla_min.core.utils import (
     DirLock,
-    JsonlLogger,
     atomic_write_json,
     check_finite,
     config_to_dict,
@@ -468,7 +467,9 @@ class _VLMRun:
         perm = np.random.default_rng(cfg.seed).permutation(len(self.held_f))
         self.eval_sub = self.held_f.subset(perm[: cfg.eval_frames])
         self.vlm.train()
-        self.logger = JsonlLogger(self.out_dir / "metrics.jsonl") if self.world.is_main else None
+        start = self.start  # rows past the checkpoint resumed from are logged again: each step once
+        keep = lambda r: int(r.get("step") or 0) <= start  # noqa: E731
+        self.logger = training.ResumedLog(self.out_dir / "metrics.jsonl", keep) if self.world.is_main else None
         self.t0 = time.perf_counter()
 
     def step(self, step: int) -> dict:

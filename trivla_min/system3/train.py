@@ -51,7 +51,6 @@ from trivla_min.core.distributed import add_runtime_args, autocast, init, resolv
 from trivla_min.core.images import to_uint8
 from trivla_min.core.utils import (
     DirLock,
-    JsonlLogger,
     atomic_write_bytes,
     atomic_write_json,
     check_finite,
@@ -344,7 +343,7 @@ class _VideoRun:
         self.model = VideoModel(cfg.model).to(dev)
         self.ae_opt = torch.optim.AdamW(self.model.autoencoder.parameters(), lr=cfg.ae_lr, weight_decay=0.0)
         self.un_opt = torch.optim.AdamW(self.model.unet.parameters(), lr=cfg.unet_lr, weight_decay=0.01)
-        self.logger = JsonlLogger(out / "metrics.jsonl") if world.is_main else None
+        self.logger = training.ResumedLog(out / "metrics.jsonl", lambda r: True) if world.is_main else None
         self.t_start = time.perf_counter()
 
     def resume(self) -> tuple[str, int]:
@@ -358,6 +357,10 @@ class _VideoRun:
             stage, step = extra["stage"], extra["step"]
             training.load_optimizer_tensors(self.ae_opt if stage == "autoencoder" else self.un_opt, state)
             self.say(f"resuming {self.out}: stage {stage}, step {step}")
+        if self.logger is not None:  # rows past the checkpoint resumed from are logged again: each step once
+            order = {"autoencoder": 0, "unet": 1}
+            self.logger = training.ResumedLog(self.out / "metrics.jsonl", lambda r: r.get("stage") in order and (
+                order[r["stage"]], int(r.get("step", 0)) + 1) <= (order[stage], step))  # fmt: skip
         self.world.barrier()  # every rank has read the run directory before rank 0 writes to it
         return stage, step
 
