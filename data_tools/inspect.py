@@ -101,8 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-checksums", action="store_true", help="skip sha256 verification (faster)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     args = p.parse_args(argv)
+    try:  # TRIVLA_VERIFY=full upgrades --no-checksums as it does every reader; a bad value is bad input
+        mode = ds.default_verify_mode() if args.no_checksums else "full"
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     try:
-        s = summarize(args.root, checksums=not args.no_checksums)
+        s = summarize(args.root, checksums=mode == "full")
     except (ds.DatasetError, OSError, ValueError, KeyError) as e:
         print(f"error: {' '.join(str(e.args[0] if isinstance(e, KeyError) and e.args else e).split())}",
               file=sys.stderr)  # fmt: skip

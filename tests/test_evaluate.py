@@ -72,6 +72,7 @@ def test_eval_end_to_end_two_workers(tiny_ckpt, tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())
     assert set(res["per_task"]) == {"reach", "button-press-topdown"}
     assert res["overall"]["episodes"] == 4
+    assert res["meta"]["instructions"] == f"{phr} (canonical for ['button-press-topdown'])"  # what ran, per task
     eps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     reach = [e for e in eps if e["task"] == "reach"]
     assert [e["instruction"] for e in reach] == ["move the gripper to the goal", "reach the target"]

@@ -448,6 +448,62 @@ def _export_repaired(data: Path, run: Path, original: Path) -> None:
     assert _snapshot(out) == _snapshot(orig), "the repaired export differs from the undamaged one"
 
 
+# the small ones
+
+
+def symlinked_npy(data: Path) -> None:
+    p = _ep(data) / "wrist.npy"
+    copy = data.parent / "elsewhere-wrist.npy"
+    shutil.copy(p, copy)  # a readable, intact copy outside the dataset
+    p.unlink()
+    p.symlink_to(copy)
+
+
+def duplicate_key(data: Path) -> None:
+    p = data / "dataset.json"
+    text = p.read_text().strip()
+    assert text.endswith("}")
+    p.write_text(text[:-1].rstrip() + ', "episodes_per_task": 1}')  # the key twice, the last one wins in json.loads
+
+
+def empty_instruction(data: Path) -> None:
+    ep = _ep(data, "reach", 0) / "episode.json"
+    meta = json.loads(ep.read_text())
+    meta["instruction"] = ""
+    ep.write_text(json.dumps(meta))
+    ix = json.loads((data / "index.json").read_text())
+    for e in ix["episodes"]:
+        if e["task"] == "reach" and e["slot"] == 0:
+            e["instruction"] = ""
+    (data / "index.json").write_text(json.dumps(ix))
+
+
+def _eval_dir(where: Path, max_steps: int) -> None:
+    where.mkdir()
+    meta = {"ckpt": "RUN", "max_steps": max_steps, "train_seed": 0, "instructions": "canonical"}
+    (where / "results.json").write_text(json.dumps({"meta": meta, "overall": 0.5, "per_task": {"reach": 0.5}}))
+    rows = [{"task": "reach", "variation": 40 + i, "success": bool(i % 2)} for i in range(4)]
+    (where / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def _two_budgets(tmp: Path) -> None:
+    _eval_dir(tmp / "eval_a", 150)
+    _eval_dir(tmp / "eval_b", 500)
+
+
+def imported_then_flipped(data: Path) -> None:
+    """DATA exported to LeRobot and imported back as TMP/imported, then 16 bytes of one image flipped."""
+    from trivla_min.data import lerobot_format as lf
+
+    lf.export(data, data.parent / "lerobot", episodes_per_file=3, log=lambda *a: None)
+    lf.import_dataset(data.parent / "lerobot", data.parent / "imported", log=lambda *a: None)
+    flip("static")(data.parent / "imported")
+
+
+def full_verify(monkeypatch) -> None:
+    monkeypatch.setenv("TRIVLA_VERIFY", "full")
+
+
 @dataclass
 class Case:
     id: str
@@ -644,6 +700,27 @@ CASES = [
          kept=False),
     Case("export-video-bytes", "same, 16 bytes of a finished export's video flipped", "data",
          exported_then(_flip_video), export_cmd, 0, "does not match its sha256", check=_export_repaired, kept=False),
+    # the small ones
+    Case("npy-symlink", "one `wrist.npy` replaced by a symbolic link to an intact copy outside the dataset", "data",
+         symlinked_npy, train, 2, "is a symbolic link to"),
+    Case("dataset-duplicate-key", "`dataset.json` holds `episodes_per_task` twice", "data", duplicate_key, train, 2,
+         "holds the key 'episodes_per_task' twice"),
+    Case("empty-instruction", "an episode's instruction emptied (`episode.json` and `index.json` alike)", "data",
+         empty_instruction, train, 2, "'instruction' is empty"),
+    Case("eval-instructions-empty", "`eval --instructions` file holding `{}`", "run", None, instructions_file({}), 2,
+         "gives no task an instruction", patch=no_evaluation),
+    Case("compare-budgets", "`compare` of two evaluations run with `--max-steps 150` and `500`", "none", None,
+         lambda d, r, t: ["compare", f"{t}/eval_a", "--vs", f"{t}/eval_b"], 2, "different step budgets",
+         extra={"setup": _two_budgets}),
+    Case("inspect-verify-env", "16 bytes changed inside `static.npy`, `inspect --no-checksums` with "
+         "`TRIVLA_VERIFY=full`", "data", flip("static"), inspect_fast, 1, "static.npy does not match its sha256",
+         patch=full_verify),
+    Case("imported-damaged", "16 bytes changed inside `static.npy` of a dataset imported from LeRobot "
+         "(`import_lerobot`)", "data", imported_then_flipped, lambda d, r, t: train(f"{t}/imported", r, t), 2,
+         "rerun the import_lerobot command"),
+    Case("lock-export", "a second `export_lerobot` into the same `--out` while one runs", "data", None, export_cmd, 2,
+         "is in use by another export_lerobot (pid", holder="export_lerobot",
+         extra={"lock_at": "export/.trivla_export"}),
 ]  # fmt: skip
 
 _RESULTS: dict[str, tuple[int, str, str]] = {}  # case id -> (exit code, line printed, command)
@@ -733,7 +810,10 @@ def test_fault(case: Case, tiny_dataset, tiny_run, tmp_path, capsys, monkeypatch
     if case.patch is not None:
         case.patch(monkeypatch)
     before = {"data": _snapshot(data), "run": _snapshot(run), "tmp": sorted(p.name for p in tmp_path.iterdir())}
-    holder = _hold_lock(data if case.holder == "make_demos" else run, case.holder) if case.holder else None
+    locked = (
+        tmp_path / case.extra["lock_at"] if "lock_at" in case.extra else data if case.holder == "make_demos" else run
+    )
+    holder = _hold_lock(locked, case.holder) if case.holder else None
     capsys.readouterr()
     argv = case.command(str(data), str(run), str(tmp_path))
     try:
@@ -830,6 +910,15 @@ def test_task_names_normalise_the_same_everywhere(tiny_dataset, tmp_path):
     f.write_text(json.dumps({"reach": ["a"], "reach-v3": ["b"]}))
     with pytest.raises(ValueError, match="listed twice"):
         _load_instructions(f, ["reach"])
+
+
+def test_instructions_recorded_as_run():
+    """A file covering some of the tasks is recorded with the tasks it left canonical."""
+    from trivla_min.experiments.evaluate import instructions_used
+
+    assert instructions_used(None, None, ["reach"]) == "canonical"
+    assert instructions_used(Path("p.json"), {"reach": ["a"]}, ["reach"]) == "p.json"
+    assert instructions_used(Path("p.json"), {"reach": ["a"]}, ["reach", "push"]) == "p.json (canonical for ['push'])"
 
 
 def test_files_follow_the_umask(tmp_path):

@@ -209,6 +209,12 @@ def test_export_resumes_and_refuses_other_settings(exported, tiny, tmp_path):
         assert (out / rel).read_bytes() == (exported / rel).read_bytes(), rel
     with pytest.raises(SystemExit, match="other settings"):
         lf.export(tiny, out, codec="h264", episodes_per_file=3, log=lambda *a: None)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(SystemExit, match="not an export of ours"):
+        lf.export(tiny, foreign, episodes_per_file=3, log=lambda *a: None)
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]  # refused before the export's lock is written
 
 
 def test_lossy_codecs_stay_close(tiny, tmp_path):

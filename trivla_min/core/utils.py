@@ -99,7 +99,10 @@ def read_json(path: str | os.PathLike, what: str = "file") -> Any:
         raise ValueError(f"{what} {path} is {size} bytes, more than the {MAX_JSON_BYTES} a JSON file of ours may "
                          "hold; it is not one")  # fmt: skip
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as e:
+        raise ValueError(f"{what} {path} holds the key {e.args[0]!r} twice in one object (which value is meant is "
+                         "ambiguous); remove one") from None  # fmt: skip
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{what} {path} is not valid JSON ({e}); it may be truncated or corrupt") from e
     except RecursionError:
@@ -107,6 +110,18 @@ def read_json(path: str | os.PathLike, what: str = "file") -> Any:
 
 
 MAX_JSON_BYTES = 256 * 2**20  # the largest index.json here is a few MB
+
+
+class _DuplicateKey(Exception):
+    """A JSON object with a key twice (json.loads keeps the last one silently)."""
+
+
+def _unique_keys(pairs: list) -> dict:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        raise _DuplicateKey(next(k for k, _ in pairs if k in seen or seen.add(k)))
+    return out
 
 
 def read_json_object(path: str | os.PathLike, what: str = "file", required: dict | None = None) -> dict:

@@ -296,6 +296,8 @@ def read_episode_meta(d: Path) -> dict:
         raise DatasetError(f"episode record {d / 'episode.json'}: no sha256 for {missing}")
     if meta["length"] < 1:
         raise DatasetError(f"episode record {d / 'episode.json'}: length {meta['length']} is not positive")
+    if not meta["instruction"].strip():
+        raise DatasetError(f"episode record {d / 'episode.json'}: 'instruction' is empty; every episode needs one")
     return meta
 
 
@@ -312,6 +314,9 @@ def _check_episode_files(d: Path, meta: dict, spec: dict, checksums) -> dict[str
         p = d / f"{name}.npy"
         if not p.is_file():
             raise DatasetError(f"episode {d}: {name}.npy is missing")
+        if p.is_symlink() and d.resolve() not in p.resolve().parents:  # as a symlinked episode directory is
+            raise DatasetError(f"episode {d}: {name}.npy is a symbolic link to {p.resolve()}, outside the episode; "
+                               "refusing to read it (copy the file in instead)")  # fmt: skip
         try:
             a = np.load(p, mmap_mode="r")
         except Exception as e:
@@ -328,7 +333,7 @@ def _check_episode_files(d: Path, meta: dict, spec: dict, checksums) -> dict[str
         if a.offset + a.nbytes != size:
             raise DatasetError(f"episode {d}: {name}.npy is {size} bytes, its header says {a.offset + a.nbytes}")
         if name in hash_names and file_sha256(p) != meta["sha256"][name]:
-            raise DatasetError(corrupt_message(d, name))
+            raise DatasetError(corrupt_message(d, name, spec))
         maps[name] = a
     return maps
 
@@ -349,7 +354,14 @@ def check_episode(root: Path, task: str, slot: int, spec: dict, checksums=True) 
     return meta, maps
 
 
-def corrupt_message(d: Path, name: str) -> str:
+def corrupt_message(d: Path, name: str, spec: dict | None = None) -> str:
+    """A damaged array: what to delete and which command makes it again (make_demos, or
+    import_lerobot for a dataset imported from LeRobot, whose dataset.json names its source)."""
+    source = (spec or {}).get("lerobot_source")
+    if isinstance(source, dict):
+        src = source.get("path", "its LeRobot source")
+        return (f"episode {d}: {name}.npy does not match its sha256: the file is corrupt; delete {d} and rerun the "
+                f"import_lerobot command that imported the dataset (from {src}) to import it again")  # fmt: skip
     return (
         f"episode {d}: {name}.npy does not match its sha256: the file is corrupt; delete {d} and rerun the "
         "make_demos command that made the dataset to regenerate it"
@@ -560,7 +572,7 @@ class DemoDataset:
             d = self.root / self.episodes[episode]["path"]
             p = d / f"{name}.npy"
             if file_sha256(p) != self._sha256[episode][name]:
-                raise DatasetError(corrupt_message(d, name))
+                raise DatasetError(corrupt_message(d, name, self.spec))
             self._cache[key] = np.load(p, mmap_mode="r")
         return self._cache[key]
 

@@ -46,7 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, read_json, sha256_file
+from trivla_min.core.utils import DirLock, atomic_write_bytes, atomic_write_json, read_json, sha256_file
 from trivla_min.data import dataset as ds
 from trivla_min.sim.embodiment import SUPPORTED_IMAGE_SIZES
 
@@ -462,7 +462,7 @@ def _start_export(out: Path, job: dict) -> None:
             raise SystemExit(
                 f"error: {out} was exported with other settings or from other data ({diff}); use a new --out"
             )
-    elif out.exists() and any(out.iterdir()):
+    elif out.exists() and any(p.name != EXPORT_DIR for p in out.iterdir()):  # EXPORT_DIR: our lock, taken first
         raise SystemExit(f"error: {out} exists, is not empty and is not an export of ours; choose another --out")
     else:
         atomic_write_json(rec_dir / "job.json", job)
@@ -555,6 +555,9 @@ def export(
         "episodes_per_file": episodes_per_file,
         "fps": FPS,
     }
+    if out.is_dir() and not (out / EXPORT_DIR).is_dir() and any(out.iterdir()):  # before the lock writes there
+        raise SystemExit(f"error: {out} exists, is not empty and is not an export of ours; choose another --out")
+    lock = DirLock(out / EXPORT_DIR, "export_lerobot")  # one export per folder, before anything is written
     _start_export(out, job)
     tasks = list(dict.fromkeys(e["instruction"] for e in data.episodes))
     task_index = {t: i for i, t in enumerate(tasks)}
@@ -578,6 +581,7 @@ def export(
     }
     atomic_write_json(out / OURS_PATH, ours)
     atomic_write_json(out / "meta/info.json", info)  # last: the export is complete
+    del lock
     return info
 
 

@@ -442,7 +442,20 @@ def _load_instructions(path: Path, tasks: list[str]) -> dict:
     unknown = sorted(set(out) - set(tasks))
     if unknown:
         raise ValueError(f"{path}: tasks {unknown} are not being evaluated (tasks: {tasks})")
+    if not out:  # else the canonical instructions would run under the file's name
+        raise ValueError(
+            f"{path} gives no task an instruction (an empty object): list {{task: [phrasing, ...]}} for the tasks "
+            f"evaluated ({tasks}), or leave --instructions out for the canonical ones"
+        )
     return out
+
+
+def instructions_used(path: Path | None, table: dict | None, tasks: list[str]) -> str:
+    """What the record says ran: "canonical", the file, or the file and the tasks it left canonical."""
+    if path is None:
+        return "canonical"
+    rest = [t for t in tasks if t not in (table or {})]
+    return str(path) + (f" (canonical for {rest})" if rest else "")
 
 
 def _viewers():
@@ -594,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     wall = time.perf_counter() - t0
 
-    _write(args, argv, out, tasks, summary, episodes, wall, scenes)
+    _write(args, argv, out, tasks, summary, episodes, wall, scenes, instructions)
     if recorders is not None and log is not None:
         record_rrd, export_html = recorders
         if args.record_rrd:
@@ -606,7 +619,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: list[dict], wall: float,
-           scenes: dict | None = None) -> None:  # fmt: skip
+           scenes: dict | None = None, instructions: dict | None = None) -> None:  # fmt: skip
     """results.{json,md} and episodes.jsonl in ``out`` (and the ``--record`` file) with what made them."""
     n_steps = args.n_action_steps or (LeRobotPolicy(args.ckpt) if is_lerobot_policy(args.ckpt) else
                                       policy_from_checkpoint(args.ckpt)).config.n_action_steps  # fmt: skip
@@ -616,7 +629,7 @@ def _write(args, argv, out: Path, tasks: list[str], summary: dict, episodes: lis
             "episodes_per_task": args.episodes_per_task, "seed": args.seed, "max_steps": args.max_steps,
             "n_action_steps": n_steps, "note": note, "tasks": tasks, "wall_seconds": wall, "workers": args.workers,
             "episode_seconds": sum(e["seconds"] for e in episodes),
-            "instructions": str(args.instructions) if args.instructions else "canonical",
+            "instructions": instructions_used(args.instructions, instructions, tasks),
             "train_seed": _train_seed(args.ckpt), "scene_protocol": SCENE_PROTOCOL, "trace": args.trace,
             "scenes": "heldout" if scenes is None else f"validation ({args.data})",
             "sources": _sources_used(args.ckpt, args.video, args.vlm)}  # fmt: skip

@@ -78,6 +78,7 @@ def load_run(path: str | Path) -> dict:
         "ckpt": meta.get("ckpt"),
         "train_seed": seed,
         "instructions": meta.get("instructions", "canonical"),
+        "max_steps": meta.get("max_steps"),
         "scenes": {t: {s: float(np.mean(v)) for s, v in d.items()} for t, d in per.items()},
     }
 
@@ -186,6 +187,16 @@ def by_difficulty(runs_a: list[dict], runs_b: list[dict], n_boot: int = N_BOOT, 
     return out
 
 
+def check_same_budget(runs_a: list[dict], runs_b: list[dict]) -> None:
+    """Refuse to pair evaluations run with different step budgets (``--max-steps``): the same
+    scenes under another budget are another experiment (a record without the budget is let through)."""
+    budgets = {r["path"]: r.get("max_steps") for r in (*runs_a, *runs_b) if r.get("max_steps") is not None}
+    if len(set(budgets.values())) > 1:
+        shown = ", ".join(f"{p}: {v}" for p, v in budgets.items())
+        raise ValueError(f"the evaluations ran with different step budgets (--max-steps {shown}): their scenes are "
+                         "not paired under one budget; evaluate A and B with the same --max-steps")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="trivla-min compare", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="eval result directories of variant A (one per training seed)")
@@ -202,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{min(sa['scenes_per_task'].values())}-{max(sa['scenes_per_task'].values())} scenes per task)")  # fmt: skip
     if args.vs:
         b = [load_run(r) for r in args.vs]
+        check_same_budget(a, b)
         out["b"] = [r["path"] for r in b]
         out["success_b"] = sb = success(b, args.n_boot)
         out["paired"] = d = paired_difference(a, b, args.n_boot)
