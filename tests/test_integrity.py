@@ -921,6 +921,23 @@ def test_instructions_recorded_as_run():
     assert instructions_used(Path("p.json"), {"reach": ["a"]}, ["reach", "push"]) == "p.json (canonical for ['push'])"
 
 
+def test_bench_of_the_checks_runs(tiny_dataset, tmp_path):
+    """scripts/bench_integrity.py (docs/INTEGRITY.md quotes it) reaches the private pieces it times."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("bench_integrity", root / "scripts" / "bench_integrity.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    load = bench.per_load(Path(tiny_dataset), root / "checkpoints" / "policy_only_mt10", 1, tmp_path)
+    assert load["checkpoint_weights_sha256"]["p50_ms"] > 0 and load["dataset_open_fast"]["p50_ms"] > 0
+    step = bench.per_step(Path(tiny_dataset), 2, tmp_path)
+    assert step["check_finite"]["n"] == 1 and step["step_total"]["p50_ms"] > step["check_finite"]["p50_ms"]
+    from trivla_min.system1 import train as tr
+
+    assert tr.check_finite.__module__ == "trivla_min.core.utils"  # the timing wrappers are taken off again
+
+
 def test_files_follow_the_umask(tmp_path):
     old = os.umask(0o022)
     try:
