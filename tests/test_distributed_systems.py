@@ -54,14 +54,15 @@ def _vlm_cfg():
 
 def _record_writes(module, writes: list) -> None:
     """Record every file-writing call the trainer makes (checkpoints, JSON, metrics, the lock)."""
-    for name in ("save_checkpoint", "atomic_write_json", "JsonlLogger", "DirLock"):
-        fn = getattr(module, name)
+    for name in ("save_checkpoint", "atomic_write_json", "training.ResumedLog", "DirLock"):
+        owner, name = (module.training, name.split(".")[1]) if name.startswith("training.") else (module, name)
+        fn = getattr(owner, name)
 
         def recording(*a, _fn=fn, _name=name, **k):
             writes.append(_name + ":" + str(a[0]))
             return _fn(*a, **k)
 
-        setattr(module, name, recording)
+        setattr(owner, name, recording)
 
 
 def _worker(rank: int, world: int, port: int, which: str, data: str, out: str) -> None:

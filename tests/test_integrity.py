@@ -938,6 +938,39 @@ def test_bench_of_the_checks_runs(tiny_dataset, tmp_path):
     assert tr.check_finite.__module__ == "trivla_min.core.utils"  # the timing wrappers are taken off again
 
 
+def test_system2_and_system3_refuse_other_data_on_resume_and_load(tiny_dataset, tmp_path, capsys):
+    """As train-policy (the resume-other-data and load-other-data rows): a partial or finished
+    System 2/3 run whose dataset was regenerated at the same path is refused; the same data resumes."""
+    from trivla_min.system2.train import VLMTrainConfig, train_or_load_vlm
+    from trivla_min.system2.train import train as train_vlm
+    from trivla_min.system3.train import VideoTrainConfig, train_or_load_video, train_video
+
+    data = tmp_path / "data"
+
+    def dataset(source: Path) -> None:
+        shutil.rmtree(data, ignore_errors=True)
+        shutil.copytree(source, data, ignore=shutil.ignore_patterns(LOCK_NAME))
+
+    dataset(Path(tiny_dataset))
+    video, vlm = VideoTrainConfig.preset("tiny", ae_steps=4, unet_steps=2, save_every=2), VLMTrainConfig.preset("tiny")
+    assert train_video(data, video, tmp_path / "video", verbose=False, stop_at=3) is None  # partial at step 2
+    assert train_vlm(data, vlm, tmp_path / "vlm", stop_at=4) is None  # partial at step 3
+    dataset(_other_seed_dataset())
+    with pytest.raises(ValueError, match="holds a partial System 3 run trained on other data than --data"):
+        train_video(data, video, tmp_path / "video", verbose=False)
+    with pytest.raises(ValueError, match="holds a partial System 2 run trained on other data than --data"):
+        train_vlm(data, vlm, tmp_path / "vlm")
+    dataset(Path(tiny_dataset))  # the data they began on: both resume and finish
+    assert train_video(data, video, tmp_path / "video", verbose=False) is not None
+    assert train_vlm(data, vlm, tmp_path / "vlm") is not None
+    dataset(_other_seed_dataset())
+    with pytest.raises(ValueError, match="holds a System 3 model trained on other data than --data"):
+        train_or_load_video(data, video, tmp_path / "video")
+    with pytest.raises(ValueError, match="holds a System 2 model trained on other data than --data"):
+        train_or_load_vlm(str(data), "tiny", tmp_path / "vlm")
+    assert "records no dataset fingerprint" not in capsys.readouterr().err
+
+
 def test_files_follow_the_umask(tmp_path):
     old = os.umask(0o022)
     try:

@@ -253,6 +253,10 @@ def test_checkpoint_round_trip(tmp_path):
     meta = json.loads((tmp_path / "model.json").read_text())
     meta["extra"]["done"] = False
     (tmp_path / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="does not match the meta_sha256"):  # an edit is refused
+        load_video_model(tmp_path)
+    del meta["meta_sha256"]  # as written before metadata hashes: the flag itself is checked
+    (tmp_path / "model.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="not a finished"):
         load_video_model(tmp_path)
 

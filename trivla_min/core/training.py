@@ -115,6 +115,39 @@ class ResumedLog:
             self._log.close()
 
 
+def data_fingerprint(data) -> str:
+    """The dataset's fingerprint (sha256 of its index.json, which lists every episode with its
+    arrays' sha256): recorded in every checkpoint of a run, checked on resume and train-or-load."""
+    from pathlib import Path
+
+    from trivla_min.core.checkpoints import dataset_fingerprint
+
+    if not (Path(data) / "index.json").is_file():
+        raise FileNotFoundError(f"--data {data}: no index.json there (not a complete dataset)")
+    return dataset_fingerprint(data)
+
+
+def check_same_data(extra: dict, data, where, what: str, record) -> str:
+    """Refuse ``where``, holding ``what`` whose checkpoint ``record`` has ``extra``, if it was
+    trained on other data than ``data`` (a dataset regenerated at the same path, another --data):
+    a resume would mix the two datasets, a train-or-load would return a model of the other one.
+    A record without a fingerprint (written before they were recorded) gets a warning. Returns
+    ``data``'s fingerprint."""
+    import sys
+
+    fingerprint, now = extra.get("data_fingerprint"), data_fingerprint(data)
+    if fingerprint is None:
+        print(f"warning: {record} records no dataset fingerprint (written before they were recorded): it "
+              f"cannot be checked that it was trained on {data}", file=sys.stderr)  # fmt: skip
+    elif fingerprint != now:
+        raise ValueError(
+            f"{where} holds {what} trained on other data than --data {data} (its index.json sha256 is {now[:12]}, "
+            f"the run's {fingerprint[:12]}, from {extra.get('data')}): the dataset was regenerated or is another "
+            "one; choose a new --out, or give the dataset it was trained on"
+        )
+    return now
+
+
 def check_same_config(saved: dict, current: dict, where, what: str) -> None:
     """Raise ValueError naming the differences if ``where`` holds ``what`` made with another config."""
     diff = config_differences(saved, current)

@@ -46,7 +46,6 @@ import numpy as np
 import torch
 
 from trivla_min.core import distributed, training
-from trivla_min.core.checkpoints import dataset_fingerprint
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
 from trivla_min.core.outputs import check_output_dir, json_with
@@ -416,15 +415,6 @@ def _windows(dataset: DemoDataset, pcfg: PolicyConfig) -> DemoWindows:
     return DemoWindows(dataset, WindowConfig(chunk=pcfg.head["chunk"], with_video=False, history=pcfg.action_history))
 
 
-def data_fingerprint(data: str | Path) -> str:
-    """The dataset's fingerprint (sha256 of its index.json, which lists every episode with its
-    arrays' sha256): recorded in every checkpoint of a run, checked on resume and train-or-load."""
-    index = Path(data) / "index.json"
-    if not index.is_file():
-        raise FileNotFoundError(f"--data {data}: no index.json there (not a complete dataset)")
-    return dataset_fingerprint(data)
-
-
 def _check_saved(out: Path, what: str, kind: str, name: str, configs: dict, recorded: dict, source_info,
                  data) -> tuple:  # fmt: skip
     """Refuse a run directory whose ``name`` checkpoint was made with another config, on other
@@ -433,16 +423,7 @@ def _check_saved(out: Path, what: str, kind: str, name: str, configs: dict, reco
     tensors, saved_cfg, extra = load_checkpoint(out, kind, name=name)
     saved = _trained_fields({"policy": saved_cfg, "train": extra.get("train_config")})
     training.check_same_config(saved, _trained_fields(configs), out, what)
-    fingerprint, now = extra.get("data_fingerprint"), data_fingerprint(data)
-    if fingerprint is None:
-        print(f"warning: {out / (name + '.json')} records no dataset fingerprint (written before they were "
-              f"recorded): it cannot be checked that it was trained on {data}", file=sys.stderr)  # fmt: skip
-    elif fingerprint != now:
-        raise ValueError(
-            f"{out} holds {what} trained on other data than --data {data} (its index.json sha256 is {now[:12]}, "
-            f"the run's {fingerprint[:12]}, from {extra.get('data')}): the dataset was regenerated or is another "
-            "one; choose a new --out, or give the dataset it was trained on"
-        )
+    training.check_same_data(extra, data, out, what, out / f"{name}.json")
     if source_info is not None and extra.get("sources", {}) != recorded:
         raise ValueError(f"{out} holds {what} trained on other System 2/3 runs ({extra.get('sources')}); "
                          "choose a new --out")  # fmt: skip
@@ -469,7 +450,7 @@ class _PolicyRun:
         self.n_params = sum(p.numel() for p in self.params)
         self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.start, self.elapsed = 0, 0.0
-        self.fingerprint = data_fingerprint(configs["data"])  # what this run is trained on, in every checkpoint
+        self.fingerprint = training.data_fingerprint(configs["data"])  # what it is trained on, in every checkpoint
 
     def resume(self, source_info) -> None:
         """Continue from a partial checkpoint (raw and EMA weights, AdamW moments, step, time)."""

@@ -438,6 +438,7 @@ class _VLMRun:
                                       {"params": [params[n] for n in sorted(scalars)], "weight_decay": 0.0,
                                        "scale": 20.0}], lr=cfg.lr)  # fmt: skip
         self.start = 0
+        self.data = {"data": str(data_dir), "data_fingerprint": training.data_fingerprint(data_dir)}  # in each ckpt
         self.gen, self.rng = torch.Generator().manual_seed(cfg.seed * 1000), np.random.default_rng(cfg.seed * 1000)
 
     def resume(self) -> None:
@@ -448,6 +449,7 @@ class _VLMRun:
         sd, saved_cfg, extra = load_checkpoint(out_dir, KIND, name="partial")
         saved = as_saved(VLMTrainConfig.from_dict(saved_cfg))
         training.check_same_config(saved, as_saved(self.cfg), out_dir, "a partial System 2 run")
+        training.check_same_data(extra, self.data_dir, out_dir, "a partial System 2 run", out_dir / "partial.json")
         if "rng" not in extra or "rng.torch" not in sd:
             raise ValueError(f"{out_dir} holds a partial run without its random streams (an older version): "
                              "delete partial.* to start again")  # fmt: skip
@@ -512,8 +514,8 @@ class _VLMRun:
                 **training.optimizer_tensors(self.opt),
                 "rng.torch": self.gen.get_state(),
             }
-            save_checkpoint(self.out_dir, sd, self.cfg, KIND, extra={"step": done, "rng": self.rng.bit_generator.state},
-                            name="partial")  # fmt: skip
+            extra = {"step": done, "rng": self.rng.bit_generator.state, **self.data}
+            save_checkpoint(self.out_dir, sd, self.cfg, KIND, extra=extra, name="partial")
         self.world.barrier()
 
     def finish(self) -> tuple[VLM, SigLIPHead, dict]:
@@ -530,7 +532,7 @@ class _VLMRun:
         self.logger.log(step=self.cfg.steps, split="heldout", **metrics)
         self.logger.close()
         extra = {"finished": True, "step": self.cfg.steps, "data": str(self.data_dir), "heldout": metrics,
-                 "threads": torch.get_num_threads()}  # fmt: skip
+                 "threads": torch.get_num_threads(), "data_fingerprint": self.data["data_fingerprint"]}  # fmt: skip
         save_checkpoint(out_dir, _state(vlm, head), self.cfg, KIND, extra=extra)
         atomic_write_json(out_dir / "retrieval.json", metrics)
         for p in (out_dir / "partial.json", out_dir / "partial.safetensors"):
@@ -567,6 +569,7 @@ def train_or_load_vlm(
         if extra.get("data") != str(data_dir):
             raise ValueError(f"{out_dir} holds a System 2 model trained on {extra.get('data')}, not {data_dir}; "
                              "choose a new --out")  # fmt: skip
+        training.check_same_data(extra, data_dir, out_dir, "a System 2 model", out_dir / "model.json")
         vlm, _, extra = load_vlm(out_dir)
         return vlm, extra
     vlm, _, metrics = train(data_dir, cfg, out_dir)

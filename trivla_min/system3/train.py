@@ -318,7 +318,7 @@ def train_video(
     seed_everything(cfg.seed)  # before the model is built: its initial weights
     data = VideoData(data_dir, cfg)
     check_trainable(data.ds.spec, data_dir)
-    run = _VideoRun(out, cfg, dev, world, dtype, log_every, verbose)
+    run = _VideoRun(out, cfg, dev, world, dtype, log_every, verbose, data_dir)
     stage, step = run.resume()
     if stage == "autoencoder":
         if not run.autoencoder_stage(data, step, stop_at):  # a stop_at past this stage does not stop it
@@ -332,7 +332,10 @@ def train_video(
 class _VideoRun:
     """The state of one ``train_video`` call: model, optimisers, run directory, log."""
 
-    def __init__(self, out: Path, cfg: VideoTrainConfig, dev, world, dtype: str, log_every: int, verbose: bool):
+    def __init__(self, out: Path, cfg: VideoTrainConfig, dev, world, dtype: str, log_every: int, verbose: bool,
+                 data_dir) -> None:  # fmt: skip
+        self.data = {"data": str(data_dir), "data_fingerprint": training.data_fingerprint(data_dir)}  # in each ckpt
+        self.data_dir = data_dir
         self.out, self.cfg, self.dev, self.world, self.dtype, self.log_every = out, cfg, dev, world, dtype, log_every
         out.mkdir(parents=True, exist_ok=True)
         self._lock = DirLock(out, "train-video") if world.is_main else None  # one writer per run directory
@@ -353,6 +356,8 @@ class _VideoRun:
             state, saved_cfg, extra = load_checkpoint(self.out, KIND, name="train_state")
             saved, current = _same_training(saved_cfg), _same_training(as_saved(self.cfg))
             training.check_same_config(saved, current, self.out, "a partial System 3 run")
+            training.check_same_data(extra, self.data_dir, self.out, "a partial System 3 run",
+                                     self.out / "train_state.json")  # fmt: skip
             self.model.load_state_dict({k: v for k, v in state.items() if not k.startswith("opt.")})
             stage, step = extra["stage"], extra["step"]
             training.load_optimizer_tensors(self.ae_opt if stage == "autoencoder" else self.un_opt, state)
@@ -376,8 +381,8 @@ class _VideoRun:
     def checkpoint(self, stage: str, step: int, opt, done: bool = False) -> None:
         if self.world.is_main:  # the ranks hold identical weights; one writes them
             sd = {**self.model.state_dict(), **training.optimizer_tensors(opt)}
-            save_checkpoint(self.out, sd, self.cfg, KIND, extra={"stage": stage, "step": step, "done": done},
-                            name="train_state")  # fmt: skip
+            extra = {"stage": stage, "step": step, "done": done, **self.data}
+            save_checkpoint(self.out, sd, self.cfg, KIND, extra=extra, name="train_state")
         self.world.barrier()
 
     def log(self, stage: str, done: int, rows: list[dict], extra: dict | None = None) -> float:
@@ -471,7 +476,7 @@ class _VideoRun:
             save_checkpoint(self.out, self.model.state_dict(), self.cfg.model, KIND,
                             extra={"done": True, "train_config": as_saved(self.cfg),
                                    "train_seconds_this_call": elapsed, "threads": torch.get_num_threads(),
-                                   "processes": self.world.size})  # fmt: skip
+                                   "processes": self.world.size, **self.data})  # fmt: skip
         self.checkpoint("unet", self.cfg.unet_steps, self.un_opt, done=True)
         if self.logger is not None:
             self.logger.log(stage="done", elapsed_s=elapsed)
@@ -501,6 +506,7 @@ def train_or_load_video(
         if not meta.get("extra", {}).get("done"):
             raise ValueError(f"{out}/model.json is not a finished System 3 model; delete it or use another --out")
         training.check_same_config(_same_training(saved), _same_training(as_saved(cfg)), out, "a System 3 model")
+        training.check_same_data(meta.get("extra", {}), data_dir, out, "a System 3 model", out / "model.json")
         return load_video_model(out)
     return train_video(data_dir, cfg, out, **kwargs)
 
