@@ -500,6 +500,22 @@ def imported_then_flipped(data: Path) -> None:
     flip("static")(data.parent / "imported")
 
 
+def imported_kept_then_flipped(data: Path) -> None:
+    """Same, the intact import kept as TMP/imported.orig before the damage."""
+    from trivla_min.data import lerobot_format as lf
+
+    lf.export(data, data.parent / "lerobot", episodes_per_file=3, log=lambda *a: None)
+    lf.import_dataset(data.parent / "lerobot", data.parent / "imported", log=lambda *a: None)
+    shutil.copytree(data.parent / "imported", data.parent / "imported.orig", ignore=shutil.ignore_patterns(LOCK_NAME))
+    flip("static")(data.parent / "imported")
+
+
+def _import_repaired(data: Path, run: Path, original: Path) -> None:
+    imported, orig = data.parent / "imported", data.parent / "imported.orig"
+    ds.verify(imported, checksums=True)
+    assert _snapshot(imported) == _snapshot(orig), "the repaired import differs from the undamaged one"
+
+
 def full_verify(monkeypatch) -> None:
     monkeypatch.setenv("TRIVLA_VERIFY", "full")
 
@@ -718,6 +734,9 @@ CASES = [
     Case("imported-damaged", "16 bytes changed inside `static.npy` of a dataset imported from LeRobot "
          "(`import_lerobot`)", "data", imported_then_flipped, lambda d, r, t: train(f"{t}/imported", r, t), 2,
          "rerun the import_lerobot command"),
+    Case("imported-damaged-resume", "same, then `import_lerobot` rerun on the imported dataset", "data",
+         imported_kept_then_flipped, lambda d, r, t: ["import_lerobot", f"{t}/lerobot", "--out", f"{t}/imported"], 0,
+         "damaged episode", check=_import_repaired, kept=False),
     Case("lock-export", "a second `export_lerobot` into the same `--out` while one runs", "data", None, export_cmd, 2,
          "is in use by another export_lerobot (pid", holder="export_lerobot",
          extra={"lock_at": "export/.trivla_export"}),
@@ -767,6 +786,7 @@ def _hold_lock(directory: Path, what: str) -> subprocess.Popen:
 MODULES = {
     "view": "data_tools.view",
     "export_lerobot": "data_tools.export_lerobot",
+    "import_lerobot": "data_tools.import_lerobot",
 }  # commands without a trivla-min subcommand: python -m MODULE
 
 

@@ -919,6 +919,27 @@ def _import_episodes(imp: _Import, out: Path, by_task: dict[str, list[dict]], pe
         ds.write_episode(out, task, slot, arrays, _episode_meta(imp, row, absent))
 
 
+def _move_out_damaged(out: Path, spec: dict, log) -> None:
+    """A rerun trusts no imported episode it has not checked: each one already written is checked
+    in full (sha256 of every array) and a damaged one is moved out, named, and imported again (it
+    is a function of the source), as make_demos does for generated episodes."""
+    import shutil
+
+    for task in spec["tasks"]:
+        for slot in range(spec["episodes_per_task"]):
+            d = out / ds.episode_dirname(task, slot)
+            if not (d / "episode.json").is_file():
+                continue
+            try:
+                ds.check_episode(out, task, slot, spec, checksums=True)
+            except ds.DatasetError as e:
+                log(f"damaged episode {d}: {str(e).split(': ', 1)[-1].split(';')[0]}; importing it again")
+                trash = out / ".staging" / f"damaged-{task}-{slot:04d}-{os.getpid()}"
+                trash.parent.mkdir(exist_ok=True)
+                os.rename(d, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+
+
 def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict | None = None, log=print) -> dict:
     """Convert the LeRobot v3 dataset ``src`` into a trivla-min dataset at ``out`` (resumable).
 
@@ -944,6 +965,7 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
     }
     _start_import(out, _import_spec(info, spec0, ours, source, list(by_task), per_task, size))
     ds.clean_staging(out)
+    _move_out_damaged(out, ds.read_spec(out), log)
     readers = {view: VideoReader(info["fps"]) for view in cams}  # one forward pass over each video file
     _import_episodes(_Import(src, info, mapping, cams, size, ours, readers), out, by_task, per_task)
     for r in readers.values():
