@@ -25,7 +25,15 @@ import numpy as np
 import pytest
 
 from trivla_min import cli
-from trivla_min.core.utils import LOCK_NAME, DirLock, LockedError, atomic_write_json, check_finite, read_json
+from trivla_min.core.utils import (
+    LOCK_NAME,
+    DirLock,
+    LockedError,
+    atomic_write_json,
+    check_finite,
+    read_json,
+    read_jsonl,
+)
 from trivla_min.data import dataset as ds
 
 TASKS = "reach,button-press-topdown"
@@ -365,6 +373,153 @@ def verify_shipped(d, r, t):
     return ["checkpoints", "verify", "--root", f"{t}/ckpts"]
 
 
+# resumes and train-or-load prove the work on disk belongs to the command
+
+_OTHER: dict[str, Path] = {}
+
+
+def _other_seed_dataset() -> Path:
+    """The tiny dataset made again with --seed 1 (once per session): same path, other data."""
+    if "data" not in _OTHER:
+        import tempfile
+
+        from data_tools.make_demos import main
+
+        out = Path(tempfile.mkdtemp(prefix="other_seed_")) / "tiny"
+        assert (
+            main(["--tasks", TASKS, "--episodes-per-task", "2", "--out", str(out), "--workers", "1", "--seed", "1"])
+            == 0
+        )
+        _OTHER["data"] = out
+    return _OTHER["data"]
+
+
+def regenerated(partial: bool):
+    """TMP/data replaced by the dataset made with another seed (the run beside it trained on the
+    first); ``partial``: the run killed after its step-10 checkpoint (no model.*)."""
+
+    def damage(run: Path) -> None:
+        data = run.parent / "data"
+        shutil.rmtree(data)
+        shutil.copytree(_other_seed_dataset(), data, ignore=shutil.ignore_patterns(LOCK_NAME))
+        if partial:
+            for f in ("model.json", "model.safetensors"):
+                (run / f).unlink()
+
+    return damage
+
+
+def _each_step_once(data: Path, run: Path, original: Path) -> None:
+    steps = [r["step"] for r in read_jsonl(run / "metrics.jsonl")]
+    assert steps == sorted(set(steps)) and steps[-1] == 20, steps
+
+
+def export_cmd(d, r, t):
+    return ["export_lerobot", d, "--out", f"{t}/export", "--episodes-per-file", "3"]
+
+
+def exported_then(fn):
+    """A finished export of DATA at TMP/export (2 files), kept as TMP/export.orig, then ``fn``'s damage."""
+
+    def damage(data: Path) -> None:
+        from trivla_min.data import lerobot_format as lf
+
+        out = data.parent / "export"
+        lf.export(data, out, episodes_per_file=3, log=lambda *a: None)
+        shutil.copytree(out, data.parent / "export.orig")
+        fn(out)
+
+    return damage
+
+
+def _truncate_parquet(out: Path) -> None:
+    p = out / "data/chunk-000/file-001.parquet"
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+
+
+def _flip_video(out: Path) -> None:
+    p = out / "videos/observation.images.wrist/chunk-000/file-000.mp4"
+    at = p.stat().st_size // 2
+    _poke(p, at, bytes(x ^ 0xFF for x in p.read_bytes()[at : at + 16]))
+
+
+def _export_repaired(data: Path, run: Path, original: Path) -> None:
+    out, orig = data.parent / "export", data.parent / "export.orig"
+    assert _snapshot(out) == _snapshot(orig), "the repaired export differs from the undamaged one"
+
+
+# the small ones
+
+
+def symlinked_npy(data: Path) -> None:
+    p = _ep(data) / "wrist.npy"
+    copy = data.parent / "elsewhere-wrist.npy"
+    shutil.copy(p, copy)  # a readable, intact copy outside the dataset
+    p.unlink()
+    p.symlink_to(copy)
+
+
+def duplicate_key(data: Path) -> None:
+    p = data / "dataset.json"
+    text = p.read_text().strip()
+    assert text.endswith("}")
+    p.write_text(text[:-1].rstrip() + ', "episodes_per_task": 1}')  # the key twice, the last one wins in json.loads
+
+
+def empty_instruction(data: Path) -> None:
+    ep = _ep(data, "reach", 0) / "episode.json"
+    meta = json.loads(ep.read_text())
+    meta["instruction"] = ""
+    ep.write_text(json.dumps(meta))
+    ix = json.loads((data / "index.json").read_text())
+    for e in ix["episodes"]:
+        if e["task"] == "reach" and e["slot"] == 0:
+            e["instruction"] = ""
+    (data / "index.json").write_text(json.dumps(ix))
+
+
+def _eval_dir(where: Path, max_steps: int) -> None:
+    where.mkdir()
+    meta = {"ckpt": "RUN", "max_steps": max_steps, "train_seed": 0, "instructions": "canonical"}
+    (where / "results.json").write_text(json.dumps({"meta": meta, "overall": 0.5, "per_task": {"reach": 0.5}}))
+    rows = [{"task": "reach", "variation": 40 + i, "success": bool(i % 2)} for i in range(4)]
+    (where / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def _two_budgets(tmp: Path) -> None:
+    _eval_dir(tmp / "eval_a", 150)
+    _eval_dir(tmp / "eval_b", 500)
+
+
+def imported_then_flipped(data: Path) -> None:
+    """DATA exported to LeRobot and imported back as TMP/imported, then 16 bytes of one image flipped."""
+    from trivla_min.data import lerobot_format as lf
+
+    lf.export(data, data.parent / "lerobot", episodes_per_file=3, log=lambda *a: None)
+    lf.import_dataset(data.parent / "lerobot", data.parent / "imported", log=lambda *a: None)
+    flip("static")(data.parent / "imported")
+
+
+def imported_kept_then_flipped(data: Path) -> None:
+    """Same, the intact import kept as TMP/imported.orig before the damage."""
+    from trivla_min.data import lerobot_format as lf
+
+    lf.export(data, data.parent / "lerobot", episodes_per_file=3, log=lambda *a: None)
+    lf.import_dataset(data.parent / "lerobot", data.parent / "imported", log=lambda *a: None)
+    shutil.copytree(data.parent / "imported", data.parent / "imported.orig", ignore=shutil.ignore_patterns(LOCK_NAME))
+    flip("static")(data.parent / "imported")
+
+
+def _import_repaired(data: Path, run: Path, original: Path) -> None:
+    imported, orig = data.parent / "imported", data.parent / "imported.orig"
+    ds.verify(imported, checksums=True)
+    assert _snapshot(imported) == _snapshot(orig), "the repaired import differs from the undamaged one"
+
+
+def full_verify(monkeypatch) -> None:
+    monkeypatch.setenv("TRIVLA_VERIFY", "full")
+
+
 @dataclass
 class Case:
     id: str
@@ -547,6 +702,44 @@ CASES = [
     Case("manifest-entry-removed-eval", "same, then `eval --ckpt` of that folder", "run", None,
          lambda d, r, t: [*evaluate(d, r, t)[:2], f"{t}/ckpts/policy", *evaluate(d, r, t)[3:]], 2,
          "does not list: ['policy']", extra={"setup": _shipped_tiny}),
+    # resumes and train-or-load prove the work on disk belongs to the command
+    Case("resume-other-data", "`train-policy` killed after its step-10 checkpoint, the dataset at the same path "
+         "regenerated with `--seed 1`, then the command rerun", "both", regenerated(partial=True), train, 2,
+         "holds a partial run trained on other data than --data"),
+    Case("load-other-data", "`train-policy --data OTHER --out FINISHED_RUN` (train-or-load, OTHER made with "
+         "`--seed 1`)", "both", regenerated(partial=False), train, 2,
+         "holds a finished policy trained on other data than --data"),
+    Case("resume-log-once", "`train-policy` killed after its step-10 checkpoint with `metrics.jsonl` logged to "
+         "step 20, then resumed", "partial", None, train, 0, "resuming", check=_each_step_once, kept=False),
+    Case("export-truncated", "a finished LeRobot export's second parquet truncated to half, then the command rerun",
+         "data", exported_then(_truncate_parquet), export_cmd, 0, "does not match its sha256", check=_export_repaired,
+         kept=False),
+    Case("export-video-bytes", "same, 16 bytes of a finished export's video flipped", "data",
+         exported_then(_flip_video), export_cmd, 0, "does not match its sha256", check=_export_repaired, kept=False),
+    # the small ones
+    Case("npy-symlink", "one `wrist.npy` replaced by a symbolic link to an intact copy outside the dataset", "data",
+         symlinked_npy, train, 2, "is a symbolic link to"),
+    Case("dataset-duplicate-key", "`dataset.json` holds `episodes_per_task` twice", "data", duplicate_key, train, 2,
+         "holds the key 'episodes_per_task' twice"),
+    Case("empty-instruction", "an episode's instruction emptied (`episode.json` and `index.json` alike)", "data",
+         empty_instruction, train, 2, "'instruction' is empty"),
+    Case("eval-instructions-empty", "`eval --instructions` file holding `{}`", "run", None, instructions_file({}), 2,
+         "gives no task an instruction", patch=no_evaluation),
+    Case("compare-budgets", "`compare` of two evaluations run with `--max-steps 150` and `500`", "none", None,
+         lambda d, r, t: ["compare", f"{t}/eval_a", "--vs", f"{t}/eval_b"], 2, "different step budgets",
+         extra={"setup": _two_budgets}),
+    Case("inspect-verify-env", "16 bytes changed inside `static.npy`, `inspect --no-checksums` with "
+         "`TRIVLA_VERIFY=full`", "data", flip("static"), inspect_fast, 1, "static.npy does not match its sha256",
+         patch=full_verify),
+    Case("imported-damaged", "16 bytes changed inside `static.npy` of a dataset imported from LeRobot "
+         "(`import_lerobot`)", "data", imported_then_flipped, lambda d, r, t: train(f"{t}/imported", r, t), 2,
+         "rerun the import_lerobot command"),
+    Case("imported-damaged-resume", "same, then `import_lerobot` rerun on the imported dataset", "data",
+         imported_kept_then_flipped, lambda d, r, t: ["import_lerobot", f"{t}/lerobot", "--out", f"{t}/imported"], 0,
+         "damaged episode", check=_import_repaired, kept=False),
+    Case("lock-export", "a second `export_lerobot` into the same `--out` while one runs", "data", None, export_cmd, 2,
+         "is in use by another export_lerobot (pid", holder="export_lerobot",
+         extra={"lock_at": "export/.trivla_export"}),
 ]  # fmt: skip
 
 _RESULTS: dict[str, tuple[int, str, str]] = {}  # case id -> (exit code, line printed, command)
@@ -590,7 +783,11 @@ def _hold_lock(directory: Path, what: str) -> subprocess.Popen:
     return proc
 
 
-MODULES = {"view": "data_tools.view"}  # commands without a trivla-min subcommand: python -m MODULE
+MODULES = {
+    "view": "data_tools.view",
+    "export_lerobot": "data_tools.export_lerobot",
+    "import_lerobot": "data_tools.import_lerobot",
+}  # commands without a trivla-min subcommand: python -m MODULE
 
 
 def _run(argv: list[str]) -> int:
@@ -633,7 +830,10 @@ def test_fault(case: Case, tiny_dataset, tiny_run, tmp_path, capsys, monkeypatch
     if case.patch is not None:
         case.patch(monkeypatch)
     before = {"data": _snapshot(data), "run": _snapshot(run), "tmp": sorted(p.name for p in tmp_path.iterdir())}
-    holder = _hold_lock(data if case.holder == "make_demos" else run, case.holder) if case.holder else None
+    locked = (
+        tmp_path / case.extra["lock_at"] if "lock_at" in case.extra else data if case.holder == "make_demos" else run
+    )
+    holder = _hold_lock(locked, case.holder) if case.holder else None
     capsys.readouterr()
     argv = case.command(str(data), str(run), str(tmp_path))
     try:
@@ -730,6 +930,65 @@ def test_task_names_normalise_the_same_everywhere(tiny_dataset, tmp_path):
     f.write_text(json.dumps({"reach": ["a"], "reach-v3": ["b"]}))
     with pytest.raises(ValueError, match="listed twice"):
         _load_instructions(f, ["reach"])
+
+
+def test_instructions_recorded_as_run():
+    """A file covering some of the tasks is recorded with the tasks it left canonical."""
+    from trivla_min.experiments.evaluate import instructions_used
+
+    assert instructions_used(None, None, ["reach"]) == "canonical"
+    assert instructions_used(Path("p.json"), {"reach": ["a"]}, ["reach"]) == "p.json"
+    assert instructions_used(Path("p.json"), {"reach": ["a"]}, ["reach", "push"]) == "p.json (canonical for ['push'])"
+
+
+def test_bench_of_the_checks_runs(tiny_dataset, tmp_path):
+    """scripts/bench_integrity.py (docs/INTEGRITY.md quotes it) reaches the private pieces it times."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("bench_integrity", root / "scripts" / "bench_integrity.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    load = bench.per_load(Path(tiny_dataset), root / "checkpoints" / "policy_only_mt10", 1, tmp_path)
+    assert load["checkpoint_weights_sha256"]["p50_ms"] > 0 and load["dataset_open_fast"]["p50_ms"] > 0
+    step = bench.per_step(Path(tiny_dataset), 2, tmp_path)
+    assert step["check_finite"]["n"] == 1 and step["step_total"]["p50_ms"] > step["check_finite"]["p50_ms"]
+    from trivla_min.system1 import train as tr
+
+    assert tr.check_finite.__module__ == "trivla_min.core.utils"  # the timing wrappers are taken off again
+
+
+def test_system2_and_system3_refuse_other_data_on_resume_and_load(tiny_dataset, tmp_path, capsys):
+    """As train-policy (the resume-other-data and load-other-data rows): a partial or finished
+    System 2/3 run whose dataset was regenerated at the same path is refused; the same data resumes."""
+    from trivla_min.system2.train import VLMTrainConfig, train_or_load_vlm
+    from trivla_min.system2.train import train as train_vlm
+    from trivla_min.system3.train import VideoTrainConfig, train_or_load_video, train_video
+
+    data = tmp_path / "data"
+
+    def dataset(source: Path) -> None:
+        shutil.rmtree(data, ignore_errors=True)
+        shutil.copytree(source, data, ignore=shutil.ignore_patterns(LOCK_NAME))
+
+    dataset(Path(tiny_dataset))
+    video, vlm = VideoTrainConfig.preset("tiny", ae_steps=4, unet_steps=2, save_every=2), VLMTrainConfig.preset("tiny")
+    assert train_video(data, video, tmp_path / "video", verbose=False, stop_at=3) is None  # partial at step 2
+    assert train_vlm(data, vlm, tmp_path / "vlm", stop_at=4) is None  # partial at step 3
+    dataset(_other_seed_dataset())
+    with pytest.raises(ValueError, match="holds a partial System 3 run trained on other data than --data"):
+        train_video(data, video, tmp_path / "video", verbose=False)
+    with pytest.raises(ValueError, match="holds a partial System 2 run trained on other data than --data"):
+        train_vlm(data, vlm, tmp_path / "vlm")
+    dataset(Path(tiny_dataset))  # the data they began on: both resume and finish
+    assert train_video(data, video, tmp_path / "video", verbose=False) is not None
+    assert train_vlm(data, vlm, tmp_path / "vlm") is not None
+    dataset(_other_seed_dataset())
+    with pytest.raises(ValueError, match="holds a System 3 model trained on other data than --data"):
+        train_or_load_video(data, video, tmp_path / "video")
+    with pytest.raises(ValueError, match="holds a System 2 model trained on other data than --data"):
+        train_or_load_vlm(str(data), "tiny", tmp_path / "vlm")
+    assert "records no dataset fingerprint" not in capsys.readouterr().err
 
 
 def test_files_follow_the_umask(tmp_path):

@@ -73,6 +73,81 @@ def config_differences(saved, current, prefix: str = "") -> list[str]:
     return [] if saved == current else [f"{prefix or 'config'}: {saved!r} there, {current!r} now"]
 
 
+def trim_log(path, keep: Callable[[dict], bool]) -> int:
+    """Rewrite the JSONL log ``path`` (atomically) with the rows ``keep`` accepts, before a resumed
+    run appends to it: a run killed after its last checkpoint logged steps that the resumed run
+    logs again, so each step is in the log once. A torn last line is dropped; returns the rows
+    removed. Call it before the log is opened for appending."""
+    from pathlib import Path
+
+    from trivla_min.core.utils import atomic_write_bytes, json_dumps, read_jsonl
+
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    rows = read_jsonl(path)
+    kept = [r for r in rows if isinstance(r, dict) and keep(r)]
+    text = "".join(json_dumps(r, sort_keys=True) + "\n" for r in kept)
+    if text.encode() != path.read_bytes():
+        atomic_write_bytes(path, text.encode())
+    return len(rows) - len(kept)
+
+
+class ResumedLog:
+    """The JSONL log a (possibly resumed) run appends to: before its first row it drops the rows
+    ``keep`` refuses (:func:`trim_log`), so a run that stops before logging leaves the file as it was."""
+
+    def __init__(self, path, keep: Callable[[dict], bool]):
+        from pathlib import Path
+
+        self.path, self.keep, self._log = Path(path), keep, None
+
+    def log(self, **row) -> None:
+        from trivla_min.core.utils import JsonlLogger
+
+        if self._log is None:
+            trim_log(self.path, self.keep)
+            self._log = JsonlLogger(self.path)
+        self._log.log(**row)
+
+    def close(self) -> None:
+        if self._log is not None:
+            self._log.close()
+
+
+def data_fingerprint(data) -> str:
+    """The dataset's fingerprint (sha256 of its index.json, which lists every episode with its
+    arrays' sha256): recorded in every checkpoint of a run, checked on resume and train-or-load."""
+    from pathlib import Path
+
+    from trivla_min.core.checkpoints import dataset_fingerprint
+
+    if not (Path(data) / "index.json").is_file():
+        raise FileNotFoundError(f"--data {data}: no index.json there (not a complete dataset)")
+    return dataset_fingerprint(data)
+
+
+def check_same_data(extra: dict, data, where, what: str, record) -> str:
+    """Refuse ``where``, holding ``what`` whose checkpoint ``record`` has ``extra``, if it was
+    trained on other data than ``data`` (a dataset regenerated at the same path, another --data):
+    a resume would mix the two datasets, a train-or-load would return a model of the other one.
+    A record without a fingerprint (written before they were recorded) gets a warning. Returns
+    ``data``'s fingerprint."""
+    import sys
+
+    fingerprint, now = extra.get("data_fingerprint"), data_fingerprint(data)
+    if fingerprint is None:
+        print(f"warning: {record} records no dataset fingerprint (written before they were recorded): it "
+              f"cannot be checked that it was trained on {data}", file=sys.stderr)  # fmt: skip
+    elif fingerprint != now:
+        raise ValueError(
+            f"{where} holds {what} trained on other data than --data {data} (its index.json sha256 is {now[:12]}, "
+            f"the run's {fingerprint[:12]}, from {extra.get('data')}): the dataset was regenerated or is another "
+            "one; choose a new --out, or give the dataset it was trained on"
+        )
+    return now
+
+
 def check_same_config(saved: dict, current: dict, where, what: str) -> None:
     """Raise ValueError naming the differences if ``where`` holds ``what`` made with another config."""
     diff = config_differences(saved, current)

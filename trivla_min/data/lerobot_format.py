@@ -46,7 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from trivla_min.core.utils import atomic_write_bytes, atomic_write_json, read_json
+from trivla_min.core.utils import DirLock, atomic_write_bytes, atomic_write_json, read_json, sha256_file
 from trivla_min.data import dataset as ds
 from trivla_min.sim.embodiment import SUPPORTED_IMAGE_SIZES
 
@@ -425,7 +425,31 @@ def _write_unit(
         in_file += n
     _write_data_file(out / DATA_PATH.format(chunk_index=chunk, file_index=file), cols)
     video_info = _close_videos(writers, paths)
-    return {"unit": unit, "episodes": rows, "frames": start - first_frame, "video_info": video_info}
+    files = {rel: sha256_file(out / rel) for rel in _unit_files(unit)}  # checked whenever the export is rerun
+    return {"unit": unit, "episodes": rows, "frames": start - first_frame, "video_info": video_info, "files": files}
+
+
+def _unit_files(unit: int) -> list[str]:
+    """The files of data file ``unit``, relative to the export: its parquet and its two videos."""
+    chunk, file = _chunk_file(unit)
+    return [
+        DATA_PATH.format(chunk_index=chunk, file_index=file),
+        *(VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file) for key in CAMERA_KEYS.values()),
+    ]
+
+
+def _unit_damage(out: Path, unit: int, rec) -> str | None:
+    """Why the finished unit ``unit`` (its record ``rec``) cannot be trusted, or None: every file
+    must exist and match the sha256 its record holds (a record without them is redone)."""
+    files = rec.get("files") if isinstance(rec, dict) else None
+    if not isinstance(files, dict) or sorted(files) != sorted(_unit_files(unit)):
+        return "its record holds no checksums (written before they were recorded)"
+    for rel, digest in files.items():
+        if not (out / rel).is_file():
+            return f"{rel} is missing"
+        if sha256_file(out / rel) != digest:
+            return f"{rel} does not match its sha256 (truncated, damaged or replaced)"
+    return None
 
 
 def _start_export(out: Path, job: dict) -> None:
@@ -438,7 +462,7 @@ def _start_export(out: Path, job: dict) -> None:
             raise SystemExit(
                 f"error: {out} was exported with other settings or from other data ({diff}); use a new --out"
             )
-    elif out.exists() and any(out.iterdir()):
+    elif out.exists() and any(p.name != EXPORT_DIR for p in out.iterdir()):  # EXPORT_DIR: our lock, taken first
         raise SystemExit(f"error: {out} exists, is not empty and is not an export of ours; choose another --out")
     else:
         atomic_write_json(rec_dir / "job.json", job)
@@ -454,9 +478,14 @@ def _write_units(
     records = []
     for u, eps in enumerate(units):
         rec_path = out / EXPORT_DIR / f"unit-{u:05d}.json"
-        if rec_path.is_file():
-            records.append(read_json(rec_path, what="export unit record"))
-            continue
+        if rec_path.is_file():  # a finished unit is trusted only if every file still has its recorded sha256
+            rec = read_json(rec_path, what="export unit record")
+            why = _unit_damage(out, u, rec)
+            if why is None:
+                records.append(rec)
+                continue
+            log(f"  file {u + 1}/{len(units)}: {why}; writing it again")
+            rec_path.unlink()
         log(f"  file {u + 1}/{len(units)}: episodes {eps[0]}-{eps[-1]}")
         rec = _write_unit(out, u, data, eps, int(sum(lengths[: eps[0]])), task_index, codec, sim_dim)
         atomic_write_json(rec_path, rec)
@@ -526,6 +555,9 @@ def export(
         "episodes_per_file": episodes_per_file,
         "fps": FPS,
     }
+    if out.is_dir() and not (out / EXPORT_DIR).is_dir() and any(out.iterdir()):  # before the lock writes there
+        raise SystemExit(f"error: {out} exists, is not empty and is not an export of ours; choose another --out")
+    lock = DirLock(out / EXPORT_DIR, "export_lerobot")  # one export per folder, before anything is written
     _start_export(out, job)
     tasks = list(dict.fromkeys(e["instruction"] for e in data.episodes))
     task_index = {t: i for i, t in enumerate(tasks)}
@@ -549,6 +581,7 @@ def export(
     }
     atomic_write_json(out / OURS_PATH, ours)
     atomic_write_json(out / "meta/info.json", info)  # last: the export is complete
+    del lock
     return info
 
 
@@ -886,6 +919,27 @@ def _import_episodes(imp: _Import, out: Path, by_task: dict[str, list[dict]], pe
         ds.write_episode(out, task, slot, arrays, _episode_meta(imp, row, absent))
 
 
+def _move_out_damaged(out: Path, spec: dict, log) -> None:
+    """A rerun trusts no imported episode it has not checked: each one already written is checked
+    in full (sha256 of every array) and a damaged one is moved out, named, and imported again (it
+    is a function of the source), as make_demos does for generated episodes."""
+    import shutil
+
+    for task in spec["tasks"]:
+        for slot in range(spec["episodes_per_task"]):
+            d = out / ds.episode_dirname(task, slot)
+            if not (d / "episode.json").is_file():
+                continue
+            try:
+                ds.check_episode(out, task, slot, spec, checksums=True)
+            except ds.DatasetError as e:
+                log(f"damaged episode {d}: {str(e).split(': ', 1)[-1].split(';')[0]}; importing it again")
+                trash = out / ".staging" / f"damaged-{task}-{slot:04d}-{os.getpid()}"
+                trash.parent.mkdir(exist_ok=True)
+                os.rename(d, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+
+
 def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict | None = None, log=print) -> dict:
     """Convert the LeRobot v3 dataset ``src`` into a trivla-min dataset at ``out`` (resumable).
 
@@ -911,6 +965,7 @@ def import_dataset(src: str | os.PathLike, out: str | os.PathLike, mapping: dict
     }
     _start_import(out, _import_spec(info, spec0, ours, source, list(by_task), per_task, size))
     ds.clean_staging(out)
+    _move_out_damaged(out, ds.read_spec(out), log)
     readers = {view: VideoReader(info["fps"]) for view in cams}  # one forward pass over each video file
     _import_episodes(_Import(src, info, mapping, cams, size, ours, readers), out, by_task, per_task)
     for r in readers.values():
