@@ -726,7 +726,8 @@ def oracle_gate(name: str, results: Path = RESULTS) -> str:
     seeds = (f"{na} of the {GATE_SEEDS} O1 seeds the rules ask for, so the decision is provisional"
              if na < GATE_SEEDS else f"{na} O1 seeds")  # fmt: skip
     return (
-        f"**Gate: {verdict}.** O1 (System 1 on the true future's latents) minus policy only, paired on "
+        f"**Gate{'' if na >= GATE_SEEDS else f', provisional ({na} of {GATE_SEEDS} seeds)'}: {verdict}.** "
+        f"O1 (System 1 on the true future's latents) minus policy only, paired on "
         f"the same scenes: {_difference(d, bold=True)}, O1 {f['success_a']['success']:.3f} against "
         f"{f['success_b']['success']:.3f} ({seeds}; policy only {nb} seeds). By rule 1 "
         f"(at least {GATE_MIN:+.2f} with the interval above zero) that reads: {_GATE_WORDS[verdict]}.\n"
