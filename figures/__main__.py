@@ -109,6 +109,20 @@ def paper_tables(results: Path, out: Path) -> list[Path]:
     return written
 
 
+def _mt10_figures(results: Path, out: Path) -> list[Path]:
+    """Table 4 and the MT10 per-task figure, each with its Markdown table, where records exist."""
+    from figures import eval_mt10, table4
+
+    written = []
+    for mod, name, key in ((eval_mt10, "eval_mt10", "cells"), (table4, "table4", "success")):
+        d = mod.data(results)
+        if d[key]:
+            written.append(mod.draw(d, out / f"{name}.png"))
+            atomic_write_bytes(out / f"{name}.md", mod.table(d).encode())
+            written.append(out / f"{name}.md")
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m figures", description=__doc__.split("\n\n")[0])
     p.add_argument("--results", type=Path, default=rt.RESULTS, help="folder of result records (default results/)")
@@ -126,19 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1 if stale else 0
     recs = records(args.results)
     args.out.mkdir(parents=True, exist_ok=True)
-    written = []
-    from figures import eval_mt10, table4
-
-    d = eval_mt10.data(args.results)
-    if d["cells"]:
-        written.append(eval_mt10.draw(d, args.out / "eval_mt10.png"))
-        atomic_write_bytes(args.out / "eval_mt10.md", eval_mt10.table(d).encode())
-        written.append(args.out / "eval_mt10.md")
-    d = table4.data(args.results)
-    if d["success"]:
-        written.append(table4.draw(d, args.out / "table4.png"))
-        atomic_write_bytes(args.out / "table4.md", table4.table(d).encode())
-        written.append(args.out / "table4.md")
+    written = _mt10_figures(args.results, args.out)
     evals = [n for n, r in recs.items() if r["kind"] == "eval"]
     mt50 = [n for n in evals if len(recs[n]["figures"]["meta"]["tasks"]) == 50]
     for n in mt50:

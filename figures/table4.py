@@ -125,6 +125,27 @@ def table(d: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _latency_panel(a3, d: dict, x, w: float, labels: list[str]) -> None:
+    """The third panel: eager (open) and traced (filled) ms per chunk, with the paper's target."""
+    lat = d["latency"]
+    for k, mode in enumerate(("eager", "traced")):
+        for i, v in enumerate(VARIANTS):
+            if (v, mode) not in lat:
+                continue
+            xi = x[i] + (k - 0.5) * w
+            fill = {"color": COLORS[v]} if mode == "traced" else {"fc": "white", "ec": COLORS[v], "lw": 1.5}
+            a3.bar(xi, lat[(v, mode)], w * 0.9, **fill)
+            a3.text(xi, lat[(v, mode)] + 0.6, f"{lat[(v, mode)]:.0f}", ha="center", fontsize=7)
+    if d["target_ms"]:
+        a3.axhline(d["target_ms"], ls="--", c="k", lw=1)
+        a3.text(x[0] - 0.4, d["target_ms"] + 0.8, f"{d['target_ms']:g} ms target", ha="left", fontsize=7)
+    a3.set_xticks(x, labels, fontsize=8)
+    a3.set_ylabel("ms per chunk, p50, one thread", fontsize=8)
+    a3.set_title(f"latency per chunk: eager (open), traced (filled)\n{lat.get('machine', '?')}", fontsize=9)
+    top = max([v for k, v in lat.items() if k != "machine"] + [d["target_ms"] or 0, 10])
+    a3.set_ylim(0, 1.18 * top)
+
+
 def draw(d: dict, out: Path) -> Path:
     fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(12.5, 3.9), gridspec_kw={"width_ratios": [1.25, 1.1, 1]})
     x = np.arange(len(VARIANTS))
@@ -165,23 +186,7 @@ def draw(d: dict, out: Path) -> Path:
     a2.set_title("paired difference to policy only, same scenes", fontsize=9)
     lo = min([p["ci95"][0] for p in d["paired"].values()] + [-0.05])
     a2.set_ylim(1.15 * lo, 0.05)
-    lat = d["latency"]
-    for k, mode in enumerate(("eager", "traced")):
-        for i, v in enumerate(VARIANTS):
-            if (v, mode) not in lat:
-                continue
-            xi = x[i] + (k - 0.5) * w
-            fill = {"color": COLORS[v]} if mode == "traced" else {"fc": "white", "ec": COLORS[v], "lw": 1.5}
-            a3.bar(xi, lat[(v, mode)], w * 0.9, **fill)
-            a3.text(xi, lat[(v, mode)] + 0.6, f"{lat[(v, mode)]:.0f}", ha="center", fontsize=7)
-    if d["target_ms"]:
-        a3.axhline(d["target_ms"], ls="--", c="k", lw=1)
-        a3.text(x[0] - 0.4, d["target_ms"] + 0.8, f"{d['target_ms']:g} ms target", ha="left", fontsize=7)
-    a3.set_xticks(x, labels, fontsize=8)
-    a3.set_ylabel("ms per chunk, p50, one thread", fontsize=8)
-    a3.set_title(f"latency per chunk: eager (open), traced (filled)\n{lat.get('machine', '?')}", fontsize=9)
-    top = max([v for k, v in lat.items() if k != "machine"] + [d["target_ms"] or 0, 10])
-    a3.set_ylim(0, 1.18 * top)
+    _latency_panel(a3, d, x, w, labels)
     fig.suptitle("Table 4 on MT10: each added system, all and 10% of the demonstrations", fontsize=10)
     handles = [Patch(fc="0.35", label=FRACTIONS["100%"]), Patch(fc="0.35", alpha=0.55, hatch="///", ec="white",
                                                                   label=FRACTIONS["10%"])]  # fmt: skip

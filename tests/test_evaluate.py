@@ -233,7 +233,7 @@ def tiny_sources(tiny_dataset, tmp_path_factory):
 
 
 def test_s2s3_train_and_eval_reattach_sources(tiny_dataset, tiny_sources, tmp_path, capsys):
-    from trivla_min.core.utils import load_checkpoint
+    from trivla_min.core.checkpoints import load_checkpoint
     from trivla_min.system1.checkpoint import load_policy_with_sources
     from trivla_min.system1.train import main as train_main
 

@@ -236,7 +236,7 @@ def test_loss_falls_when_overfitting_a_tiny_batch():
 
 
 def test_checkpoint_round_trip(tmp_path):
-    from trivla_min.core.utils import save_checkpoint
+    from trivla_min.core.checkpoints import save_checkpoint
     from trivla_min.system3.train import KIND, load_video_model
 
     m = tiny_model(seed=5)
@@ -246,7 +246,7 @@ def test_checkpoint_round_trip(tmp_path):
     assert back.cfg == m.cfg
     ctx = lang(2)
     assert torch.equal(back.features(images(2), ctx), m.features(images(2), ctx))
-    from trivla_min.core.utils import load_checkpoint
+    from trivla_min.core.checkpoints import load_checkpoint
 
     with pytest.raises(ValueError, match="holds a"):
         load_checkpoint(tmp_path, "something-else")

@@ -7,7 +7,8 @@ text         MiniLM, the pretrained language model that ships in a wheel
 config       one way to configure: dataclasses with presets (Cls.preset), --set KEY=VALUE, checks
 training     the one training loop of the three trainers: schedule, resume, EMA, config check
 utils        atomic files, validated reads, seeds, locks, metrics logs, worker pools
-checkpoints  the shipped checkpoints/ and their manifest (trivla-min checkpoints)
+checkpoints  one checkpoint written and read back checked; the shipped checkpoints/ and their manifest
+outputs      what --record and --out may overwrite (only what the command made), checked before the work
 distributed  devices, number formats, data-parallel training
 tracing      traced inference: fixed-shape work as frozen TorchScript graphs, checked on first use
 record       result records under results/ (the docs' numbers)

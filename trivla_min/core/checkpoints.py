@@ -13,20 +13,33 @@ Each folder loads through the same function as a run directory (``load_video_mod
 ``load_vlm``, ``trivla-min eval --ckpt checkpoints/policy_full_mt10``). Loading a folder that the
 manifest lists first checks the sha256 of every file in its entry and refuses a missing, extra,
 damaged or replaced file with a message naming it (:func:`verify_if_shipped`); the checkpoint
-JSON's own sha256 of its weights (trivla_min.core.utils.load_checkpoint) is checked as well.
+JSON's own sha256 of its weights (load_checkpoint, below) is checked as well.
 ``trivla-min pretrain --ship`` writes the folders and the manifest (:func:`ship`).
 """
 
 from __future__ import annotations
 
 import datetime
+import hashlib
 import os
 import platform
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
-from trivla_min.core.utils import atomic_write_json, read_json_object, repo_root, sha256_file
+from trivla_min.core.utils import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    atomic_write_bytes,
+    atomic_write_json,
+    config_to_dict,
+    inside,
+    json_safe,
+    read_json_object,
+    repo_root,
+    sha256_file,
+)
 
 MANIFEST = "MANIFEST.json"
 FORMAT = "trivla-min-checkpoints"
@@ -121,7 +134,7 @@ def verify_all(root: str | os.PathLike | None = None) -> dict:
 
 # ---------------------------------------------------------------------------------------------
 # What a checkpoint is loaded with: its metadata (config, normalisation, variant, sources) under
-# a hash of its own, and validated (utils.load_checkpoint calls check_metadata)
+# a hash of its own, and validated (load_checkpoint, below, calls check_metadata)
 # ---------------------------------------------------------------------------------------------
 
 META_HASH = "meta_sha256"
@@ -136,8 +149,6 @@ def metadata_digest(meta: dict) -> str:
     canonical JSON): save_checkpoint records it, load_checkpoint checks it."""
     import hashlib
     import json
-
-    from trivla_min.core.utils import json_safe
 
     body = {k: v for k, v in json_safe(meta).items() if k != META_HASH}
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -190,88 +201,26 @@ def _finite_list(where: str, v, n: int, low: float | None = None, high: float | 
     return v
 
 
+# kind -> validate(jpath, kind, meta, state, shapes): registered by the subpackage that owns the
+# kind (trivla_min.system1.checkpoint_meta for the policies), so core never imports the models
+VALIDATORS: dict = {}
+
+
+def register_validator(kinds, validate) -> None:
+    for kind in kinds:
+        VALIDATORS[kind] = validate
+
+
 def validate_metadata(jpath: Path, kind: str, meta: dict, state: dict, shapes: bool = True) -> None:
-    """A policy checkpoint's config (a valid PolicyConfig, Euler steps in range), normalisation
-    (finite, min <= max, actions inside [-1, 1]), recorded sources (their form) and, with
-    ``shapes``, the weights' tensor names and shapes against the config. Other kinds: nothing
-    more than the hash (their configs are checked by their loaders)."""
-    if kind not in POLICY_KINDS:
+    """Everything a checkpoint of ``kind`` is loaded with, checked by its kind's registered
+    validator. A policy kind without one is refused, never skipped."""
+    validate = VALIDATORS.get(kind)
+    if validate is None:
+        if kind in POLICY_KINDS:
+            raise CheckpointError(f"checkpoint config {jpath}: no validator for {kind!r} is loaded "
+                                  "(import trivla_min.system1 before loading a policy)")  # fmt: skip
         return
-    from trivla_min.system1.action_head import EMBODIMENT_DIMS
-    from trivla_min.system1.policy import PolicyConfig
-
-    where = f"checkpoint config {jpath}"
-    try:
-        cfg = PolicyConfig.from_dict(meta["config"])
-    except (ValueError, TypeError, KeyError) as e:
-        raise CheckpointError(f"{where}: 'config' is not a valid policy config ({e})") from None
-    if cfg.head["euler_steps"] > MAX_EULER_STEPS:
-        raise CheckpointError(f"{where}: config.head.euler_steps is {cfg.head['euler_steps']}, more than "
-                              f"{MAX_EULER_STEPS}")  # fmt: skip
-    extra = meta.get("extra") or {}
-    if kind == "trivla-policy":
-        norm = extra.get("normalization")
-        if not isinstance(norm, dict):
-            raise CheckpointError(f"{where}: extra.normalization is missing")
-        dims = dict(zip(("state", "action"), EMBODIMENT_DIMS[cfg.embodiment], strict=True))
-        for part, n in dims.items():
-            st = norm.get(part)
-            if not isinstance(st, dict):
-                raise CheckpointError(f"{where}: extra.normalization.{part} is missing")
-            bound = (-1.0 - 1e-6, 1.0 + 1e-6) if part == "action" else (-STATE_BOUND, STATE_BOUND)
-            lo = _finite_list(f"{where}: extra.normalization.{part}.min", st.get("min"), n, *bound)
-            hi = _finite_list(f"{where}: extra.normalization.{part}.max", st.get("max"), n, *bound)
-            bad = [i for i in range(n) if lo[i] > hi[i]]
-            if bad:
-                raise CheckpointError(f"{where}: extra.normalization.{part}: min > max in dimension {bad[0]} "
-                                      f"({lo[bad[0]]} > {hi[bad[0]]})")  # fmt: skip
-    sources = extra.get("sources") or {}
-    if not isinstance(sources, dict) or not set(sources) <= {"video", "vlm"}:
-        raise CheckpointError(f"{where}: extra.sources must map video / vlm to a recorded run, got {sources!r}")
-    for k, src in sources.items():
-        ok = isinstance(src, dict) and isinstance(src.get("path"), str) and src["path"]
-        digest = src.get("config_sha256") if isinstance(src, dict) else None
-        if not ok or not (isinstance(digest, str) and len(digest) == 64):
-            raise CheckpointError(f"{where}: extra.sources.{k} must hold a path and a config_sha256, got {src!r}")
-    if shapes:
-        _check_shapes(where, cfg, state, POLICY_KINDS[kind])
-
-
-# which config field a tensor's size comes from (the first matching prefix), for the message
-_FIELD_OF = (
-    ("head.", "config.head / config.width"),
-    ("image_encoder.", "config.cnn_channels / config.width"),
-    ("instruction_proj.", "config.instruction_dim"),
-    ("video_former.", "config.video_former"),
-    ("vl_proj.", "config.vl_dim"),
-    ("history_encoder.", "config.action_history"),
-    ("null_tokens.", "config.condition_dropout"),
-    ("state_encoder.", "config.embodiment / config.width"),
-)
-
-
-def _check_shapes(where: str, cfg, state: dict, prefix: str) -> None:
-    """The weights' policy tensors (names and shapes) against those the config builds."""
-    import torch
-
-    from trivla_min.system1.policy import TriVLAPolicy
-
-    with torch.random.fork_rng(devices=[]):
-        want = {k: tuple(v.shape) for k, v in TriVLAPolicy(cfg).state_dict().items()}
-    got = {k[len(prefix) :]: tuple(v.shape) for k, v in state.items() if k.startswith(prefix)}
-    missing, unexpected = sorted(set(want) - set(got)), sorted(set(got) - set(want))
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{where}: config (variant {cfg.variant!r}, encoders {list(cfg.encoders)}) does not match the weights: "
-            f"tensors missing {missing[:3]}, not in the config {unexpected[:3]}; restore the file or retrain"
-        )
-    for k in want:
-        if want[k] != got[k]:
-            field = next((f for p, f in _FIELD_OF if k.startswith(p)), "config")
-            raise CheckpointError(
-                f"{where}: {field} does not match the weights ({k}: the weights hold {list(got[k])}, the config "
-                f"makes {list(want[k])}); restore the file or retrain"
-            )
+    validate(jpath, kind, meta, state, shapes)
 
 
 def git_commit() -> str:
@@ -411,3 +360,92 @@ if __name__ == "__main__":
     from trivla_min.cli import run_command
 
     sys.exit(run_command(main))
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing and reading one checkpoint (weights + JSON), every load checked
+# ---------------------------------------------------------------------------------------------
+
+_WARNED_WEIGHTS: set[str] = set()
+
+
+def save_checkpoint(
+    directory: str | os.PathLike,
+    state_dict: dict,
+    config: Any,
+    kind: str,
+    extra: dict | None = None,
+    name: str = "model",
+) -> Path:
+    """Save ``{name}.safetensors`` and ``{name}.json`` (kind, config, extra) atomically.
+
+    The JSON is written last: a checkpoint is complete when its JSON exists and names the
+    weights file. Tensors are made contiguous and detached; shared storage is copied.
+    """
+    from safetensors.torch import save as st_save
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in state_dict.items()}
+    blob = st_save(tensors)
+    atomic_write_bytes(directory / f"{name}.safetensors", blob)
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kind": kind,
+        "weights": f"{name}.safetensors",
+        "sha256": hashlib.sha256(blob).hexdigest(),  # checked by load_checkpoint (load and resume)
+        "config": config_to_dict(config),
+        "extra": extra or {},
+    }
+    meta[META_HASH] = metadata_digest(meta)  # the config and extra are checked too (load_checkpoint)
+    atomic_write_json(directory / f"{name}.json", meta)
+    return directory / f"{name}.json"
+
+
+def load_checkpoint(directory: str | os.PathLike, kind: str, name: str = "model") -> tuple[dict, dict, dict]:
+    """Load a checkpoint written by :func:`save_checkpoint`; returns (state_dict, config, extra).
+
+    Raises a ValueError naming the problem on a missing, foreign, truncated or corrupt checkpoint:
+    the weights must match the sha256 recorded in the JSON and lie inside ``directory``; the
+    JSON's own content must match the ``meta_sha256`` it records, and is validated
+    (trivla_min.core.checkpoints.check_metadata).
+    """
+    import sys
+
+    from safetensors.torch import load as st_load
+
+    directory = Path(directory)
+    jpath = directory / f"{name}.json"
+    meta = read_json_object(jpath, what="checkpoint config")
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{jpath} is not a trivla-min checkpoint")
+    if meta.get("version") != CHECKPOINT_VERSION:
+        v = meta.get("version")
+        raise ValueError(f"{jpath}: checkpoint version {v} not supported (expected {CHECKPOINT_VERSION})")
+    if meta.get("kind") != kind:
+        raise ValueError(f"checkpoint in {directory} holds a {meta.get('kind')!r}, expected a {kind!r}")
+    meta = read_json_object(jpath, what="checkpoint config", required={"weights": str, "config": dict})
+    if not isinstance(meta.get("extra", {}), dict):
+        raise ValueError(f"checkpoint config {jpath}: 'extra' must be a JSON object")
+    wpath = inside(directory, meta["weights"], f"checkpoint config {jpath}: weights")
+    if not wpath.is_file():
+        raise FileNotFoundError(f"checkpoint weights missing: {wpath}")
+    blob = wpath.read_bytes()
+    recorded = meta.get("sha256")
+    if recorded is None:
+        if str(jpath) not in _WARNED_WEIGHTS:
+            _WARNED_WEIGHTS.add(str(jpath))
+            print(f"warning: {jpath} records no sha256 (written before checksums); its weights are not verified",
+                  file=sys.stderr)  # fmt: skip
+    elif hashlib.sha256(blob).hexdigest() != recorded:
+        raise ValueError(
+            f"checkpoint weights {wpath} do not match the sha256 recorded in {jpath.name}: the file is corrupt; "
+            f"delete {jpath.name} and {wpath.name} (and retrain or restore them)"
+        )
+    try:
+        state = st_load(blob)
+    except Exception as e:  # safetensors raises its own error types
+        raise ValueError(f"checkpoint weights {wpath} are corrupt or truncated ({e})") from e
+    check_metadata(directory, jpath, meta, kind, state)  # its hash, then config, normalisation, sources, shapes
+    return state, meta["config"], meta.get("extra", {})

@@ -18,6 +18,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from trivla_min.core.utils import read_json
+
+SCHEMA = "trivla-min-result/1"  # of a result record (trivla_min.core.record, which re-exports it)
+
 # files that mark a directory as something else's: (relative path, what it is)
 FOREIGN = (
     ("dataset.json", "a trivla-min dataset"),
@@ -47,9 +51,6 @@ def check_record_path(path: str | os.PathLike, kind: str, force: bool = False, f
                       force_flag: str | None = "--force") -> Path:  # fmt: skip
     """Refuse a ``--record`` path that is not a ``.json`` file path, is a directory, or holds
     anything but a result record of ``kind`` (unless ``force``). Returns the path."""
-    from trivla_min.core.record import SCHEMA
-    from trivla_min.core.utils import read_json
-
     path = Path(path)
     if path.suffix != ".json":
         raise ValueError(f"{flag} takes a .json path, got {path}")
@@ -111,8 +112,6 @@ def json_with(*keys: str):
     """A test for :func:`check_output_dir`: the file is a JSON object with every key of ``keys``."""
 
     def test(p: Path) -> bool:
-        from trivla_min.core.utils import read_json
-
         if not p.is_file() or p.stat().st_size > MAX_RECORD_BYTES:
             return False
         obj = read_json(p)

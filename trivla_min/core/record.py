@@ -28,10 +28,11 @@ import sys
 import time
 from pathlib import Path
 
+from trivla_min.core import outputs
 from trivla_min.core.machine import machine_info
 from trivla_min.core.utils import atomic_write_json, read_json
 
-SCHEMA = "trivla-min-result/1"
+SCHEMA = outputs.SCHEMA
 
 # Commands renamed since a record was written (the package layout by system): a record keeps
 # the command as it ran, at its commit; the docs show it in today's spelling (current_command).
@@ -93,11 +94,9 @@ def write_record(
     """Write a result record atomically; returns its path. An existing file there must be a
     record of the same ``kind`` (a rerun), else it is refused unless ``force``
     (trivla_min.core.outputs.check_record_path; commands call it before their work too)."""
-    from trivla_min.core.outputs import check_record_path
-
     if not kind or not isinstance(figures, dict):
         raise ValueError("a record needs a kind and a dict of figures")
-    path = check_record_path(path, kind, force=force)
+    path = outputs.check_record_path(path, kind, force=force)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(
         path, {"schema": SCHEMA, "kind": kind, "provenance": provenance(command, threads), "figures": figures}

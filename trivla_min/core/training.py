@@ -30,7 +30,8 @@ from collections.abc import Callable
 import torch
 from torch.optim.swa_utils import AveragedModel
 
-from trivla_min.core.utils import progress
+from trivla_min.core.checkpoints import dataset_fingerprint
+from trivla_min.core.utils import JsonlLogger, atomic_write_bytes, json_dumps, progress, read_jsonl
 
 # ---------------------------------------------------------------------------------------------
 # Schedule
@@ -80,8 +81,6 @@ def trim_log(path, keep: Callable[[dict], bool]) -> int:
     removed. Call it before the log is opened for appending."""
     from pathlib import Path
 
-    from trivla_min.core.utils import atomic_write_bytes, json_dumps, read_jsonl
-
     path = Path(path)
     if not path.is_file():
         return 0
@@ -103,7 +102,6 @@ class ResumedLog:
         self.path, self.keep, self._log = Path(path), keep, None
 
     def log(self, **row) -> None:
-        from trivla_min.core.utils import JsonlLogger
 
         if self._log is None:
             trim_log(self.path, self.keep)
@@ -119,8 +117,6 @@ def data_fingerprint(data) -> str:
     """The dataset's fingerprint (sha256 of its index.json, which lists every episode with its
     arrays' sha256): recorded in every checkpoint of a run, checked on resume and train-or-load."""
     from pathlib import Path
-
-    from trivla_min.core.checkpoints import dataset_fingerprint
 
     if not (Path(data) / "index.json").is_file():
         raise FileNotFoundError(f"--data {data}: no index.json there (not a complete dataset)")

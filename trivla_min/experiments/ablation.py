@@ -50,11 +50,11 @@ from pathlib import Path
 
 import torch
 
+from trivla_min.core.checkpoints import load_checkpoint
 from trivla_min.core.record import write_record
 from trivla_min.core.utils import (
     atomic_write_bytes,
     atomic_write_json,
-    load_checkpoint,
     read_json,
     read_jsonl,
     spawn_pool,
@@ -62,8 +62,10 @@ from trivla_min.core.utils import (
 from trivla_min.experiments import stats
 from trivla_min.experiments.evaluate import (
     Evaluation,
+    _worker,
     eval_record,
     evaluate,
+    plan_jobs,
     repeats_note,
     validation_scenes,
     write_results,
@@ -361,6 +363,15 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("ablation", "ablation", work, args, argv)
 
 
+def _run_sequential(spec, out, variants, seeds, tasks, workers, retime, overrides, scene_map, record_evals) -> None:
+    """Each (variant, seed) trained, evaluated and timed in turn, in this process."""
+    for v in variants:
+        for k in seeds:
+            record = record_path(record_evals, v, k) if record_evals else None
+            _train_eval_time(spec, out, v, k, first=k == seeds[0], tasks_flag=tasks, workers=workers,
+                             retime=retime, overrides=overrides, scenes=scene_map, record=record)  # fmt: skip
+
+
 def run(
     data: Path,
     video: Path,
@@ -410,13 +421,10 @@ def run(
     spec, seeds = _merge_spec(out, spec, seeds)
     link_reused(reuse, out, trained, variants, seeds)
     t_all = time.perf_counter()
-    if workers > 1:  # trainings and evaluation episodes in one pool (same results: tests/test_ablation_parallel.py)
-        _run_parallel(spec, out, variants, seeds, tasks, workers, retime, overrides, scene_map, record_evals)
-    for v in variants if workers <= 1 else ():  # one after another, in this process
-        for k in seeds:
-            record = record_path(record_evals, v, k) if record_evals else None
-            _train_eval_time(spec, out, v, k, first=k == seeds[0], tasks_flag=tasks, workers=workers,
-                             retime=retime, overrides=overrides, scenes=scene_map, record=record)  # fmt: skip
+    # trainings and evaluation episodes in one pool, or one after another (the same results:
+    # tests/test_ablation_parallel.py)
+    runner = _run_parallel if workers > 1 else _run_sequential
+    runner(spec, out, variants, seeds, tasks, workers, retime, overrides, scene_map, record_evals)
     md, js = table([out])
     atomic_write_bytes(out / "table4.md", md.encode())
     atomic_write_json(out / "table4.json", js)
@@ -606,13 +614,31 @@ def _train_job(spec: dict, out: Path, v: str, k: int, overrides: dict) -> float:
     return time.perf_counter() - t0
 
 
+def _drain(pool, pending: dict, evals: dict, trained, finish) -> None:
+    """Collect the pool's results as they come: a finished training queues its evaluation's
+    episodes (``trained``), an episode joins its evaluation, written when complete (``finish``)."""
+    while pending:
+        ready = [a for a in pending if a.ready()]
+        if not ready:
+            time.sleep(0.1)
+            continue
+        for a in ready:
+            kind, u = pending.pop(a)
+            r = a.get()  # a worker's exception is raised here
+            if kind == "train":
+                trained(u, r, pool)
+            else:
+                evals[u][1].add(r)
+                if evals[u][1].complete:
+                    finish(u)
+
+
 def _run_parallel(spec: dict, out: Path, variants: list[str], seeds: list[int], tasks_flag: str | None, workers: int,
                   retime: bool, overrides: dict, scenes: dict | None, record_evals: str | None) -> None:  # fmt: skip
     """Every (variant, seed) trained, evaluated and (first seed) timed, as :func:`_train_eval_time`
     does one after another: the trainings are jobs of one pool, longest first; when one ends, its
     evaluation's episodes (trivla_min.experiments.evaluate.Evaluation) join the same queue, and each
     evaluation is written when its last episode is in. Latency is timed after the pool is done."""
-    from trivla_min.experiments.evaluate import _worker, plan_jobs
 
     suite, n, seed, t_a = spec["suite"], spec["episodes_per_task"], spec["eval_seed"], spec["n_action_steps"]
     units = sorted(((v, k) for k in seeds for v in variants), key=lambda u: -TRAIN_COST[u[0]])
@@ -650,20 +676,7 @@ def _run_parallel(spec: dict, out: Path, variants: list[str], seeds: list[int], 
     with spawn_pool(workers) as pool:  # also safe when called from a chapter script
         for u in units:
             pending[pool.apply_async(_train_job, (spec, out, *u, overrides))] = ("train", u)
-        while pending:
-            ready = [a for a in pending if a.ready()]
-            if not ready:
-                time.sleep(0.1)
-                continue
-            for a in ready:
-                kind, u = pending.pop(a)
-                r = a.get()  # a worker's exception is raised here
-                if kind == "train":
-                    trained(u, r, pool)
-                else:
-                    evals[u][1].add(r)
-                    if evals[u][1].complete:
-                        finish(u)
+        _drain(pool, pending, evals, trained, finish)
         pool.close()  # let the workers exit on their own (terminate() on exit leaks their semaphores)
         pool.join()
     for v in variants:

@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trivla_min.core.checkpoints import verify_if_shipped
+from trivla_min.core.checkpoints import load_checkpoint, verify_if_shipped
 from trivla_min.core.distributed import add_runtime_args, resolve_device
 from trivla_min.core.outputs import check_output_dir, check_output_file, check_record_path, json_with
 from trivla_min.core.record import write_record
@@ -53,7 +53,6 @@ from trivla_min.core.utils import (
     atomic_write_json,
     default_out_dir,
     derive_seed,
-    load_checkpoint,
     percentiles_ms,
     read_json,
     sha256_file,

@@ -363,7 +363,7 @@ def evaluate_oracle(run: Path, oracle, tasks: list[str], episodes: int, seed: in
     return summarize(all_eps, {}), all_eps
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trivla-min oracle", description=__doc__.split("\n\n")[0])
     p.add_argument("--mode", choices=MODES, required=True)
     p.add_argument("--blend", type=float, default=1.0, help="O3's lambda (0 = copy s_t, 1 = the true future)")
@@ -394,7 +394,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-seed", type=int, default=0)
     p.add_argument("--n-action-steps", type=int, default=5)
     p.add_argument("--record", type=Path, help="result record (kind oracle) to write")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     if args.record is not None and args.record.suffix != ".json":
         raise ValueError(f"--record takes a .json path, got {args.record}")
     if args.mode != "o3" and args.blend != 1.0:

@@ -171,7 +171,7 @@ def _concat(a: Frames, b: Frames) -> Frames:
     )  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trivla-min probes", description=__doc__.split("\n\n")[0])
     p.add_argument("--video", type=Path, help="System 3 run or shipped checkpoint (e.g. checkpoints/system3)")
     p.add_argument("--vlm", type=Path, help="System 2 run or shipped checkpoint (e.g. checkpoints/system2)")
@@ -188,7 +188,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, help="write the results as JSON")
     p.add_argument("--record", type=Path, help="write a result record (trivla_min.core.record), e.g. results/X.json")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
     torch.set_num_threads(a.threads)
     for d in a.data:
         if not read_spec(d).get("evaluation_only"):

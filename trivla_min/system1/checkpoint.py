@@ -14,9 +14,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from trivla_min.core.checkpoints import verify_if_shipped
+from trivla_min.core.checkpoints import load_checkpoint, verify_if_shipped
 from trivla_min.core.distributed import resolve_device
-from trivla_min.core.utils import load_checkpoint
 from trivla_min.data.dataset import Normalizer
 from trivla_min.system1.deploy import DeployedPolicy
 from trivla_min.system1.policy import PolicyConfig

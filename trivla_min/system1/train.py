@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from trivla_min.core import distributed, training
+from trivla_min.core.checkpoints import load_checkpoint, save_checkpoint
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.images import random_shift
 from trivla_min.core.outputs import check_output_dir, json_with
@@ -55,10 +56,8 @@ from trivla_min.core.utils import (
     check_finite,
     config_to_dict,
     derive_seed,
-    load_checkpoint,
     progress,
     read_json,
-    save_checkpoint,
 )
 from trivla_min.data.dataset import DemoDataset, DemoWindows, WindowConfig, check_trainable
 from trivla_min.data.lerobot_format import resolve_dataset as resolve_lerobot

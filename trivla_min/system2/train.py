@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trivla_min.core import training
-from trivla_min.core.checkpoints import verify_if_shipped
+from trivla_min.core.checkpoints import load_checkpoint, save_checkpoint, verify_if_shipped
 from trivla_min.core.config import Presets, apply_overrides, as_saved, check_positive, describe, parse_assignments
 from trivla_min.core.distributed import add_runtime_args, autocast, init, resolve_device, wrap_ddp
 from trivla_min.core.images import random_shift
@@ -48,8 +48,6 @@ from trivla_min.core.utils import (
     atomic_write_json,
     check_finite,
     config_to_dict,
-    load_checkpoint,
-    save_checkpoint,
     seed_everything,
 )
 from trivla_min.data import captions as C

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from trivla_min.core import training
-from trivla_min.core.checkpoints import verify_if_shipped
+from trivla_min.core.checkpoints import load_checkpoint, save_checkpoint, verify_if_shipped
 from trivla_min.core.config import (
     VIDEO_TRAINING_KEYS,
     Presets,
@@ -56,9 +56,7 @@ from trivla_min.core.utils import (
     check_finite,
     config_to_dict,
     derive_seed,
-    load_checkpoint,
     read_json,
-    save_checkpoint,
     seed_everything,
 )
 from trivla_min.data.dataset import VIEWS, DemoDataset, check_trainable
