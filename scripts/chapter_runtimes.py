@@ -27,16 +27,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def time_chapter(chapter: Path, mode: str, timeout: int) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("TRIVLA_QUICK", "TRIVLA_RETRAIN", "TRIVLA_OUT")}
     env.update(MPLBACKEND="Agg", PYTHONPATH=str(ROOT))
@@ -81,7 +71,11 @@ def main(argv=None):
     from trivla_min.core.record import read_record, write_record
 
     record = read_record(a.out, "chapter_runtimes")["figures"] if a.out.exists() else {}
-    record["machine"] = {"cpu": cpu_name(), "cores": os.cpu_count(), "python": platform.python_version()}
+    from trivla_min.core.machine import machine_info
+
+    m = machine_info()  # the same fields every record's provenance holds
+    record["machine"] = {"cpu": m.get("cpu", platform.processor() or "unknown"), "cores": m["cpu_count"],
+                         "python": m["python"]}  # fmt: skip
     record["threads"] = "one torch thread (chapter_setup), OMP_NUM_THREADS=1"
     record["how"] = (
         "wall and CPU time (user + system, the chapter and every process it started) of "
